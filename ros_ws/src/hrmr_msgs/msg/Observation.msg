@@ -1,0 +1,18 @@
+# One robot's local observation for one step, published by the simulator to /robot_<i>/observation.
+# The observed agents are those within the detection range of the ego robot.
+# Matrices are flat, row-major float64 arrays so that they convert to numpy without copies per element.
+# Units: SI (m, m/s, rad); frame: world (the robot turns them into its own frame).
+
+std_msgs/Header header          # stamp = simulation time; frame_id = "world"
+uint32 episode                  # episode counter of the simulator, from 0
+uint32 step                     # step within the episode, from 0
+RobotState ego                  # the observing robot
+
+uint32[] robot_ids              # ids of the observed robots, length n_r
+float64[] robot_states          # n_r x 6, rows [px, py, vx, vy, heading, radius] [m, m/s, rad]
+
+uint32[] obstacle_ids           # ids of the observed obstacles, length n_o
+float64[] obstacle_states       # n_o x 5, rows [px, py, vx, vy, radius] [m, m/s]
+
+float64[] target_positions      # n_t x 2, rows [px, py] [m]; all targets, known to every robot
+int32[] target_claimed_by       # length n_t: id of the robot that claimed each target, -1 if free
