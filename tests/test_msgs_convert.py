@@ -1,0 +1,107 @@
+"""numpy <-> message conversion: exact round trips for every type, and clear errors."""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+import pytest
+
+from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
+from hrmr_msgs_py.samples import MESSAGE_TYPES, message_class, sample_data
+
+
+def assert_same(expected, actual, where: str = "") -> None:
+    if isinstance(expected, dict):
+        assert set(expected) == set(actual), where
+        for key in expected:
+            assert_same(expected[key], actual[key], f"{where}.{key}")
+    elif isinstance(expected, np.ndarray):
+        actual = np.asarray(actual)
+        assert actual.shape == expected.shape, where
+        np.testing.assert_array_equal(actual, expected.astype(actual.dtype), err_msg=where)
+        # exact: the values survive the cast to the wire type unchanged
+        assert np.array_equal(actual.astype(expected.dtype), expected), where
+    else:
+        assert expected == actual, where
+
+
+@pytest.mark.parametrize("name", MESSAGE_TYPES)
+@pytest.mark.parametrize("rows", [0, 1, 5])
+def test_round_trip_exact(name: str, rows: int) -> None:
+    rng = np.random.default_rng(zlib.crc32(f"{name}/{rows}".encode()))
+    data = sample_data(message_class(name), rng, rows=rows)
+    assert_same(data, from_msg(to_msg(message_class(name), data)), name)
+
+
+def _comm(**overrides):
+    data = dict(
+        stamp_ns=0, sender_id=1, episode=0, step=0, hop=0,
+        sender_position=np.zeros(2), query=np.zeros(128), key=np.zeros(128), value=np.zeros(128),
+    )
+    data.update(overrides)
+    return data
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"query": np.full(128, np.nan)}, r"CommMessage\.query: non-finite"),
+        ({"sender_position": np.array([0.0, np.inf])}, r"sender_position: non-finite"),
+        ({"sender_position": np.zeros(3)}, r"sender_position: expected 2 values"),
+        ({"key": np.zeros(64)}, r"must have the same length: query=128, key=64, value=128"),
+        ({"query": np.zeros((2, 64))}, r"query: expected a 1-D array"),
+        ({"sender_id": -1}, r"sender_id: -1 out of range"),
+        ({"hop": 300}, r"hop: 300 out of range"),
+        ({"step": 1.5}, r"step: expected an integer"),
+        ({"stamp_ns": -5}, r"negative simulation time"),
+        ({"velocity": np.zeros(2)}, r"unknown field\(s\) \['velocity'\]"),
+    ],
+)
+def test_to_msg_rejects_bad_data(overrides, message) -> None:
+    from hrmr_msgs.msg import CommMessage
+
+    with pytest.raises(MessageError, match=message):
+        to_msg(CommMessage, _comm(**overrides))
+
+
+def test_missing_field_is_named() -> None:
+    from hrmr_msgs.msg import CommMessage
+
+    data = _comm()
+    del data["value"]
+    with pytest.raises(MessageError, match=r"CommMessage\.value: missing"):
+        to_msg(CommMessage, data)
+
+
+def test_matrix_shape_and_row_groups_checked() -> None:
+    Observation = message_class("Observation")
+    data = sample_data(Observation, np.random.default_rng(0), rows=3)
+    bad = dict(data, robot_states=np.zeros((3, 5)))
+    with pytest.raises(MessageError, match=r"robot_states: expected shape \(n, 6\)"):
+        to_msg(Observation, bad)
+    bad = dict(data, robot_ids=np.arange(2))
+    with pytest.raises(MessageError, match=r"robot_ids=2, robot_states=3"):
+        to_msg(Observation, bad)
+
+
+def test_from_msg_rejects_malformed_wire_messages() -> None:
+    """Messages from the network bypass to_msg; from_msg must catch what a bad sender sent."""
+    Observation = message_class("Observation")
+    msg = to_msg(Observation, sample_data(Observation, np.random.default_rng(1), rows=2))
+    msg.robot_states.append(0.0)  # 13 values: not a whole number of rows of 6
+    with pytest.raises(MessageError, match="not a whole number of rows of 6"):
+        from_msg(msg)
+    msg = to_msg(Observation, sample_data(Observation, np.random.default_rng(1), rows=2))
+    msg.obstacle_states[3] = float("inf")
+    with pytest.raises(MessageError, match=r"obstacle_states: non-finite"):
+        from_msg(msg)
+    msg = to_msg(Observation, sample_data(Observation, np.random.default_rng(1), rows=2))
+    msg.ego.heading = float("nan")
+    with pytest.raises(MessageError, match=r"RobotState\.heading: non-finite"):
+        from_msg(msg)
+    Comm = message_class("CommMessage")
+    msg = to_msg(Comm, _comm())
+    msg.value = msg.value[:100]
+    with pytest.raises(MessageError, match="query=128, key=128, value=100"):
+        from_msg(msg)
