@@ -1,0 +1,112 @@
+"""Typed configuration of the learning side: one dataclass per concern, plain values only.
+
+Every field has a default (the paper's setting where it gives one, Section V-A) and a one-line
+docstring.  `to_dict` / `from_dict` round-trip through plain str/int/float/bool/list/dict so
+that a checkpoint can hold the configuration and still load with `weights_only=True`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+@dataclass
+class ModelConfig:
+    """Sizes and ablation switches of the HRMR-Navi network (Section IV-B)."""
+
+    hidden: int = 128
+    """width of every embedding: encoders f_r/f_o, W^l, Q/K/V (V-A: 128)."""
+    gcn_layers: int = 2
+    """L, residual relational GCN layers per group (Eq. 8); 0 = ablation (masked mean pool)."""
+    hops: int = 2
+    """K, attention-communication hops between in-range robots; 0 = no communication."""
+    hierarchical: bool = True
+    """True: one GCN per group + inter-group attention (Eq. 9-10); False: `non-hierar`."""
+    log_std_min: float = -5.0
+    """lower clamp of the Gaussian's log standard deviation (pre-squash)."""
+    log_std_max: float = 1.0
+    """upper clamp of the Gaussian's log standard deviation (pre-squash)."""
+    mask_claimed_targets: bool = True
+    """the target choice never picks a target flagged as claimed (unless all are)."""
+
+    @property
+    def model_name(self) -> str:
+        return "hrmr" if self.hierarchical else "non-hierar"
+
+
+@dataclass
+class MEPPOConfig:
+    """The MEPPO / PPO2 update (Section IV-D, Eq. 13-19)."""
+
+    algo: str = "meppo"
+    """'meppo' (entropy in reward and loss) or 'ppo2' (entropy only as loss regulariser)."""
+    learning_rate: float = 1e-3
+    """Adam step size for actor and critic (V-A: 0.001)."""
+    gamma: float = 0.9
+    """discount factor (V-A: 0.9)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (Eq. 15)."""
+    clip: float = 0.2
+    """rho, the clipping range of the surrogate (Eq. 19)."""
+    epochs: int = 4
+    """passes over each rollout per update."""
+    minibatches: int = 4
+    """minibatches per epoch (split along environment-steps, all robots of a step together)."""
+    value_coef: float = 0.5
+    """weight of the value loss (Eq. 14)."""
+    alpha: float = 0.01
+    """temperature: weight of the entropy in the reward (MEPPO only) and in the loss."""
+    auto_alpha: bool = False
+    """tune alpha towards `target_entropy` (SAC-style log-alpha gradient step)."""
+    target_entropy: float = -2.0
+    """entropy the auto-tuned alpha aims for (nats, whole action)."""
+    alpha_lr: float = 1e-3
+    """step size of the log-alpha update when `auto_alpha`."""
+    max_grad_norm: float = 0.5
+    """gradient-norm clip."""
+    normalize_advantages: bool = True
+    """standardise advantages per minibatch."""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ("meppo", "ppo2"):
+            raise ValueError(f"algo must be 'meppo' or 'ppo2', not {self.algo!r}")
+
+
+@dataclass
+class RunConfig:
+    """One training run: sizes of a rollout, budget, seeding, threads, logging."""
+
+    num_envs: int = 24
+    """parallel environments (V-A: 24)."""
+    steps_per_update: int = 640
+    """environment steps per env between updates (V-A: 640)."""
+    total_steps: int = 2_000_000
+    """budget in environment steps (num_envs x steps, all robots of an env count as one)."""
+    seed: int = 0
+    """seed of torch, numpy and the environments."""
+    threads: int = 0
+    """torch intra-op threads; 0 = the machine's cores."""
+    checkpoint_every_s: float = 180.0
+    """wall seconds between checkpoints (one is always written at the end)."""
+    curriculum: list = field(default_factory=list)
+    """optional [[from_step, robots, obstacles], ...]: counts switch at those steps."""
+
+    @property
+    def batch_steps(self) -> int:
+        """environment steps per update."""
+        return self.num_envs * self.steps_per_update
+
+
+def to_dict(config) -> dict:
+    """A dataclass as a plain dict (str/int/float/bool/list/dict only)."""
+    return dataclasses.asdict(config)
+
+
+def from_dict(cls, data: dict):
+    """Build `cls` from a plain dict, strictly: an unknown key is an error."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {sorted(unknown)}")
+    return cls(**data)

@@ -1,0 +1,367 @@
+"""The HRMR-Navi network (Section IV-B, Algorithm 1) in its decentralised and batched forms.
+
+One robot's decision is three steps, each a function of this module that the ROS robot node
+calls on its own observation and the messages it hears:
+
+    state = local_encoding(model, obs)                 # Eq. 6-10 + target encoder -> h_hat, Q/K/V
+    for hop in range(model.config.hops):
+        state = communication_hop(model, state, msgs)  # msgs: neighbours' (Q, K, V) of this hop
+    out = act(model, state)                            # action, log-prob, entropy, value
+
+Every tensor has arbitrary leading dimensions `...`: `()` for one robot in the robot node,
+`(B, N)` (env, robot) in training.  `batched_forward` is those same functions applied to all
+robots at once, with `comm_mask (B, N, N)` selecting whose messages each robot receives, so the
+two forms give the same numbers (tests/test_policy_model.py proves it).
+
+Actions: `raw (..., 2)` is the pre-squash Gaussian sample u; the robot's command is
+tanh(u) mapped to speed in [0, v_pref] and heading change in [-max_turn, max_turn]
+(`to_env_action`); `target (...)` int64 is the index of the chosen target row.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from policies.config import ModelConfig
+from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM, LocalObservation
+
+_NEG = -1e9  # logit of a masked entry: exp underflows to exactly 0, never NaN
+
+
+@dataclass
+class TorchObs:
+    """`LocalObservation` as torch tensors, leading dims `...` = () for one robot or (B, N).
+
+    ego (..., 6); robots (..., R, 7) + robots_mask (..., R); obstacles (..., O, 6) +
+    obstacles_mask (..., O); targets (..., T, 4) + targets_mask (..., T); active (...);
+    comm_mask (B, N, N) only in the batched form (None for one robot).
+    """
+
+    ego: torch.Tensor
+    robots: torch.Tensor
+    robots_mask: torch.Tensor
+    obstacles: torch.Tensor
+    obstacles_mask: torch.Tensor
+    targets: torch.Tensor
+    targets_mask: torch.Tensor
+    active: torch.Tensor
+    comm_mask: torch.Tensor | None = None
+
+    @staticmethod
+    def from_numpy(obs: LocalObservation) -> TorchObs:
+        """The batched (B, N) form of a numpy observation (no copy where possible)."""
+        t = torch.from_numpy
+        return TorchObs(
+            ego=t(np.ascontiguousarray(obs.ego, dtype=np.float32)),
+            robots=t(np.ascontiguousarray(obs.robots, dtype=np.float32)),
+            robots_mask=t(np.ascontiguousarray(obs.robots_mask, dtype=bool)),
+            obstacles=t(np.ascontiguousarray(obs.obstacles, dtype=np.float32)),
+            obstacles_mask=t(np.ascontiguousarray(obs.obstacles_mask, dtype=bool)),
+            targets=t(np.ascontiguousarray(obs.targets, dtype=np.float32)),
+            targets_mask=t(np.ascontiguousarray(obs.targets_mask, dtype=bool)),
+            active=t(np.ascontiguousarray(obs.active, dtype=bool)),
+            comm_mask=t(np.ascontiguousarray(obs.comm_mask, dtype=bool)),
+        )
+
+    def robot(self, env: int, robot: int) -> TorchObs:
+        """One robot's own observation (leading dims ()), as its robot node would hold it."""
+        return TorchObs(
+            ego=self.ego[env, robot],
+            robots=self.robots[env, robot],
+            robots_mask=self.robots_mask[env, robot],
+            obstacles=self.obstacles[env, robot],
+            obstacles_mask=self.obstacles_mask[env, robot],
+            targets=self.targets[env, robot],
+            targets_mask=self.targets_mask[env, robot],
+            active=self.active[env, robot],
+        )
+
+    def map(self, fn) -> TorchObs:
+        """Apply `fn` to every tensor (e.g. indexing a minibatch along dim 0)."""
+        return TorchObs(**{k: (None if v is None else fn(v)) for k, v in self.__dict__.items()})
+
+
+@dataclass
+class RobotState:
+    """A robot's state between the steps of one decision (leading dims `...`).
+
+    h_hat: local encoding (Eq. 9); h: current embedding (h_hat before hop 0, then updated);
+    q, k, v: the message this robot sends in hop `hop` (None after the last hop);
+    target_enc: pooled target encoding; target_emb (..., T, D) + target_valid (..., T): the
+    per-target embeddings and which rows may be chosen.
+    """
+
+    h_hat: torch.Tensor
+    h: torch.Tensor
+    q: torch.Tensor | None
+    k: torch.Tensor | None
+    v: torch.Tensor | None
+    target_enc: torch.Tensor
+    target_emb: torch.Tensor
+    target_valid: torch.Tensor
+    hop: int = 0
+
+    def message(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(Q, K, V) this robot sends to its in-range neighbours in the current hop."""
+        if self.q is None:
+            raise RuntimeError("no message: all communication hops are done")
+        return self.q, self.k, self.v
+
+
+@dataclass
+class PolicyOutput:
+    """act(): raw (..., 2) pre-squash action, target (...) int64, log_prob, entropy, value (...)."""
+
+    raw: torch.Tensor
+    target: torch.Tensor
+    log_prob: torch.Tensor
+    entropy: torch.Tensor
+    value: torch.Tensor
+
+
+def _mlp(sizes: list[int], last_act: bool = True) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def masked_softmax(logits: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Softmax over the last dim restricted to `mask`; all-False rows give all-zero weights."""
+    weights = torch.softmax(logits.masked_fill(~mask, _NEG), dim=-1)
+    return weights * mask.to(weights.dtype)
+
+
+class RelationalGCN(nn.Module):
+    """Eq. 6-8: R = softmax(A W_theta W_phi^T A^T / sqrt(D)), H <- relu(R H W^l + H), L layers.
+
+    Input A (..., M, D) with row 0 the ego embedding, mask (..., M) (row 0 always True);
+    output the first row of H^L (..., D), the group embedding.  With L = 0 (ablation) the
+    group embedding is the masked mean of A's rows.  The 1/sqrt(D) scale keeps the relation
+    logits of 128-d embeddings from saturating (the paper writes the unscaled product).
+    """
+
+    def __init__(self, hidden: int, layers: int):
+        super().__init__()
+        self.scale = 1.0 / math.sqrt(hidden)
+        self.w_theta = nn.Linear(hidden, hidden, bias=False)
+        self.w_phi = nn.Linear(hidden, hidden, bias=False)
+        self.layers = nn.ModuleList(nn.Linear(hidden, hidden, bias=False) for _ in range(layers))
+
+    def forward(self, a: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        if not self.layers:
+            w = mask.to(a.dtype).unsqueeze(-1)
+            return (a * w).sum(-2) / w.sum(-2).clamp(min=1.0)
+        logits = self.w_theta(a) @ self.w_phi(a).transpose(-1, -2) * self.scale
+        relation = masked_softmax(logits, mask.unsqueeze(-2))
+        h = a
+        for layer in self.layers:
+            h = torch.relu(relation @ layer(h) + h)
+        return h[..., 0, :]
+
+
+class HRMRNavi(nn.Module):
+    """The hierarchical relational graph network with attention communication and two heads.
+
+    Use through the module functions `local_encoding`, `communication_hop`, `act` and
+    `batched_forward`; the module only owns the parameters.
+    """
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = config = config or ModelConfig()
+        d = config.hidden
+        self.f_ego = _mlp([EGO_DIM, d])
+        self.f_r = _mlp([ROBOT_DIM, d])
+        self.f_o = _mlp([OBST_DIM, d])
+        if config.hierarchical:
+            self.gcn_robots = RelationalGCN(d, config.gcn_layers)
+            self.gcn_obstacles = RelationalGCN(d, config.gcn_layers)
+            self.group_query = nn.Linear(d, d, bias=False)  # W_q (Eq. 10)
+            self.group_key = nn.Linear(d, d, bias=False)  # W_k (Eq. 10)
+        else:
+            self.gcn_all = RelationalGCN(d, config.gcn_layers)
+        self.target_row = _mlp([TARGET_DIM, d, d])  # first target MLP: per-target embedding
+        self.target_pool = _mlp([d, d])  # second target MLP: over the pooled embeddings
+        hops = config.hops
+        self.w_q = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(hops))
+        self.w_k = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(hops))
+        self.w_v = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(hops))
+        self.w_out = nn.ModuleList(nn.Linear(d, d) for _ in range(hops))
+        # h <- MLP([h, V', target encoding]); with K = 0 one MLP fuses [h_hat, 0, targets].
+        self.update = nn.ModuleList(_mlp([3 * d, d, d]) for _ in range(max(hops, 1)))
+        self.critic = _mlp([d, d, 1], last_act=False)
+        self.actor = _mlp([d, d, 4], last_act=False)  # mean (2) and log-std (2) of u
+        self.target_query = nn.Linear(d, d, bias=False)
+
+
+def _messages(model: HRMRNavi, h: torch.Tensor, hop: int):
+    if hop >= model.config.hops:
+        return None, None, None
+    return model.w_q[hop](h), model.w_k[hop](h), model.w_v[hop](h)
+
+
+def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
+    """Steps 1-5 of Algorithm 1 for one robot (or all, leading dims `...`): obs -> h_hat, Q/K/V.
+
+    Only the robot's own observation is used (its frame, its sensing range).
+    """
+    cfg = model.config
+    ego = model.f_ego(obs.ego)  # W_theta x_i, (..., D)
+    ego_row = ego.unsqueeze(-2)
+    ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
+    rob = model.f_r(obs.robots)
+    obst = model.f_o(obs.obstacles)
+    if cfg.hierarchical:
+        a_r = torch.cat([ego_row, rob], dim=-2)
+        a_o = torch.cat([ego_row, obst], dim=-2)
+        h_r = model.gcn_robots(a_r, torch.cat([ones, obs.robots_mask], dim=-1))
+        h_o = model.gcn_obstacles(a_o, torch.cat([ones, obs.obstacles_mask], dim=-1))
+        groups = torch.stack([h_r, h_o], dim=-2)  # (..., 2, D)
+        present = torch.stack([obs.robots_mask.any(-1), obs.obstacles_mask.any(-1)], dim=-1)
+        present = present | ~present.any(-1, keepdim=True)  # nothing observed: both groups
+        query = model.group_query(ego)
+        logits = (model.group_key(groups) @ query.unsqueeze(-1)).squeeze(-1)
+        gamma = masked_softmax(logits / math.sqrt(cfg.hidden), present)  # Eq. 10
+        h_hat = (gamma.unsqueeze(-1) * groups).sum(-2)  # Eq. 9
+    else:
+        a = torch.cat([ego_row, rob, obst], dim=-2)
+        mask = torch.cat([ones, obs.robots_mask, obs.obstacles_mask], dim=-1)
+        h_hat = model.gcn_all(a, mask)
+    target_emb = model.target_row(obs.targets)  # (..., T, D)
+    tmask = obs.targets_mask
+    w = tmask.to(target_emb.dtype).unsqueeze(-1)
+    target_enc = model.target_pool((target_emb * w).sum(-2) / w.sum(-2).clamp(min=1.0))
+    valid = tmask
+    if cfg.mask_claimed_targets:
+        unclaimed = tmask & (obs.targets[..., 3] < 0.5)
+        valid = torch.where(unclaimed.any(-1, keepdim=True), unclaimed, tmask)
+    valid = valid | ~valid.any(-1, keepdim=True)  # no rows at all: keep the softmax finite
+    q, k, v = _messages(model, h_hat, 0)
+    return RobotState(h_hat, h_hat, q, k, v, target_enc, target_emb, valid, hop=0)
+
+
+def _attend(model, hop, k_own, q_nb, v_nb, mask):
+    """w_ij = softmax_j(Q_j . K_i / sqrt(d_k)) over received messages; V' = W_out sum_j w_ij V_j.
+
+    k_own (..., D); q_nb, v_nb (..., M, D); mask (..., M).  No message: V' = W_out 0.
+    """
+    d = k_own.shape[-1]
+    logits = (q_nb @ k_own.unsqueeze(-1)).squeeze(-1) / math.sqrt(d)
+    w = masked_softmax(logits, mask)
+    return model.w_out[hop]((w.unsqueeze(-1) * v_nb).sum(-2))
+
+
+def _update(model: HRMRNavi, state: RobotState, v_agg: torch.Tensor) -> RobotState:
+    hop = state.hop
+    h = model.update[hop](torch.cat([state.h, v_agg, state.target_enc], dim=-1))
+    q, k, v = _messages(model, h, hop + 1)
+    return RobotState(
+        state.h_hat, h, q, k, v, state.target_enc, state.target_emb, state.target_valid, hop + 1
+    )
+
+
+def communication_hop(
+    model: HRMRNavi,
+    state: RobotState,
+    messages: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+) -> RobotState:
+    """One hop for one robot: its state + the (Q, K, V) it received, each (M, D), M >= 0.
+
+    Returns the new state, whose `message()` is what it sends in the next hop.
+    """
+    q_nb, _k_nb, v_nb = messages
+    mask = torch.ones(q_nb.shape[:-1], dtype=torch.bool)
+    return _update(model, state, _attend(model, state.hop, state.k, q_nb, v_nb, mask))
+
+
+def batched_hop(model: HRMRNavi, state: RobotState, comm_mask: torch.Tensor) -> RobotState:
+    """`communication_hop` for all robots of B envs: state (B, N, ...), comm_mask (B, N, N)."""
+    n = state.q.shape[-2]
+    q_nb = state.q.unsqueeze(-3).expand(*state.q.shape[:-2], n, n, state.q.shape[-1])
+    v_nb = state.v.unsqueeze(-3).expand_as(q_nb)
+    return _update(model, state, _attend(model, state.hop, state.k, q_nb, v_nb, comm_mask))
+
+
+def finish_hops(model: HRMRNavi, state: RobotState) -> RobotState:
+    """With K = 0 hops: fuse [h_hat, 0, target encoding] into h (no messages)."""
+    if model.config.hops == 0 and state.hop == 0:
+        return _update(model, state, torch.zeros_like(state.h))
+    return state
+
+
+def _log1m_tanh_sq(u: torch.Tensor) -> torch.Tensor:
+    """log(1 - tanh(u)^2), numerically stable."""
+    return 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+
+
+def act(
+    model: HRMRNavi,
+    state: RobotState,
+    deterministic: bool = False,
+    action: tuple[torch.Tensor, torch.Tensor] | None = None,
+    generator: torch.Generator | None = None,
+) -> PolicyOutput:
+    """Heads on the final embedding h: sample (or score `action` = (raw, target)) and value.
+
+    log_prob is that of the squashed action (tanh correction included) plus the target's;
+    entropy is the Gaussian's (pre-squash) plus the categorical's, per robot.
+    """
+    cfg = model.config
+    state = finish_hops(model, state)
+    h = state.h
+    value = model.critic(h).squeeze(-1)
+    head = model.actor(h)
+    mean = head[..., :2]
+    log_std = head[..., 2:].clamp(cfg.log_std_min, cfg.log_std_max)
+    std = log_std.exp()
+    query = model.target_query(h)
+    t_logits = (state.target_emb @ query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
+    t_logits = t_logits.masked_fill(~state.target_valid, _NEG)
+    t_logp_all = torch.log_softmax(t_logits, dim=-1)
+    if action is not None:
+        raw, target = action
+    elif deterministic:
+        raw, target = mean, t_logits.argmax(-1)
+    else:
+        noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        raw = mean + std * noise
+        probs = t_logp_all.exp().reshape(-1, t_logp_all.shape[-1])
+        target = torch.multinomial(probs, 1, generator=generator).reshape(mean.shape[:-1])
+    z = (raw - mean) / std
+    gauss_logp = (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_prob = gauss_logp - _log1m_tanh_sq(raw).sum(-1)
+    log_prob = log_prob + t_logp_all.gather(-1, target.unsqueeze(-1)).squeeze(-1)
+    p = t_logp_all.exp()
+    cat_entropy = -(p * t_logp_all).sum(-1)
+    gauss_entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
+    return PolicyOutput(raw, target, log_prob, gauss_entropy + cat_entropy, value)
+
+
+def batched_forward(
+    model: HRMRNavi,
+    obs: TorchObs,
+    deterministic: bool = False,
+    action: tuple[torch.Tensor, torch.Tensor] | None = None,
+    generator: torch.Generator | None = None,
+) -> PolicyOutput:
+    """All robots of B envs at once (leading dims (B, N)): the decentralised functions batched."""
+    state = local_encoding(model, obs)
+    for _ in range(model.config.hops):
+        state = batched_hop(model, state, obs.comm_mask)
+    return act(model, state, deterministic, action, generator)
+
+
+def to_env_action(
+    raw: torch.Tensor, v_pref: torch.Tensor, max_turn: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Squash u: speed = (tanh u0 + 1)/2 * v_pref [m/s], heading = tanh u1 * max_turn [rad]."""
+    a = torch.tanh(raw)
+    return (a[..., 0] + 1.0) * 0.5 * v_pref, a[..., 1] * max_turn

@@ -1,0 +1,171 @@
+"""HRMR-Navi model: shapes, masks, permutation equivariance, decentralised == batched."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from policies.config import ModelConfig
+from policies.model import (
+    HRMRNavi,
+    TorchObs,
+    act,
+    batched_forward,
+    communication_hop,
+    local_encoding,
+)
+from policies.synthetic import random_observation
+
+torch.set_num_threads(1)
+
+
+def _model(**kw) -> HRMRNavi:
+    torch.manual_seed(0)
+    return HRMRNavi(ModelConfig(**kw)).eval()
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 20])
+@pytest.mark.parametrize("kw", [{}, {"hierarchical": False}, {"gcn_layers": 0}, {"hops": 0}])
+def test_shapes_and_no_nan(n, kw):
+    model = _model(hidden=32, **kw)
+    obs = random_observation(np.random.default_rng(n), 3, n, 4)
+    # empty groups: env 0 sees nothing at all, env 1 no obstacles
+    obs.robots_mask[0] = False
+    obs.obstacles_mask[0] = False
+    obs.obstacles_mask[1] = False
+    out = batched_forward(model, TorchObs.from_numpy(obs))
+    assert out.raw.shape == (3, n, 2)
+    assert out.target.shape == out.log_prob.shape == out.value.shape == (3, n)
+    for x in (out.raw, out.log_prob, out.entropy, out.value):
+        assert torch.isfinite(x).all()
+    assert (out.target >= 0).all() and (out.target < n).all()
+
+
+def test_no_obstacle_slots_and_gradients_finite():
+    model = _model(hidden=16)
+    obs = random_observation(np.random.default_rng(1), 2, 1, 0)
+    out = batched_forward(model, TorchObs.from_numpy(obs))
+    (out.log_prob.sum() + out.value.sum()).backward()
+    for p in model.parameters():
+        assert p.grad is None or torch.isfinite(p.grad).all()
+
+
+def test_claimed_targets_are_never_chosen():
+    model = _model(hidden=16)
+    obs = random_observation(np.random.default_rng(2), 4, 5, 2)
+    obs.targets[..., 3] = 1.0
+    obs.targets[:, :, 2, 3] = 0.0  # only target 2 is free
+    out = batched_forward(model, TorchObs.from_numpy(obs))
+    assert (out.target == 2).all()
+
+
+def test_permutation_equivariance():
+    model = _model(hidden=32)
+    obs = random_observation(np.random.default_rng(3), 2, 6, 3)
+    perm = np.array([3, 0, 5, 1, 4, 2])
+    pobs = random_observation(np.random.default_rng(3), 2, 6, 3)
+    for name in (
+        "ego",
+        "robots",
+        "robots_mask",
+        "obstacles",
+        "obstacles_mask",
+        "targets",
+        "targets_mask",
+        "active",
+        "robot_ids",
+    ):
+        setattr(pobs, name, getattr(obs, name)[:, perm])
+    pobs.comm_mask = obs.comm_mask[:, perm][:, :, perm]
+    a = batched_forward(model, TorchObs.from_numpy(obs), deterministic=True)
+    b = batched_forward(model, TorchObs.from_numpy(pobs), deterministic=True)
+    torch.testing.assert_close(a.raw[:, perm], b.raw, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a.value[:, perm], b.value, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(a.log_prob[:, perm], b.log_prob, atol=1e-4, rtol=1e-5)
+    assert torch.equal(a.target[:, perm], b.target)
+
+
+def _decentralised(model, tobs, b, n, raw, target):
+    """Every robot on its own: local encoding, K hops over received messages, act."""
+    states = [local_encoding(model, tobs.robot(b, i)) for i in range(n)]
+    for _ in range(model.config.hops):
+        sent = [s.message() for s in states]
+        new = []
+        for i in range(n):
+            nbs = [j for j in range(n) if tobs.comm_mask[b, i, j]]
+            msgs = tuple(
+                torch.stack([sent[j][c] for j in nbs])
+                if nbs
+                else torch.zeros(0, model.config.hidden)
+                for c in range(3)
+            )
+            new.append(communication_hop(model, states[i], msgs))
+        states = new
+    return [act(model, states[i], action=(raw[b, i], target[b, i])) for i in range(n)]
+
+
+@pytest.mark.parametrize("kw", [{}, {"hops": 0}, {"hierarchical": False}, {"hops": 3}])
+def test_decentralised_equals_batched(kw):
+    model = _model(**kw)
+    n = 6
+    obs = random_observation(np.random.default_rng(4), 3, n, 3, comm_prob=0.0)
+    # env 0: a chain 0-1-2-3-4 (neighbours beyond one hop), robot 5 alone;
+    # env 1: nobody talks; env 2: everyone talks
+    for i in range(4):
+        obs.comm_mask[0, i, i + 1] = obs.comm_mask[0, i + 1, i] = True
+    obs.comm_mask[2] = ~np.eye(n, dtype=bool)
+    obs.robots_mask[1, 0] = False
+    obs.obstacles_mask[1, 0] = False
+    tobs = TorchObs.from_numpy(obs)
+    with torch.no_grad():
+        torch.manual_seed(1)
+        batched = batched_forward(model, tobs)
+        for b in range(3):
+            singles = _decentralised(model, tobs, b, n, batched.raw, batched.target)
+            for i, s in enumerate(singles):
+                torch.testing.assert_close(s.value, batched.value[b, i], atol=1e-5, rtol=1e-5)
+                torch.testing.assert_close(s.log_prob, batched.log_prob[b, i], atol=1e-4, rtol=1e-5)
+                torch.testing.assert_close(s.entropy, batched.entropy[b, i], atol=1e-5, rtol=1e-5)
+            mean = batched_forward(model, tobs, deterministic=True)
+            for i in range(n):
+                single = act(model, _final_state(model, tobs, b, i, n), deterministic=True)
+                torch.testing.assert_close(single.raw, mean.raw[b, i], atol=1e-5, rtol=1e-5)
+                assert int(single.target) == int(mean.target[b, i])
+
+
+def _final_state(model, tobs, b, i, n):
+    states = [local_encoding(model, tobs.robot(b, j)) for j in range(n)]
+    for _ in range(model.config.hops):
+        sent = [s.message() for s in states]
+        states = [
+            communication_hop(
+                model,
+                states[j],
+                tuple(
+                    torch.stack([sent[m][c] for m in range(n) if tobs.comm_mask[b, j, m]])
+                    if tobs.comm_mask[b, j].any()
+                    else torch.zeros(0, model.config.hidden)
+                    for c in range(3)
+                ),
+            )
+            for j in range(n)
+        ]
+    return states[i]
+
+
+def test_information_travels_beyond_one_hop():
+    """With 2 hops, robot 0 of a chain 0-1-2 feels a change in robot 2's observation."""
+    model = _model(hidden=32, hops=2)
+    obs = random_observation(np.random.default_rng(5), 1, 3, 2, comm_prob=0.0)
+    obs.comm_mask[0, 0, 1] = obs.comm_mask[0, 1, 0] = True
+    obs.comm_mask[0, 1, 2] = obs.comm_mask[0, 2, 1] = True
+    a = batched_forward(model, TorchObs.from_numpy(obs), deterministic=True)
+    obs.ego[0, 2] += 1.0
+    b = batched_forward(model, TorchObs.from_numpy(obs), deterministic=True)
+    assert not torch.allclose(a.value[0, 0], b.value[0, 0])
+    one_hop = _model(hidden=32, hops=1)
+    c = batched_forward(one_hop, TorchObs.from_numpy(obs), deterministic=True)
+    obs.ego[0, 2] -= 1.0
+    d = batched_forward(one_hop, TorchObs.from_numpy(obs), deterministic=True)
+    torch.testing.assert_close(c.value[0, 0], d.value[0, 0])
