@@ -1,0 +1,211 @@
+"""MEPPO and PPO2 (Section IV-D, Eq. 13-19) as small pure functions plus the rollout store.
+
+Shapes: rollout storage is (T, B, N, ...) = (step, env, robot, ...); `b_` is the batch
+flattened to (T*B, N, ...) (all robots of one env-step stay together, because communication
+couples them); `mb_` a minibatch of it.  A robot's transition at step t counts only if the
+robot was active in obs_t (`valid`); `done` ends the robot's return (arrival, collision,
+episode end).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from policies.config import MEPPOConfig
+from policies.model import HRMRNavi, TorchObs, batched_forward
+
+
+def augment_rewards(
+    reward_ex: torch.Tensor, entropy: torch.Tensor, alpha: float, algo: str
+) -> torch.Tensor:
+    """Eq. 17: r = r_ex + alpha * H(pi(.|s_t)) for MEPPO; PPO2 keeps r_ex."""
+    if algo == "meppo":
+        return reward_ex + alpha * entropy
+    return reward_ex
+
+
+def compute_gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    dones: torch.Tensor,
+    last_value: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 15-16 over (T, ...) arrays: advantages and returns (= advantages + values).
+
+    dones[t] True: transition t ends the return (no bootstrap from t+1); last_value (...) is
+    V(s_T), the value of the observation after the last stored step.
+    """
+    t_len = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(last_value)
+    next_value = last_value
+    for t in reversed(range(t_len)):
+        live = 1.0 - dones[t].to(rewards.dtype)
+        delta = rewards[t] + gamma * next_value * live - values[t]
+        last = delta + gamma * lam * live * last
+        adv[t] = last
+        next_value = values[t]
+    return adv, adv + values
+
+
+def clipped_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """Eq. 18-19: min(ratio * A, f(rho, A)), f = (1 + rho) A if A > 0 else (1 - rho) A."""
+    f = torch.where(adv > 0, (1.0 + clip) * adv, (1.0 - clip) * adv)
+    return torch.minimum(ratio * adv, f)
+
+
+def ppo_loss(
+    new_log_prob: torch.Tensor,
+    old_log_prob: torch.Tensor,
+    advantages: torch.Tensor,
+    returns: torch.Tensor,
+    values: torch.Tensor,
+    entropy: torch.Tensor,
+    valid: torch.Tensor,
+    clip: float,
+    value_coef: float,
+    alpha: float,
+) -> dict[str, torch.Tensor]:
+    """Loss to minimise = -(surrogate + alpha H) + value_coef * (V - R)^2, means over `valid`.
+
+    Both algorithms carry the entropy term in the loss (Eq. 18); MEPPO also has it in the
+    reward (`augment_rewards`).  Returns loss and its parts (policy, value, entropy, clip
+    fraction, approximate KL), all scalars.
+    """
+    w = valid.to(new_log_prob.dtype)
+    count = w.sum().clamp(min=1.0)
+
+    def mean(x):
+        return (x * w).sum() / count
+
+    log_ratio = new_log_prob - old_log_prob
+    ratio = log_ratio.exp()
+    policy = mean(clipped_surrogate(ratio, advantages, clip))
+    value = mean((values - returns) ** 2)  # Eq. 14
+    ent = mean(entropy)
+    loss = -(policy + alpha * ent) + value_coef * value
+    with torch.no_grad():
+        clip_frac = mean(((ratio - 1.0).abs() > clip).to(w.dtype))
+        approx_kl = mean((ratio - 1.0) - log_ratio)
+    return {
+        "loss": loss,
+        "policy": policy,
+        "value": value,
+        "entropy": ent,
+        "clip_frac": clip_frac,
+        "approx_kl": approx_kl,
+    }
+
+
+def update_log_alpha(log_alpha: float, entropy: float, target: float, lr: float) -> float:
+    """One gradient step on J(alpha) = alpha (H - H_target) w.r.t. log alpha (SAC-style).
+
+    Entropy above its target lowers alpha; below it raises alpha.
+    """
+    return log_alpha - lr * float(np.exp(log_alpha)) * (entropy - target)
+
+
+def normalize(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Standardise `x` over its valid entries (invalid entries are left as they come out)."""
+    w = valid.to(x.dtype)
+    count = w.sum().clamp(min=1.0)
+    mean = (x * w).sum() / count
+    var = (((x - mean) * w) ** 2).sum() / count
+    return (x - mean) / (var.sqrt() + 1e-8)
+
+
+@dataclass
+class Rollout:
+    """One rollout: obs (T, B, N, ...) tensors plus per-robot (T, B, N) arrays.
+
+    raw (T, B, N, 2), target, log_prob, value, entropy, reward (extrinsic), done, valid;
+    last_value (B, N) = V(obs after the last step).
+    """
+
+    obs: TorchObs
+    raw: torch.Tensor
+    target: torch.Tensor
+    log_prob: torch.Tensor
+    value: torch.Tensor
+    entropy: torch.Tensor
+    reward: torch.Tensor
+    done: torch.Tensor
+    valid: torch.Tensor
+    last_value: torch.Tensor
+
+
+def stack_obs(steps: list[TorchObs]) -> TorchObs:
+    """(B, N, ...) observations of T steps -> one TorchObs with leading (T, B, N)."""
+    fields = steps[0].__dict__.keys()
+    return TorchObs(**{k: torch.stack([getattr(s, k) for s in steps]) for k in fields})
+
+
+def update(
+    model: HRMRNavi,
+    optimizer: torch.optim.Optimizer,
+    rollout: Rollout,
+    cfg: MEPPOConfig,
+    alpha: float,
+    generator: torch.Generator,
+) -> dict[str, float]:
+    """GAE on the (augmented) rewards, then `cfg.epochs` x `cfg.minibatches` Adam steps.
+
+    Returns the mean of each loss part over the minibatches plus the mean reward terms.
+    """
+    rewards = augment_rewards(rollout.reward, rollout.entropy, alpha, cfg.algo)
+    adv, ret = compute_gae(
+        rewards, rollout.value, rollout.done, rollout.last_value, cfg.gamma, cfg.gae_lambda
+    )
+    t_len, b = rollout.reward.shape[:2]
+
+    def flat(x):
+        return x.reshape(t_len * b, *x.shape[2:])
+
+    b_obs = rollout.obs.map(flat)
+    b_raw, b_target, b_logp = flat(rollout.raw), flat(rollout.target), flat(rollout.log_prob)
+    b_adv, b_ret, b_valid = flat(adv), flat(ret), flat(rollout.valid)
+    total = t_len * b
+    mb_size = max(1, total // cfg.minibatches)
+    sums: dict[str, float] = {}
+    count = 0
+    model.train()
+    for _ in range(cfg.epochs):
+        order = torch.randperm(total, generator=generator)
+        for start in range(0, total - mb_size + 1, mb_size):
+            idx = order[start : start + mb_size]
+            mb_obs = b_obs.map(lambda x, idx=idx: x[idx])
+            out = batched_forward(model, mb_obs, action=(b_raw[idx], b_target[idx]))
+            mb_valid = b_valid[idx]
+            mb_adv = b_adv[idx]
+            if cfg.normalize_advantages:
+                mb_adv = normalize(mb_adv, mb_valid)
+            parts = ppo_loss(
+                out.log_prob,
+                b_logp[idx],
+                mb_adv,
+                b_ret[idx],
+                out.value,
+                out.entropy,
+                mb_valid,
+                cfg.clip,
+                cfg.value_coef,
+                alpha,
+            )
+            optimizer.zero_grad()
+            parts["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            optimizer.step()
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            count += 1
+    model.eval()
+    stats = {k: v / max(count, 1) for k, v in sums.items()}
+    w = rollout.valid.float()
+    stats["reward_ex"] = float((rollout.reward * w).sum() / w.sum().clamp(min=1.0))
+    stats["rollout_entropy"] = float((rollout.entropy * w).sum() / w.sum().clamp(min=1.0))
+    return stats

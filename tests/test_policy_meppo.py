@@ -1,0 +1,105 @@
+"""MEPPO math against hand computations, and one real update step on a tiny batch."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from policies.config import MEPPOConfig, ModelConfig
+from policies.meppo import (
+    Rollout,
+    augment_rewards,
+    compute_gae,
+    ppo_loss,
+    stack_obs,
+    update,
+    update_log_alpha,
+)
+from policies.model import HRMRNavi, TorchObs
+from policies.synthetic import random_observation
+
+torch.set_num_threads(1)
+
+
+def test_gae_by_hand():
+    rewards = torch.tensor([1.0, 0.0, 2.0])
+    values = torch.tensor([0.5, 0.2, 0.1])
+    dones = torch.tensor([False, True, False])
+    adv, ret = compute_gae(rewards, values, dones, torch.tensor(0.3), gamma=0.9, lam=0.5)
+    # t2: 2 + .9*.3 - .1 = 2.17; t1 (done): 0 - .2; t0: 1 + .9*.2 - .5 + .9*.5*(-.2) = .59
+    torch.testing.assert_close(adv, torch.tensor([0.59, -0.2, 2.17]))
+    torch.testing.assert_close(ret, torch.tensor([1.09, 0.0, 2.27]))
+
+
+def test_gae_lambda_one_is_discounted_return():
+    rewards = torch.tensor([[1.0], [1.0], [1.0]])
+    values = torch.zeros(3, 1)
+    dones = torch.zeros(3, 1, dtype=torch.bool)
+    _, ret = compute_gae(rewards, values, dones, torch.tensor([10.0]), gamma=0.5, lam=1.0)
+    torch.testing.assert_close(ret[:, 0], torch.tensor([1.75 + 1.25, 1.5 + 2.5, 1.0 + 5.0]))
+
+
+def test_reward_augmentation():
+    r = torch.tensor([1.0, -0.5])
+    h = torch.tensor([2.0, 3.0])
+    torch.testing.assert_close(augment_rewards(r, h, 0.1, "meppo"), torch.tensor([1.2, -0.2]))
+    torch.testing.assert_close(augment_rewards(r, h, 0.1, "ppo2"), r)
+
+
+def test_loss_by_hand():
+    new = torch.tensor([0.0, math.log(1.5), math.log(0.5), 5.0])
+    old = torch.zeros(4)
+    adv = torch.tensor([1.0, 2.0, -1.0, 7.0])
+    ret = torch.tensor([0.0, 0.0, 1.0, 0.0])
+    val = torch.tensor([1.0, 0.0, 0.0, 9.0])
+    ent = torch.tensor([1.0, 2.0, 3.0, 100.0])
+    valid = torch.tensor([True, True, True, False])  # the 4th must not count
+    parts = ppo_loss(new, old, adv, ret, val, ent, valid, clip=0.2, value_coef=0.5, alpha=0.1)
+    # surrogates: min(1, 1.2) = 1; min(3, 2.4) = 2.4; min(-0.5, -0.8) = -0.8
+    policy = (1.0 + 2.4 - 0.8) / 3
+    assert float(parts["policy"]) == pytest.approx(policy, abs=1e-6)
+    assert float(parts["value"]) == pytest.approx(2 / 3, abs=1e-6)
+    assert float(parts["entropy"]) == pytest.approx(2.0, abs=1e-6)
+    assert float(parts["loss"]) == pytest.approx(-(policy + 0.1 * 2.0) + 0.5 * 2 / 3, abs=1e-6)
+    assert float(parts["clip_frac"]) == pytest.approx(2 / 3, abs=1e-6)
+
+
+def test_auto_alpha_moves_towards_target():
+    assert update_log_alpha(0.0, entropy=1.0, target=-2.0, lr=0.1) < 0.0
+    assert update_log_alpha(0.0, entropy=-3.0, target=-2.0, lr=0.1) > 0.0
+    assert update_log_alpha(0.0, entropy=-2.0, target=-2.0, lr=0.1) == 0.0
+
+
+@pytest.mark.parametrize("algo", ["meppo", "ppo2"])
+def test_update_on_tiny_batch_runs_finite(algo):
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+    rng = np.random.default_rng(0)
+    t_len, b, n = 4, 2, 3
+    steps = [TorchObs.from_numpy(random_observation(rng, b, n, 2)) for _ in range(t_len)]
+    obs = stack_obs(steps)
+    from policies.model import batched_forward
+
+    with torch.no_grad():
+        out = batched_forward(model, obs.map(lambda x: x.reshape(t_len * b, *x.shape[2:])))
+    shape = (t_len, b, n)
+    rollout = Rollout(
+        obs=obs,
+        raw=out.raw.reshape(*shape, 2),
+        target=out.target.reshape(shape),
+        log_prob=out.log_prob.reshape(shape),
+        value=out.value.reshape(shape),
+        entropy=out.entropy.reshape(shape),
+        reward=torch.randn(shape),
+        done=torch.zeros(shape, dtype=torch.bool),
+        valid=torch.ones(shape, dtype=torch.bool),
+        last_value=torch.zeros(b, n),
+    )
+    cfg = MEPPOConfig(algo=algo, epochs=2, minibatches=2)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    stats = update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
+    for key in ("loss", "policy", "value", "entropy", "approx_kl", "reward_ex"):
+        assert math.isfinite(stats[key])
