@@ -58,3 +58,127 @@ class LocalObservation:
     @property
     def num_robots(self) -> int:
         return int(self.ego.shape[1])
+
+
+def build_local_observation(
+    robot_states: np.ndarray,
+    robot_arrived: np.ndarray,
+    robot_active: np.ndarray,
+    obstacle_states: np.ndarray,
+    obstacle_present: np.ndarray,
+    targets: np.ndarray,
+    target_claimed: np.ndarray,
+    v_pref: float,
+    t_fraction: np.ndarray,
+    detection_range: float,
+    comm_range: float,
+) -> LocalObservation:
+    """Build every robot's LocalObservation from world-frame arrays (pure numpy, batched).
+
+    Args (world frame, m, m/s, rad):
+      robot_states (B, N, 6): [px, py, vx, vy, theta, radius].
+      robot_arrived (B, N) bool: the robot has claimed a target (it is parked there).
+      robot_active (B, N) bool: the robot still acts.  Robots neither active nor arrived
+        (collided and removed) are invisible to the others.
+      obstacle_states (B, M, 5): [px, py, vx, vy, radius] of moving and static obstacles.
+      obstacle_present (B, M) bool: which obstacle rows are real.
+      targets (B, T, 2): target positions; target_claimed (B, T) bool.
+      v_pref: robots' max speed [m/s]; t_fraction (B,): t / t_limit.
+      detection_range: robots/obstacles at centre distance <= this are observed [m].
+      comm_range: robots at centre distance <= this are communication neighbours [m].
+
+    Only what a robot can see enters its row, so the robot node can call this on one robot's
+    `hrmr_msgs/Observation` (B = 1, N = the robot plus the robots it detected).
+    """
+    robot_states = np.asarray(robot_states, dtype=np.float64)
+    B, N, _ = robot_states.shape
+    pos = robot_states[..., 0:2]
+    vel = robot_states[..., 2:4]
+    theta = robot_states[..., 4]
+    radius = robot_states[..., 5]
+    arrived = np.asarray(robot_arrived, dtype=bool)
+    active = np.asarray(robot_active, dtype=bool)
+    visible = active | arrived
+    cos = np.cos(theta)[:, :, None]
+    sin = np.sin(theta)[:, :, None]
+
+    def to_frame(vec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rotate world vectors (B, N, K, 2) of observer i by -theta_i."""
+        x, y = vec[..., 0], vec[..., 1]
+        return cos * x + sin * y, -sin * x + cos * y
+
+    # ---- ego -------------------------------------------------------------------------------
+    ego = np.zeros((B, N, EGO_DIM), dtype=np.float32)
+    evx, evy = to_frame(vel[:, :, None, :])
+    ego[..., 0] = evx[..., 0]
+    ego[..., 1] = evy[..., 0]
+    ego[..., 2] = radius
+    ego[..., 3] = v_pref
+    ego[..., 4] = np.broadcast_to(np.asarray(t_fraction, dtype=np.float64)[:, None], (B, N))
+    ego[..., 5] = arrived
+
+    # ---- other robots ----------------------------------------------------------------------
+    rel = pos[:, None, :, :] - pos[:, :, None, :]  # (B, i, j, 2): j relative to i
+    dist = np.linalg.norm(rel, axis=-1)
+    not_self = ~np.eye(N, dtype=bool)[None]
+    seen = not_self & visible[:, None, :] & (dist <= detection_range)
+    comm_mask = not_self & visible[:, None, :] & visible[:, :, None] & (dist <= comm_range)
+    R = max(N - 1, 0)
+    key = np.where(seen, dist, np.inf)
+    order = np.argsort(key, axis=-1, kind="stable")[..., :R]  # (B, N, R)
+    robots_mask = np.take_along_axis(seen, order, axis=-1)
+    rdx, rdy = to_frame(rel)
+    rvx, rvy = to_frame(np.broadcast_to(vel[:, None, :, :], rel.shape))
+    feats = np.stack(
+        [
+            rdx,
+            rdy,
+            rvx,
+            rvy,
+            np.broadcast_to(radius[:, None, :], dist.shape),
+            dist,
+            np.broadcast_to(arrived[:, None, :], dist.shape).astype(np.float64),
+        ],
+        axis=-1,
+    )
+    robots = np.take_along_axis(feats, order[..., None], axis=2)
+    robots = np.where(robots_mask[..., None], robots, 0.0).astype(np.float32)
+    robot_ids = np.where(robots_mask, order, -1).astype(np.int64)
+
+    # ---- obstacles -------------------------------------------------------------------------
+    obstacle_states = np.asarray(obstacle_states, dtype=np.float64)
+    orel = obstacle_states[:, None, :, 0:2] - pos[:, :, None, :]  # (B, N, O, 2)
+    odist = np.linalg.norm(orel, axis=-1)
+    oseen = np.asarray(obstacle_present, dtype=bool)[:, None, :] & (odist <= detection_range)
+    oorder = np.argsort(np.where(oseen, odist, np.inf), axis=-1, kind="stable")
+    obstacles_mask = np.take_along_axis(oseen, oorder, axis=-1)
+    odx, ody = to_frame(orel)
+    ovx, ovy = to_frame(np.broadcast_to(obstacle_states[:, None, :, 2:4], orel.shape))
+    ofeats = np.stack(
+        [odx, ody, ovx, ovy, np.broadcast_to(obstacle_states[:, None, :, 4], odist.shape), odist],
+        axis=-1,
+    )
+    obstacles = np.take_along_axis(ofeats, oorder[..., None], axis=2)
+    obstacles = np.where(obstacles_mask[..., None], obstacles, 0.0).astype(np.float32)
+
+    # ---- targets (all known, index order: target_index refers to these rows) ----------------
+    targets = np.asarray(targets, dtype=np.float64)
+    trel = targets[:, None, :, :] - pos[:, :, None, :]
+    tdx, tdy = to_frame(trel)
+    tdist = np.linalg.norm(trel, axis=-1)
+    claimed = np.broadcast_to(np.asarray(target_claimed, dtype=bool)[:, None, :], tdist.shape)
+    tfeats = np.stack([tdx, tdy, tdist, claimed.astype(np.float64)], axis=-1).astype(np.float32)
+    targets_mask = np.ones(tdist.shape, dtype=bool)
+
+    return LocalObservation(
+        ego=ego,
+        robots=robots,
+        robots_mask=robots_mask,
+        robot_ids=robot_ids,
+        obstacles=obstacles,
+        obstacles_mask=obstacles_mask,
+        targets=tfeats,
+        targets_mask=targets_mask,
+        comm_mask=comm_mask,
+        active=active.copy(),
+    )
