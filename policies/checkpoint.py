@@ -1,0 +1,66 @@
+"""Checkpoints: a dict of tensors and plain values, written atomically, read with weights_only.
+
+Layout (all keys required):
+  format "hrmr-navi-checkpoint", version 1;
+  model: state_dict; model_config / meppo_config / run_config / scenario: plain dicts;
+  optimizer: Adam state_dict; counters: {update, global_step, log_alpha, wall_s};
+  rng: {generator: ByteTensor (actions, minibatch order)}.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+FORMAT = "hrmr-navi-checkpoint"
+VERSION = 1
+REQUIRED = ("model", "model_config", "meppo_config", "run_config", "scenario", "counters")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and the problem."""
+
+
+def save_checkpoint(path: str | Path, data: dict) -> None:
+    """torch.save to `path.tmp` then os.replace: a reader never sees half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save({"format": FORMAT, "version": VERSION, **data}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Load with `weights_only=True` and check the layout; CheckpointError otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, not a torch file, or unsafe pickled objects
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint ({exc.__class__.__name__}: "
+            f"{str(exc).splitlines()[0] if str(exc) else ''})"
+        ) from exc
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an HRMR-Navi checkpoint (format key missing)")
+    if data.get("version") != VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint version {data.get('version')!r}, this code reads {VERSION}"
+        )
+    missing = [k for k in REQUIRED if k not in data]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {', '.join(missing)}")
+    return data
+
+
+def load_model_state(path: str | Path, model: torch.nn.Module, state: dict) -> None:
+    """load_state_dict strictly, turning missing/unexpected/shape errors into CheckpointError."""
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).splitlines()
+        detail = "; ".join(line.strip() for line in first[:3])
+        raise CheckpointError(f"{path}: weights do not match the model config: {detail}") from exc

@@ -1,0 +1,65 @@
+"""A trained policy as a controller for `hrmr eval`: load a checkpoint, act on observations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state
+from policies.config import ModelConfig, from_dict
+from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
+
+
+class PolicyController:
+    """Acts for all robots of a batched env with one shared HRMR-Navi model (no gradients).
+
+    `act(env, obs)` returns numpy (B, N) arrays: speed [m/s], heading change [rad], target
+    index (int64).  Deterministic: the Gaussian's mean and the most likely target.
+    """
+
+    def __init__(self, model: HRMRNavi, deterministic: bool = True, seed: int = 0):
+        self.model = model.eval()
+        self.deterministic = deterministic
+        self.generator = torch.Generator().manual_seed(seed)
+        self.max_turn: float | None = None
+
+    def reset(self, env) -> None:
+        """Read the heading-change bound of `env`'s scenario (rad)."""
+        config = getattr(env, "config", None)
+        self.max_turn = float(config.max_turn) if config is not None else float(np.pi / 3)
+
+    def act(self, env, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        if self.max_turn is None:
+            self.reset(env)
+        tobs = TorchObs.from_numpy(obs)
+        with torch.no_grad():
+            out = batched_forward(
+                self.model, tobs, deterministic=self.deterministic, generator=self.generator
+            )
+            speed, turn = to_env_action(out.raw, tobs.ego[..., 3], self.max_turn)
+        return (
+            speed.numpy().astype(np.float32),
+            turn.numpy().astype(np.float32),
+            out.target.numpy().astype(np.int64),
+        )
+
+
+def load_model(path: str | Path) -> tuple[HRMRNavi, dict]:
+    """The model of a checkpoint and the checkpoint dict; CheckpointError if unusable."""
+    data = load_checkpoint(path)
+    try:
+        config = from_dict(ModelConfig, data["model_config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad model_config: {exc}") from exc
+    model = HRMRNavi(config)
+    load_model_state(path, model, data["model"])
+    return model.eval(), data
+
+
+def load_controller(path: str | Path, deterministic: bool = True) -> PolicyController:
+    """What `hrmr eval --policy PATH` calls; raises CheckpointError (a ValueError) naming the
+    file and the problem for a missing, corrupt or mismatched checkpoint."""
+    model, _ = load_model(path)
+    return PolicyController(model, deterministic=deterministic)

@@ -1,0 +1,340 @@
+"""In-process batched training (Algorithm 2): rollout -> GAE -> MEPPO/PPO2 update, repeated.
+
+`Trainer` owns the model, optimiser, RNG and counters; `run()` trains up to the step budget
+with a tqdm bar, a CSV row per update and atomic checkpoints.  Every update starts fresh
+episodes (`env.reset(seed=...)` seeded by (run seed, update index)); an episode still running
+at the end of a rollout is bootstrapped with V(s_T).  So an update is a pure function of the
+weights, the optimiser state, the update index and the action generator, all of which a
+checkpoint holds: `--resume` continues exactly where the run stopped.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
+from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, to_dict
+from policies.meppo import Rollout, stack_obs, update, update_log_alpha
+from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
+
+CSV_FIELDS = (
+    "update",
+    "steps",
+    "wall_s",
+    "steps_per_s",
+    "robots",
+    "obstacles",
+    "episodes",
+    "mean_episode_reward",
+    "success_rate",
+    "collision_rate",
+    "timeout_rate",
+    "reward_ex",
+    "loss",
+    "policy",
+    "value",
+    "entropy",
+    "approx_kl",
+    "clip_frac",
+    "alpha",
+)
+
+
+def make_env(scenario, num_envs: int, seed: int):
+    """The batched simulator (sim_node, issue 3)."""
+    from sim_node import BatchedNavEnv
+
+    return BatchedNavEnv(scenario, num_envs=num_envs, seed=seed, auto_reset=True)
+
+
+def _outcome(result, env_index: int) -> str:
+    """'success' | 'collision' | 'timeout' of an env whose episode ended in this step."""
+    records = getattr(result, "episodes", None) or getattr(result, "finished", None) or []
+    for record in records:
+        if int(getattr(record, "env_index", -1)) == env_index:
+            if getattr(record, "success", False):
+                return "success"
+            if getattr(record, "collision", False):
+                return "collision"
+            return str(getattr(record, "outcome", "timeout"))
+    return "timeout"
+
+
+@dataclass
+class EpisodeStats:
+    """Outcomes and per-robot mean returns (extrinsic reward) of episodes finished in a rollout."""
+
+    returns: list = field(default_factory=list)
+    outcomes: list = field(default_factory=list)
+
+    def summary(self) -> dict:
+        n = len(self.outcomes)
+
+        def rate(name):
+            return self.outcomes.count(name) / n if n else math.nan
+
+        return {
+            "episodes": n,
+            "mean_episode_reward": float(np.mean(self.returns)) if n else math.nan,
+            "success_rate": rate("success"),
+            "collision_rate": rate("collision"),
+            "timeout_rate": rate("timeout"),
+        }
+
+
+def collect_rollout(env, model: HRMRNavi, obs, steps: int, max_turn: float, generator):
+    """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs)."""
+    stored: list[TorchObs] = []
+    keys = ("raw", "target", "log_prob", "value", "entropy", "reward", "done", "valid")
+    buf: dict[str, list] = {k: [] for k in keys}
+    stats = EpisodeStats()
+    ep_return = np.zeros(obs.ego.shape[:2], dtype=np.float64)
+    with torch.no_grad():
+        for _ in range(steps):
+            tobs = TorchObs.from_numpy(obs)
+            out = batched_forward(model, tobs, generator=generator)
+            speed, turn = to_env_action(out.raw, tobs.ego[..., 3], max_turn)
+            result = env.step(speed.numpy(), turn.numpy(), out.target.numpy())
+            reward = np.asarray(result.reward, dtype=np.float32)
+            active = np.asarray(obs.active, dtype=bool)
+            episode_done = np.asarray(result.episode_done, dtype=bool)
+            done = np.asarray(result.robot_done, dtype=bool) | episode_done[:, None]
+            ep_return += reward * active
+            for b in np.flatnonzero(episode_done):
+                stats.returns.append(float(ep_return[b].mean()))
+                stats.outcomes.append(_outcome(result, int(b)))
+                ep_return[b] = 0.0
+            stored.append(tobs)
+            buf["raw"].append(out.raw)
+            buf["target"].append(out.target)
+            buf["log_prob"].append(out.log_prob)
+            buf["value"].append(out.value)
+            buf["entropy"].append(out.entropy)
+            buf["reward"].append(torch.from_numpy(reward))
+            buf["done"].append(torch.from_numpy(done))
+            buf["valid"].append(tobs.active.clone())
+            obs = result.obs
+        last_value = batched_forward(model, TorchObs.from_numpy(obs), generator=generator).value
+    data = {k: torch.stack(v) for k, v in buf.items()}
+    return Rollout(obs=stack_obs(stored), last_value=last_value, **data), stats, obs
+
+
+class Trainer:
+    """Model + Adam + counters + generator; `run()` trains, `state_dict()` is the checkpoint."""
+
+    def __init__(
+        self,
+        scenario,
+        model_config: ModelConfig | None = None,
+        meppo_config: MEPPOConfig | None = None,
+        run_config: RunConfig | None = None,
+        env_factory=make_env,
+    ):
+        self.scenario = scenario
+        self.model_config = model_config or ModelConfig()
+        self.meppo_config = meppo_config or MEPPOConfig()
+        self.run_config = run_config or RunConfig()
+        self.env_factory = env_factory
+        torch.manual_seed(self.run_config.seed)
+        self.model = HRMRNavi(self.model_config).eval()
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=self.meppo_config.learning_rate
+        )
+        self.generator = torch.Generator().manual_seed(self.run_config.seed + 1)
+        self.update_index = 0
+        self.global_step = 0
+        self.log_alpha = math.log(self.meppo_config.alpha)
+        self.wall_s = 0.0
+        self._env = None
+        self._env_counts = None
+
+    # ---- checkpoints -------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "model_config": to_dict(self.model_config),
+            "meppo_config": to_dict(self.meppo_config),
+            "run_config": to_dict(self.run_config),
+            "scenario": self.scenario.to_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "counters": {
+                "update": self.update_index,
+                "global_step": self.global_step,
+                "log_alpha": self.log_alpha,
+                "wall_s": self.wall_s,
+            },
+            "rng": {"generator": self.generator.get_state()},
+        }
+
+    def save(self, path: str | Path) -> None:
+        save_checkpoint(path, self.state_dict())
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, env_factory=make_env, **overrides) -> Trainer:
+        """Rebuild a trainer exactly as it was saved; `overrides` replace run_config fields
+        (e.g. total_steps, threads)."""
+        from sim_node.config import ScenarioConfig
+
+        data = load_checkpoint(path)
+        try:
+            scenario = ScenarioConfig.from_dict(data["scenario"])
+            model_cfg = from_dict(ModelConfig, data["model_config"])
+            meppo_cfg = from_dict(MEPPOConfig, data["meppo_config"])
+            run_cfg = from_dict(RunConfig, {**data["run_config"], **overrides})
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path}: bad configuration in checkpoint: {exc}") from exc
+        trainer = cls(scenario, model_cfg, meppo_cfg, run_cfg, env_factory)
+        load_model_state(path, trainer.model, data["model"])
+        try:
+            trainer.optimizer.load_state_dict(data["optimizer"])
+            trainer.generator.set_state(data["rng"]["generator"])
+            counters = data["counters"]
+            trainer.update_index = int(counters["update"])
+            trainer.global_step = int(counters["global_step"])
+            trainer.log_alpha = float(counters["log_alpha"])
+            trainer.wall_s = float(counters["wall_s"])
+        except (KeyError, ValueError, RuntimeError, TypeError) as exc:
+            raise CheckpointError(f"{path}: cannot restore training state: {exc}") from exc
+        return trainer
+
+    # ---- training ----------------------------------------------------------------------
+    def counts_at(self, step: int) -> tuple[int, int]:
+        """(robots, obstacles) at `step`: the scenario's, or the curriculum stage's."""
+        robots, obstacles = self.scenario.num_robots, self.scenario.n_obstacles
+        for start, n_robots, n_obstacles in sorted(self.run_config.curriculum):
+            if step >= start:
+                robots, obstacles = int(n_robots), int(n_obstacles)
+        return robots, obstacles
+
+    def _env_for(self, counts: tuple[int, int]):
+        if self._env is None or self._env_counts != counts:
+            scenario = self.scenario
+            if counts != (scenario.num_robots, scenario.n_obstacles):
+                scenario = scenario.replace(
+                    num_robots=counts[0], num_targets=None, num_obstacles=counts[1]
+                )
+            self._env = self.env_factory(scenario, self.run_config.num_envs, self.run_config.seed)
+            self._env_counts = counts
+            self._max_turn = scenario.max_turn
+        return self._env
+
+    def train_update(self) -> dict:
+        """One iteration: fresh episodes, rollout, update; returns the CSV row."""
+        run, cfg = self.run_config, self.meppo_config
+        start = time.perf_counter()
+        counts = self.counts_at(self.global_step)
+        env = self._env_for(counts)
+        obs = env.reset(seed=run.seed * 1_000_003 + self.update_index)
+        rollout, stats, _ = collect_rollout(
+            env, self.model, obs, run.steps_per_update, self._max_turn, self.generator
+        )
+        alpha = math.exp(self.log_alpha)
+        parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator)
+        if cfg.auto_alpha:
+            self.log_alpha = update_log_alpha(
+                self.log_alpha, parts["rollout_entropy"], cfg.target_entropy, cfg.alpha_lr
+            )
+        self.update_index += 1
+        self.global_step += run.batch_steps
+        elapsed = time.perf_counter() - start
+        self.wall_s += elapsed
+        row = {
+            "update": self.update_index,
+            "steps": self.global_step,
+            "wall_s": round(self.wall_s, 3),
+            "steps_per_s": run.batch_steps / elapsed,
+            "robots": counts[0],
+            "obstacles": counts[1],
+            **stats.summary(),
+            "alpha": alpha,
+        }
+        row.update({k: parts[k] for k in CSV_FIELDS if k in parts and k not in row})
+        return row
+
+    def run(
+        self,
+        out: str | Path | None = None,
+        log_csv: str | Path | None = None,
+        progress: bool = True,
+    ) -> list[dict]:
+        """Train until run_config.total_steps; checkpoint every few minutes and at the end."""
+        from tqdm import tqdm
+
+        run = self.run_config
+        rows: list[dict] = []
+        writer = None
+        csv_file = None
+        if log_csv is not None:
+            log_csv = Path(log_csv)
+            log_csv.parent.mkdir(parents=True, exist_ok=True)
+            fresh = not log_csv.exists() or self.update_index == 0
+            if not fresh:
+                _truncate_csv(log_csv, self.update_index)
+            csv_file = open(log_csv, "w" if fresh else "a", newline="")  # noqa: SIM115
+            writer = csv.DictWriter(csv_file, fieldnames=CSV_FIELDS, extrasaction="ignore")
+            if fresh:
+                writer.writeheader()
+        bar = tqdm(
+            total=run.total_steps,
+            initial=min(self.global_step, run.total_steps),
+            unit="step",
+            unit_scale=True,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+        last_save = time.monotonic()
+        success_ema = math.nan
+        try:
+            while self.global_step < run.total_steps:
+                row = self.train_update()
+                rows.append(row)
+                if writer is not None:
+                    writer.writerow(row)
+                    csv_file.flush()
+                if not math.isnan(row["success_rate"]):
+                    success_ema = (
+                        row["success_rate"]
+                        if math.isnan(success_ema)
+                        else 0.7 * success_ema + 0.3 * row["success_rate"]
+                    )
+                bar.update(min(run.batch_steps, run.total_steps - bar.n))
+                bar.set_postfix(
+                    upd=row["update"],
+                    rew=f"{row['mean_episode_reward']:.3f}",
+                    succ=f"{row['success_rate']:.2f}",
+                    sps=f"{row['steps_per_s']:.0f}",
+                    refresh=False,
+                )
+                if out is not None and time.monotonic() - last_save >= run.checkpoint_every_s:
+                    self.save(out)
+                    last_save = time.monotonic()
+        finally:
+            bar.close()
+            if csv_file is not None:
+                csv_file.close()
+            if out is not None:
+                self.save(out)
+        return rows
+
+
+def _truncate_csv(path: Path, updates: int) -> None:
+    """Keep the header and the rows of the first `updates` updates (drop rows a resumed run
+    will redo)."""
+    with open(path, newline="") as f:
+        lines = f.readlines()
+    keep = [lines[0]] + [
+        ln
+        for ln in lines[1:]
+        if ln.split(",", 1)[0].isdigit() and int(ln.split(",", 1)[0]) <= updates
+    ]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("".join(keep))
+    os.replace(tmp, path)
