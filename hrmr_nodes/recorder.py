@@ -1,0 +1,108 @@
+"""The recorder node: every topic of the running system into one MCAP file (a ROS 2 bag).
+
+It discovers topics as they appear (every `discovery_period_s`), subscribes to each in raw
+mode (CDR bytes, no decode) with a QoS compatible with its publishers, and stores the
+publishers' QoS in the channel metadata as rosbag2 does.  Run it as its own process:
+
+    python -m hrmr_nodes.recorder --output runs/latest.mcap [--ros-args -p ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import signal
+import sys
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+from hrmr_msgs_py.qos import rosbag2_qos_yaml
+from hrmr_nodes.bag_writer import BagWriter
+
+IGNORED_TOPICS = frozenset({"/parameter_events"})
+
+
+def message_class(type_name: str) -> type:
+    """'pkg/msg/Type' -> the generated class."""
+    package, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{package}.{kind}"), name)
+
+
+class RecorderNode(Node):
+    def __init__(self, output: Path, discovery_period_s: float = 0.25):
+        super().__init__("recorder")
+        self.bag = BagWriter(output)
+        self._recorded: dict[str, object] = {}
+        self.create_timer(discovery_period_s, self.discover)
+        self.create_timer(0.5, self.bag.flush_if_due)  # idle topics still reach the disk
+        self.discover()
+
+    def discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._recorded or topic in IGNORED_TOPICS or len(types) != 1:
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue
+            try:
+                msg_class = message_class(types[0])
+            except (ImportError, AttributeError, ValueError):
+                self.get_logger().warning(f"not recording {topic}: unknown type {types[0]}")
+                self._recorded[topic] = None
+                continue
+            offered = [info.qos_profile for info in publishers]
+            self.bag.add_channel(topic, types[0], "".join(rosbag2_qos_yaml(q) for q in offered))
+            self._recorded[topic] = self.create_subscription(
+                msg_class, topic, lambda cdr, topic=topic: self._write(topic, cdr),
+                _compatible_qos(offered), raw=True,
+            )
+            self.get_logger().debug(f"recording {topic} [{types[0]}]")
+
+    def _write(self, topic: str, cdr: bytes) -> None:
+        now = time.time_ns()
+        self.bag.write(topic, cdr, now, now)
+
+    def close(self) -> None:
+        self.bag.close()
+
+
+def _compatible_qos(offered: list[QoSProfile]) -> QoSProfile:
+    """Reliable only if every publisher is; transient local only if every publisher is."""
+    reliable = all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+    latched = all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered)
+    return QoSProfile(
+        depth=1000,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv if argv is None else argv
+    args_without_ros = rclpy.utilities.remove_ros_args(argv)[1:]
+    parser = argparse.ArgumentParser(prog="python -m hrmr_nodes.recorder", description=__doc__)
+    parser.add_argument("--output", type=Path, required=True, help="MCAP file to write")
+    args = parser.parse_args(args_without_ros)
+    rclpy.init(args=argv)
+    node = RecorderNode(args.output)
+    stop = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    try:
+        while rclpy.ok() and not stop:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
+        pass
+    finally:
+        node.close()
+        print(f"recorder: {node.bag.messages_written} messages -> {args.output}", flush=True)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,106 @@
+"""The recorder writes a ROS 2 MCAP bag that independent readers decode, even when killed."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from hrmr_msgs_py.convert import to_msg
+from hrmr_msgs_py.samples import message_class, sample_data
+from hrmr_nodes.bag_reader import iter_messages
+
+pytestmark = pytest.mark.slow
+
+
+def _publish_until_recorded(context, recorder, count: int) -> list:
+    import rclpy
+
+    from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+
+    node = rclpy.create_node("recorder_test_publisher", context=context)
+    rng = np.random.default_rng(5)
+    Comm, Obs = message_class("CommMessage"), message_class("Observation")
+    comm_pub = node.create_publisher(Comm, "/robot_0/comm_out", COMM_QOS)
+    obs_pub = node.create_publisher(Obs, "/robot_0/observation", CONTROL_QOS)
+    deadline = time.monotonic() + 20
+    while comm_pub.get_subscription_count() == 0 or obs_pub.get_subscription_count() == 0:
+        assert time.monotonic() < deadline, "recorder did not subscribe within 20 s"
+        assert recorder.poll() is None, "recorder died"
+        time.sleep(0.05)
+    sent = []
+    for step in range(count):
+        obs = sample_data(Obs, rng, rows=2)
+        obs["step"] = step
+        obs_pub.publish(to_msg(Obs, obs))
+        comm = sample_data(Comm, rng, rows=128)
+        comm["step"] = step
+        comm_pub.publish(to_msg(Comm, comm))
+        sent.append(step)
+        time.sleep(0.01)
+    time.sleep(1.5)  # past the recorder's flush period
+    node.destroy_node()
+    return sent
+
+
+def _start_recorder(path: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "hrmr_nodes.recorder", "--output", str(path)])
+
+
+def test_recorder_writes_decodable_bag(tmp_path: Path, ros_domain: int) -> None:
+    import rclpy
+
+    path = tmp_path / "run.mcap"
+    recorder = _start_recorder(path)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        sent = _publish_until_recorded(context, recorder, 30)
+    finally:
+        rclpy.shutdown(context=context)
+        recorder.send_signal(signal.SIGINT)
+        assert recorder.wait(timeout=15) == 0
+    with path.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        assert reader.get_header().profile == "ros2"
+        schemas = {s.name: s.encoding for s in summary.schemas.values()}
+        assert schemas["hrmr_msgs/msg/Observation"] == "ros2msg"
+        channels = {c.topic: c for c in summary.channels.values()}
+        assert channels["/robot_0/comm_out"].message_encoding == "cdr"
+        assert "reliability: 1" in channels["/robot_0/observation"].metadata["offered_qos_profiles"]
+        steps = {"/robot_0/observation": [], "/robot_0/comm_out": []}
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            if channel.topic in steps:
+                steps[channel.topic].append(decoded.step)
+    assert steps["/robot_0/observation"] == sent  # reliable: every one, in order
+    assert len(steps["/robot_0/comm_out"]) >= 0.9 * len(sent)  # best effort
+    from rosbags.highlevel import AnyReader  # an independent reader of ROS 2 bags
+
+    with AnyReader([path]) as bag:
+        topics = {c.topic for c in bag.connections}
+        assert "/robot_0/observation" in topics
+
+
+def test_killed_recorder_leaves_readable_file(tmp_path: Path, ros_domain: int) -> None:
+    import rclpy
+
+    path = tmp_path / "killed.mcap"
+    recorder = _start_recorder(path)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        _publish_until_recorded(context, recorder, 20)
+    finally:
+        rclpy.shutdown(context=context)
+        recorder.kill()
+        recorder.wait(timeout=10)
+    steps = [m.step for topic, _, m in iter_messages(path) if topic == "/robot_0/observation"]
+    assert steps == list(range(20)), "the killed recorder's flushed chunks lost messages"
