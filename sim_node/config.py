@@ -316,7 +316,8 @@ def _apply(obj: Any, data: dict[str, Any], prefix: str) -> Any:
         current = getattr(obj, key)
         if dataclasses.is_dataclass(current):
             if isinstance(value, int | float) and isinstance(current, Gaussian):
-                value = {"mean": float(value), "std": 0.0, "low": -math.inf, "high": math.inf}
+                value = {"mean": float(value), "std": 0.0, "low": float(value),
+                         "high": float(value)}
             if not isinstance(value, dict):
                 raise ConfigError(f"{name}: expected a mapping, got {value!r}")
             changes[key] = _apply(current, value, prefix=f"{name}.")

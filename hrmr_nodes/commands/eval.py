@@ -3,14 +3,103 @@
 from __future__ import annotations
 
 import argparse
+import json
+import time
+from pathlib import Path
 
-from hrmr_nodes.commands import not_implemented
+from hrmr_nodes.commands import CommandError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from sim_node.config import add_scenario_arguments
+
     parser = subparsers.add_parser(
         "eval",
         help="evaluate a policy checkpoint or the ORCA baseline on seeded episodes",
-        description="Success/collision/timeout rates, extra time and reward on seeded episodes.",
+        description="Success/collision/timeout rates, extra time and reward on seeded episodes. "
+        "Episode k of --seed S is the same episode for every policy and batch size.",
     )
-    parser.set_defaults(handler=not_implemented(3))
+    parser.add_argument(
+        "--policy",
+        required=True,
+        help="`orca` (RVO2 baseline) or a checkpoint PATH (loaded by policies.controller)",
+    )
+    parser.add_argument("--episodes", type=int, default=100, help="number of episodes")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    parser.add_argument("--batch-size", type=int, default=64, help="episodes stepped at once")
+    parser.add_argument(
+        "--stochastic", action="store_true", help="sample the policy's actions (default: mean)"
+    )
+    parser.add_argument("--json", type=Path, default=None, help="write metrics and records here")
+    parser.add_argument(
+        "--plot", type=Path, default=None, metavar="DIR",
+        help="save trajectory PNGs (and their records) of the first --plot-episodes episodes",
+    )
+    parser.add_argument("--plot-episodes", type=int, default=3, help="episodes to plot")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_scenario_arguments(parser)
+    parser.set_defaults(handler=run)
+
+
+def load_controller(policy: str, deterministic: bool):
+    """The Controller for `--policy`: the ORCA baseline or a checkpoint via policies."""
+    if policy == "orca":
+        from sim_node.orca_baseline import OrcaController
+
+        return OrcaController()
+    if not Path(policy).exists():
+        raise CommandError(f"--policy: no such checkpoint {policy!r} (or use `orca`)")
+    try:
+        from policies.controller import load_controller as load_policy
+    except ImportError as err:
+        raise CommandError(f"--policy {policy}: cannot load policies.controller ({err})") from err
+    try:
+        return load_policy(policy, deterministic=deterministic)
+    except (OSError, ValueError, KeyError, RuntimeError) as err:
+        raise CommandError(f"--policy {policy}: cannot load the checkpoint ({err})") from err
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim_node.config import ConfigError, scenario_from_args
+    from sim_node.evaluate import evaluate, format_table
+
+    if args.episodes < 1:
+        raise CommandError("--episodes must be >= 1")
+    if args.batch_size < 1:
+        raise CommandError("--batch-size must be >= 1")
+    try:
+        config = scenario_from_args(args)
+    except ConfigError as err:
+        raise CommandError(str(err)) from err
+    controller = load_controller(args.policy, deterministic=not args.stochastic)
+    n_plot = args.plot_episodes if args.plot is not None else 0
+    start = time.perf_counter()
+    result = evaluate(
+        controller, config, args.episodes, args.seed, batch_size=args.batch_size,
+        record_trajectories=n_plot, progress=not args.no_progress,
+    )
+    wall = time.perf_counter() - start
+    metrics = dict(result.metrics, policy=args.policy, deterministic=not args.stochastic,
+                   wall_s=round(wall, 3))
+    print(format_table(metrics, title=f"policy {args.policy}"))
+    print(f"({wall:.1f} s)")
+    if args.plot is not None:
+        from sim_node.plotting import plot_episode
+
+        args.plot.mkdir(parents=True, exist_ok=True)
+        for rec in result.records:
+            if "trajectory" not in rec:
+                continue
+            stem = args.plot / f"episode_{rec['episode_id']:04d}"
+            stem.with_suffix(".json").write_text(json.dumps(rec) + "\n")
+            plot_episode(rec, stem.with_suffix(".png"), title=f"{args.policy}: {config.scenario}")
+            print(f"wrote {stem.with_suffix('.png')}")
+    if args.json is not None:
+        from hrmr_nodes.commands.bench import write_json_atomic
+
+        records = [{k: v for k, v in r.items() if k != "trajectory"} for r in result.records]
+        write_json_atomic(
+            args.json, dict(metrics, config=config.to_dict(), records=records)
+        )
+        print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,158 @@
+"""Evaluation on seeded episodes: the controller protocol, metrics (SPEC 3) and records.
+
+Episode k of seed S is `sample_episode(config, S, k)` whatever the batch size and whatever the
+controller, so every policy and baseline is scored on exactly the same episodes.  A collision
+always ends an evaluation episode.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from sim_node.config import ScenarioConfig
+from sim_node.env import BatchedNavEnv
+from sim_node.observation import LocalObservation
+
+
+class Controller(Protocol):
+    """Anything that drives the robots of a BatchedNavEnv."""
+
+    def reset(self, env: BatchedNavEnv) -> None:
+        """Called after `env.reset`, before the first `act` of those episodes."""
+
+    def act(
+        self, env: BatchedNavEnv, obs: LocalObservation
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(speed (B, N), heading_change (B, N), target_index (B, N) int) for the next step."""
+
+
+@dataclass
+class EvalResult:
+    """Metrics (SPEC 3 definitions) and one record per episode, ordered by episode id."""
+
+    metrics: dict
+    records: list[dict] = field(default_factory=list)
+
+
+def compute_metrics(records: list[dict]) -> dict:
+    """success/collision/timeout rates, extra time mean/std over successful episodes (NaN-free:
+    None when there is none), mean episode reward."""
+    n = len(records)
+    outcomes = [r["outcome"] for r in records]
+    extra = [r["extra_time"] for r in records if r["outcome"] == "success"]
+    rewards = [r["episode_reward"] for r in records]
+    return {
+        "episodes": n,
+        "success_rate": outcomes.count("success") / n if n else None,
+        "collision_rate": outcomes.count("collision") / n if n else None,
+        "timeout_rate": outcomes.count("timeout") / n if n else None,
+        "extra_time_mean": float(np.mean(extra)) if extra else None,
+        "extra_time_std": float(np.std(extra)) if extra else None,
+        "mean_episode_reward": float(np.mean(rewards)) if n else None,
+        "mean_episode_steps": float(np.mean([r["steps"] for r in records])) if n else None,
+    }
+
+
+def evaluate(
+    controller: Controller,
+    config: ScenarioConfig,
+    episodes: int,
+    seed: int,
+    batch_size: int = 64,
+    record_trajectories: int = 0,
+    progress: bool = False,
+) -> EvalResult:
+    """Run episodes 0..episodes-1 of `seed` in batches and score them.
+
+    record_trajectories: the first this many episodes also keep their trajectories
+    (`trajectory` key: what `sim_node.plotting` draws).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    config = config.replace(collision_ends_episode=True)
+    records: list[dict] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, unit="ep", leave=False)
+    for first in range(0, episodes, batch_size):
+        ids = np.arange(first, min(first + batch_size, episodes), dtype=np.int64)
+        env = BatchedNavEnv(config, len(ids), seed, auto_reset=False)
+        obs = env.reset(seed, episode_ids=ids)
+        controller.reset(env)
+        keep = ids < record_trajectories
+        frames = [env.world_state()] if keep.any() else []
+        batch_records: list[dict] = []
+        while env.running.any():
+            speed, turn, target = controller.act(env, obs)
+            result = env.step(speed, turn, target)
+            obs = result.obs
+            batch_records.extend(result.records())
+            if frames:
+                frames.append(env.world_state())
+            if bar is not None:
+                bar.update(int(result.episode_done.sum()))
+        for rec in batch_records:
+            rec["seed"] = int(seed)
+            b = int(np.flatnonzero(ids == rec["episode_id"])[0])
+            if keep[b]:
+                rec["trajectory"] = trajectory_record(env, frames, b, rec["steps"])
+        records.extend(batch_records)
+    if bar is not None:
+        bar.close()
+    records.sort(key=lambda r: r["episode_id"])
+    metrics = compute_metrics(records)
+    metrics.update(
+        scenario=config.scenario,
+        robots=config.num_robots,
+        obstacles=config.n_obstacles,
+        static_obstacles=config.num_static_obstacles,
+        seed=int(seed),
+    )
+    return EvalResult(metrics=metrics, records=records)
+
+
+def trajectory_record(env: BatchedNavEnv, frames: list[dict], b: int, steps: int) -> dict:
+    """Plain-list trajectory of env `b` (world frame) from per-step `world_state` frames."""
+    frames = frames[: steps + 1]
+    M = env.num_moving
+
+    def stack(key: str) -> list:
+        return np.round(np.stack([f[key][b] for f in frames]), 4).tolist()
+
+    return {
+        "dt": env.config.dt,
+        "arena_size": env.config.arena_size,
+        "robot_radius": env.config.robot_radius,
+        "robot_pos": stack("robot_pos"),
+        "robot_theta": stack("robot_theta"),
+        "obstacle_pos": stack("obstacle_pos"),
+        "obstacle_radius": frames[0]["obstacle_radius"][b].round(4).tolist(),
+        "num_moving_obstacles": M,
+        "targets": env.targets[b].round(4).tolist(),
+        "robot_claim": env.robot_claim[b].tolist(),
+        "arrival_step": env.arrival_step[b].tolist(),
+        "collided": env.collided[b].tolist(),
+    }
+
+
+def format_table(metrics: dict, title: str = "") -> str:
+    """The metrics as an aligned two-column table."""
+
+    def fmt(v) -> str:
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return "-"
+        return f"{v:.4f}" if isinstance(v, float) else str(v)
+
+    keys = ["scenario", "robots", "obstacles", "static_obstacles", "episodes", "seed",
+            "success_rate", "collision_rate", "timeout_rate", "extra_time_mean",
+            "extra_time_std", "mean_episode_reward", "mean_episode_steps"]
+    lines = [title] if title else []
+    width = max(len(k) for k in keys)
+    lines += [f"{k:<{width}}  {fmt(metrics.get(k))}" for k in keys if k in metrics]
+    return "\n".join(lines)
