@@ -137,6 +137,8 @@ class Rollout:
     done: torch.Tensor
     valid: torch.Tensor
     last_value: torch.Tensor
+    bootstrap: torch.Tensor | None = None
+    """(T, B, N) gamma * V(s_final) of robots cut off by the step limit (added to the reward)."""
 
 
 def stack_obs(steps: list[TorchObs]) -> TorchObs:
@@ -158,6 +160,8 @@ def update(
     Returns the mean of each loss part over the minibatches plus the mean reward terms.
     """
     rewards = augment_rewards(rollout.reward, rollout.entropy, alpha, cfg.algo)
+    if rollout.bootstrap is not None:
+        rewards = rewards + rollout.bootstrap
     adv, ret = compute_gae(
         rewards, rollout.value, rollout.done, rollout.last_value, cfg.gamma, cfg.gae_lambda
     )

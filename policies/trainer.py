@@ -57,14 +57,10 @@ def make_env(scenario, num_envs: int, seed: int):
 
 def _outcome(result, env_index: int) -> str:
     """'success' | 'collision' | 'timeout' of an env whose episode ended in this step."""
-    records = getattr(result, "episodes", None) or getattr(result, "finished", None) or []
-    for record in records:
-        if int(getattr(record, "env_index", -1)) == env_index:
-            if getattr(record, "success", False):
-                return "success"
-            if getattr(record, "collision", False):
-                return "collision"
-            return str(getattr(record, "outcome", "timeout"))
+    if bool(result.success[env_index]):
+        return "success"
+    if bool(result.collision[env_index]):
+        return "collision"
     return "timeout"
 
 
@@ -90,13 +86,19 @@ class EpisodeStats:
         }
 
 
-def collect_rollout(env, model: HRMRNavi, obs, steps: int, max_turn: float, generator):
-    """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs)."""
+def collect_rollout(
+    env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9
+):
+    """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
+
+    A robot cut off by the step limit is bootstrapped: gamma * V(final obs) enters
+    `rollout.bootstrap` at that step (its return ends there, `done`).
+    """
     stored: list[TorchObs] = []
     keys = ("raw", "target", "log_prob", "value", "entropy", "reward", "done", "valid")
+    keys = keys + ("bootstrap",)
     buf: dict[str, list] = {k: [] for k in keys}
     stats = EpisodeStats()
-    ep_return = np.zeros(obs.ego.shape[:2], dtype=np.float64)
     with torch.no_grad():
         for _ in range(steps):
             tobs = TorchObs.from_numpy(obs)
@@ -107,11 +109,16 @@ def collect_rollout(env, model: HRMRNavi, obs, steps: int, max_turn: float, gene
             active = np.asarray(obs.active, dtype=bool)
             episode_done = np.asarray(result.episode_done, dtype=bool)
             done = np.asarray(result.robot_done, dtype=bool) | episode_done[:, None]
-            ep_return += reward * active
             for b in np.flatnonzero(episode_done):
-                stats.returns.append(float(ep_return[b].mean()))
+                stats.returns.append(float(result.episode_reward[b]))
                 stats.outcomes.append(_outcome(result, int(b)))
-                ep_return[b] = 0.0
+            bootstrap = torch.zeros(reward.shape)
+            cut = np.asarray(result.truncated, dtype=bool)[:, None] & active
+            cut &= ~np.asarray(result.arrived, dtype=bool) & ~np.asarray(result.collided, bool)
+            if cut.any():
+                final = batched_forward(model, TorchObs.from_numpy(result.final_obs)).value
+                bootstrap = torch.where(torch.from_numpy(cut), gamma * final, bootstrap)
+            buf["bootstrap"].append(bootstrap)
             stored.append(tobs)
             buf["raw"].append(out.raw)
             buf["target"].append(out.target)
@@ -234,7 +241,7 @@ class Trainer:
         env = self._env_for(counts)
         obs = env.reset(seed=run.seed * 1_000_003 + self.update_index)
         rollout, stats, _ = collect_rollout(
-            env, self.model, obs, run.steps_per_update, self._max_turn, self.generator
+            env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma
         )
         alpha = math.exp(self.log_alpha)
         parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator)

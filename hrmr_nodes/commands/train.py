@@ -3,14 +3,119 @@
 from __future__ import annotations
 
 import argparse
+import json
+import os
+from pathlib import Path
 
-from hrmr_nodes.commands import not_implemented
+from hrmr_nodes.commands import CommandError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "train",
         help="train a policy in-process with MEPPO or PPO2 (batched environments)",
-        description="Batched in-process training of HRMR-Navi and its variants.",
+        description="Batched in-process training of HRMR-Navi and its variants. Writes the "
+        "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
+        "a CSV row per update to --log (default: OUT with .csv).",
     )
-    parser.set_defaults(handler=not_implemented(4))
+    from sim_node.config import add_scenario_arguments
+
+    add_scenario_arguments(parser)
+    g = parser.add_argument_group("training")
+    g.add_argument("--algo", choices=("meppo", "ppo2"), default="meppo")
+    g.add_argument("--model", choices=("hrmr", "non-hierar"), default="hrmr")
+    g.add_argument("--gcn-layers", type=int, default=2, help="relational GCN layers L")
+    g.add_argument("--hops", type=int, default=2, help="communication hops K (0 = none)")
+    g.add_argument("--total-steps", type=int, default=2_000_000, help="env steps budget")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--num-envs", type=int, default=24)
+    g.add_argument("--steps-per-update", type=int, default=640)
+    g.add_argument("--lr", type=float, default=1e-3)
+    g.add_argument("--gamma", type=float, default=0.9)
+    g.add_argument("--alpha", type=float, default=0.01, help="entropy temperature")
+    g.add_argument("--auto-alpha", action="store_true", help="tune alpha to --target-entropy")
+    g.add_argument("--target-entropy", type=float, default=-2.0)
+    g.add_argument("--epochs", type=int, default=4)
+    g.add_argument("--minibatches", type=int, default=4)
+    g.add_argument(
+        "--curriculum",
+        default=None,
+        help='JSON [[from_step, robots, obstacles], ...], e.g. "[[0,1,0],[200000,3,3]]"',
+    )
+    g.add_argument(
+        "--out", type=Path, default=None, help="checkpoint (default: --resume or runs/policy.pt)"
+    )
+    g.add_argument("--log", type=Path, default=None, help="CSV log (default: OUT.csv)")
+    g.add_argument("--resume", type=Path, default=None, help="continue this checkpoint exactly")
+    g.add_argument("--checkpoint-every", type=float, default=180.0, help="seconds")
+    g.add_argument("--threads", type=int, default=0, help="torch threads (0 = machine cores)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(handler=_handler)
+
+
+def _handler(args: argparse.Namespace) -> int:
+    import torch
+
+    from policies.checkpoint import CheckpointError
+    from policies.config import MEPPOConfig, ModelConfig, RunConfig
+    from policies.trainer import Trainer
+    from sim_node.config import ConfigError, scenario_from_args
+
+    threads = args.threads or os.cpu_count() or 1
+    torch.set_num_threads(threads)
+    if args.out is None:
+        args.out = args.resume or Path("runs/policy.pt")
+    log = args.log or args.out.with_suffix(".csv")
+    try:
+        if args.resume is not None:
+            trainer = Trainer.from_checkpoint(
+                args.resume, total_steps=args.total_steps, threads=threads
+            )
+        else:
+            curriculum = json.loads(args.curriculum) if args.curriculum else []
+            trainer = Trainer(
+                scenario_from_args(args),
+                ModelConfig(
+                    gcn_layers=args.gcn_layers,
+                    hops=args.hops,
+                    hierarchical=args.model == "hrmr",
+                ),
+                MEPPOConfig(
+                    algo=args.algo,
+                    learning_rate=args.lr,
+                    gamma=args.gamma,
+                    alpha=args.alpha,
+                    auto_alpha=args.auto_alpha,
+                    target_entropy=args.target_entropy,
+                    epochs=args.epochs,
+                    minibatches=args.minibatches,
+                ),
+                RunConfig(
+                    num_envs=args.num_envs,
+                    steps_per_update=args.steps_per_update,
+                    total_steps=args.total_steps,
+                    seed=args.seed,
+                    threads=threads,
+                    checkpoint_every_s=args.checkpoint_every,
+                    curriculum=curriculum,
+                ),
+            )
+    except (CheckpointError, ConfigError, ValueError) as exc:
+        raise CommandError(str(exc)) from exc
+    sc = trainer.scenario
+    print(
+        f"training {trainer.model_config.model_name} ({trainer.meppo_config.algo}) on "
+        f"{sc.scenario}: {sc.num_robots} robots, {sc.n_obstacles} obstacles, "
+        f"{trainer.run_config.num_envs} envs x {trainer.run_config.steps_per_update} steps, "
+        f"{threads} threads; from step {trainer.global_step}; checkpoint {args.out}, log {log}",
+        flush=True,
+    )
+    rows = trainer.run(out=args.out, log_csv=log, progress=not args.no_progress)
+    if rows:
+        last = rows[-1]
+        print(
+            f"done: {trainer.global_step} steps, {trainer.wall_s:.0f} s training; last update: "
+            f"success {last['success_rate']:.3f}, mean episode reward "
+            f"{last['mean_episode_reward']:.3f}; wrote {args.out}"
+        )
+    return 0
