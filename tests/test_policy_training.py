@@ -1,0 +1,143 @@
+"""Checkpoints (round trip, exact resume, corrupt files), controller, CSV, a real learning run."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from policies.checkpoint import CheckpointError, load_checkpoint
+from policies.config import MEPPOConfig, ModelConfig, RunConfig
+from policies.controller import load_controller
+from policies.trainer import Trainer
+from sim_node import BatchedNavEnv, ScenarioConfig
+
+torch.set_num_threads(1)
+
+
+def _scenario(robots=1, obstacles=0):
+    return ScenarioConfig.builtin("square_crossing").replace(
+        num_robots=robots, num_obstacles=obstacles
+    )
+
+
+def _tiny(robots=2, obstacles=1, **run):
+    run = {"num_envs": 2, "steps_per_update": 12, "total_steps": 48, "seed": 3, **run}
+    return Trainer(
+        _scenario(robots, obstacles),
+        ModelConfig(hidden=16),
+        MEPPOConfig(epochs=1, minibatches=2),
+        RunConfig(**run),
+    )
+
+
+def _weights(trainer):
+    return {k: v.clone() for k, v in trainer.model.state_dict().items()}
+
+
+def test_resume_continues_exactly(tmp_path):
+    straight = _tiny()
+    straight.train_update()
+    straight.train_update()
+    first = _tiny()
+    first.train_update()
+    first.save(tmp_path / "a.pt")
+    resumed = Trainer.from_checkpoint(tmp_path / "a.pt")
+    assert resumed.update_index == 1 and resumed.global_step == 24
+    resumed.train_update()
+    for k, v in _weights(straight).items():
+        torch.testing.assert_close(resumed.model.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_run_writes_csv_and_checkpoint(tmp_path):
+    trainer = _tiny()
+    rows = trainer.run(out=tmp_path / "p.pt", log_csv=tmp_path / "p.csv", progress=False)
+    assert len(rows) == 2
+    with open(tmp_path / "p.csv") as f:
+        logged = list(csv.DictReader(f))
+    assert [int(r["update"]) for r in logged] == [1, 2]
+    data = load_checkpoint(tmp_path / "p.pt")
+    assert data["counters"]["global_step"] == 48
+    assert not (tmp_path / "p.pt.tmp").exists()
+    # resume with a larger budget appends rows 3..4
+    more = Trainer.from_checkpoint(tmp_path / "p.pt", total_steps=96)
+    more.run(out=tmp_path / "p.pt", log_csv=tmp_path / "p.csv", progress=False)
+    with open(tmp_path / "p.csv") as f:
+        assert [int(r["update"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
+
+
+def test_controller_acts_on_the_real_env(tmp_path):
+    trainer = _tiny(robots=3, obstacles=2)
+    trainer.save(tmp_path / "c.pt")
+    env = BatchedNavEnv(_scenario(3, 2), num_envs=2, seed=0)
+    obs = env.reset()
+    for deterministic in (True, False):
+        controller = load_controller(tmp_path / "c.pt", deterministic=deterministic)
+        controller.reset(env)
+        speed, turn, target = controller.act(env, obs)
+        assert speed.shape == turn.shape == target.shape == (2, 3)
+        assert (speed >= 0).all() and (speed <= env.config.v_pref + 1e-6).all()
+        assert (np.abs(turn) <= env.config.max_turn + 1e-6).all()
+        assert target.dtype == np.int64
+    a = load_controller(tmp_path / "c.pt").act(env, obs)
+    b = load_controller(tmp_path / "c.pt").act(env, obs)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_bad_checkpoints_give_clear_errors(tmp_path):
+    missing = tmp_path / "missing.pt"
+    with pytest.raises(CheckpointError, match="missing.pt"):
+        load_controller(missing)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(ValueError, match="garbage.pt.*not a readable checkpoint"):
+        load_controller(garbage)
+    trainer = _tiny()
+    good = tmp_path / "good.pt"
+    trainer.save(good)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good.read_bytes()[:2000])
+    with pytest.raises(CheckpointError, match="truncated.pt"):
+        load_controller(truncated)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError, match="other.pt.*not an HRMR-Navi checkpoint"):
+        load_controller(other)
+    data = torch.load(good, weights_only=True)
+    data["model_config"]["hidden"] = 32  # weights are 16-wide
+    mismatched = tmp_path / "mismatched.pt"
+    torch.save(data, mismatched)
+    with pytest.raises(CheckpointError, match="mismatched.pt.*do not match"):
+        load_controller(mismatched)
+    data["model_config"]["no_such_field"] = 1
+    torch.save(data, mismatched)
+    with pytest.raises(CheckpointError, match="mismatched.pt.*no_such_field"):
+        load_controller(mismatched)
+
+
+def _success(trainer, episodes=32):
+    from policies.controller import PolicyController
+    from sim_node.evaluate import evaluate
+
+    controller = PolicyController(trainer.model, deterministic=True)
+    result = evaluate(controller, trainer.scenario, episodes=episodes, seed=1000)
+    return result.metrics["success_rate"]
+
+
+@pytest.mark.slow
+def test_learning_one_robot_no_obstacles():
+    """A short real MEPPO run measurably improves success (1 robot, 0 obstacles)."""
+    trainer = Trainer(
+        _scenario(1, 0),
+        ModelConfig(hidden=64),
+        MEPPOConfig(),
+        RunConfig(num_envs=8, steps_per_update=320, total_steps=8 * 320 * 8, seed=0),
+    )
+    before = _success(trainer)
+    rows = trainer.run(progress=False)
+    after = _success(trainer)
+    assert before <= 0.3, before
+    assert after >= 0.8, (after, [r["success_rate"] for r in rows])
