@@ -237,7 +237,9 @@ def rollout_obstacles(config: ScenarioConfig, spec: EpisodeSpec) -> tuple[np.nda
     goal_idx = [0] * M
     goals = spec.obstacle_goals.tolist()
     v_pref = spec.obstacle_v_pref.tolist()
-    current = [tuple(p) for p in spec.obstacle_start.tolist()]
+    # RVO2 stores float32: start from the positions it holds, not from the float64 draw
+    current = [(sim.get_agent_position(j).x, sim.get_agent_position(j).y) for j in range(M)]
+    pos[0] = current
     for t in range(1, L + 1):
         for j in range(M):
             g = goals[j][goal_idx[j] % NUM_OBSTACLE_GOALS]
