@@ -23,7 +23,6 @@ _EXPORTS = {
     "build_local_observation": "sim_node.observation",
     "Controller": "sim_node.evaluate",
     "EvalResult": "sim_node.evaluate",
-    "evaluate": "sim_node.evaluate",
     "OrcaController": "sim_node.orca_baseline",
     "make_parallel_env": "sim_node.parallel_env",
     "HrmrParallelEnv": "sim_node.parallel_env",

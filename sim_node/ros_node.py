@@ -1,0 +1,380 @@
+"""The simulator node: the batched core (one live episode at a time) behind ROS 2 topics.
+
+Per step it publishes /clock, every robot's `Observation` (only what that robot can sense),
+the `WorldState` and Foxglove markers, then waits for the robots' `RobotCommand`s for this
+step (lockstep, the default) or for the next tick (fixed-rate real time), steps the core and
+publishes an `EpisodeResult` when an episode ends.  It runs `episodes` episodes back to back
+and then reports itself finished.
+
+The node is thin: parameters, publish/subscribe, and calls into `sim_node.env`; all numbers
+come from the same core that training and `hrmr eval` use, so a ROS run of episode k with
+seed S is exactly episode k of `hrmr eval --seed S`.  This module is the only part of
+`sim_node` that imports rclpy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from hrmr_msgs.msg import EpisodeResult, Observation, RobotCommand, RobotState, WorldState
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock as ClockMsg
+
+from hrmr_msgs_py import topics
+from hrmr_msgs_py.convert import MessageError, from_msg, stamp_ns_from_seconds, to_msg
+from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, STATE_QOS
+from sim_node.config import ConfigError, ScenarioConfig
+from sim_node.env import BatchedNavEnv
+from sim_node.markers import world_markers
+
+OUTCOME_CODES = {
+    "success": EpisodeResult.OUTCOME_SUCCESS,
+    "collision": EpisodeResult.OUTCOME_COLLISION,
+    "timeout": EpisodeResult.OUTCOME_TIMEOUT,
+}
+
+# name -> (default, description); the defaults' types are the parameters' types.
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "scenario": ("square_crossing", "built-in scenario the configuration starts from"),
+    "scenario_file": ("", "YAML file of scenario parameters (applied after `scenario`)"),
+    "robots": (-1, "number of robots N (-1: the scenario's)"),
+    "obstacles": (-1, "number of moving obstacles M (-1: the scenario's)"),
+    "static_obstacles": (-1, "number of static obstacles S (-1: the scenario's)"),
+    "seed": (0, "evaluation seed: episode k is episode k of `hrmr eval --seed`"),
+    "first_episode": (0, "id of the first episode to run"),
+    "episodes": (1, "episodes to run back to back before finishing"),
+    "mode": ("lockstep", "`lockstep` (advance when all commands are in) or `realtime`"),
+    "step_deadline": (2.0, "lockstep: wall seconds to wait for commands before holding robots"),
+    "rate": (4.0, "realtime: steps per wall second"),
+    "startup_timeout": (30.0, "wall seconds to wait for every robot node before starting"),
+    "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
+}
+
+
+@dataclass
+class SimulatorStats:
+    """What the node counted; the launcher prints it at the end."""
+
+    steps: int = 0
+    commands_used: int = 0
+    commands_dropped: dict[str, int] = field(default_factory=dict)
+    robots_held: int = 0
+    step_wall_s: list[float] = field(default_factory=list)
+
+    def drop(self, why: str) -> None:
+        self.commands_dropped[why] = self.commands_dropped.get(why, 0) + 1
+
+
+class SimulatorNode(Node):
+    def __init__(self, parameter_overrides: list[Parameter] | None = None):
+        super().__init__("simulator", parameter_overrides=parameter_overrides or [])
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+        p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        self.config = scenario_from_parameters(p)
+        if p["mode"] not in ("lockstep", "realtime"):
+            raise ConfigError(f"mode: expected 'lockstep' or 'realtime', got {p['mode']!r}")
+        for name in ("episodes", "step_deadline", "rate", "startup_timeout"):
+            if not p[name] > 0:
+                raise ConfigError(f"{name}: must be > 0, got {p[name]}")
+        self.params = p
+        group = None if p["group"] < 0 else p["group"]
+        self.env = BatchedNavEnv(self.config, num_envs=1, seed=p["seed"], auto_reset=False)
+        n = self.config.num_robots
+        self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, CLOCK_QOS)
+        self.pub_world = self.create_publisher(
+            WorldState, topics.group_topic(topics.WORLD_STATE, group), STATE_QOS
+        )
+        self.pub_markers = self._marker_publisher(group)
+        self.pub_result = self.create_publisher(
+            EpisodeResult, topics.group_topic(topics.EPISODE_RESULT, group), CONTROL_QOS
+        )
+        self.pub_obs = [
+            self.create_publisher(
+                Observation, topics.robot_topic(i, topics.OBSERVATION, group), CONTROL_QOS
+            )
+            for i in range(n)
+        ]
+        self.subs = [
+            self.create_subscription(
+                RobotCommand, topics.robot_topic(i, topics.COMMAND, group),
+                lambda msg, i=i: self._on_command(i, msg), CONTROL_QOS,
+            )
+            for i in range(n)
+        ]
+        self.stats = SimulatorStats()
+        self.results: list[dict] = []
+        self.frames: list[dict] = []  # world states of the current episode (for plots)
+        self.episode_frames: list[list[dict]] = []
+        self.finished = False
+        self._phase = "starting"
+        self._started_at = time.monotonic()
+        self._episode_index = 0
+        self._expected: set[int] = set()
+        self._commands: dict[int, tuple[float, float, int]] = {}
+        self._deadline = 0.0
+        self._step_started = 0.0
+        self.create_timer(0.001, self._tick, clock=self.wall)
+        self.get_logger().info(
+            f"{self.config.scenario}: {n} robots, {self.config.n_obstacles} moving and "
+            f"{self.config.num_static_obstacles} static obstacles, {p['episodes']} episode(s) "
+            f"from #{p['first_episode']} of seed {p['seed']}, {p['mode']}"
+        )
+
+    def _marker_publisher(self, group):
+        from visualization_msgs.msg import MarkerArray
+
+        return self.create_publisher(
+            MarkerArray, topics.group_topic(topics.MARKERS, group), STATE_QOS
+        )
+
+    # ---- protocol ----------------------------------------------------------------------------
+    def _tick(self) -> None:
+        if self.finished:
+            return
+        if self._phase == "starting":
+            if self._robots_connected() or time.monotonic() - self._started_at > float(
+                self.params["startup_timeout"]
+            ):
+                if not self._robots_connected():
+                    self.get_logger().warning("starting without every robot node connected")
+                self._start_episode()
+            return
+        now = time.monotonic()
+        if self.params["mode"] == "lockstep":
+            if self._expected <= set(self._commands) or now >= self._deadline:
+                self._advance()
+        elif now >= self._deadline:
+            self._advance()
+
+    def _robots_connected(self) -> bool:
+        return all(p.get_subscription_count() > 0 for p in self.pub_obs) and all(
+            self.count_publishers(s.topic_name) > 0 for s in self.subs
+        )
+
+    def _start_episode(self) -> None:
+        episode_id = int(self.params["first_episode"]) + self._episode_index
+        self.env.reset(episode_ids=np.array([episode_id]))
+        self.frames = []
+        self._phase = "running"
+        self._publish_step()
+
+    def _on_command(self, robot: int, msg: RobotCommand) -> None:
+        try:
+            data = from_msg(msg)
+        except MessageError as err:
+            self.stats.drop("malformed")
+            self.get_logger().warning(f"dropped a command on robot_{robot}'s topic: {err}")
+            return
+        if data["robot_id"] != robot:
+            self.stats.drop("wrong robot")
+            return
+        if self._phase != "running" or (data["episode"], data["step"]) != self._current_key():
+            self.stats.drop("wrong step")
+            return
+        if robot not in self._expected:
+            self.stats.drop("not expected")
+            return
+        self._commands[robot] = (data["speed"], data["heading_change"], data["target_index"])
+        if self.params["mode"] == "lockstep" and self._expected <= set(self._commands):
+            self._advance()
+
+    def _current_key(self) -> tuple[int, int]:
+        return int(self.env.episode_id[0]), int(self.env.t[0])
+
+    def _advance(self) -> None:
+        n = self.config.num_robots
+        speed, turn = np.zeros((1, n)), np.zeros((1, n))
+        target = self.env.selected.copy()
+        missing = sorted(self._expected - set(self._commands))
+        if missing:
+            self.stats.robots_held += len(missing)
+            self.get_logger().warning(
+                f"episode {self._current_key()[0]} step {self._current_key()[1]}: no command "
+                f"from robot(s) {missing} in time; holding them still"
+            )
+        for robot, (v, w, k) in self._commands.items():
+            if not 0 <= k < self.config.n_targets:
+                self.stats.drop("bad target")
+                continue
+            speed[0, robot], turn[0, robot], target[0, robot] = v, w, k
+            self.stats.commands_used += 1
+        self.stats.step_wall_s.append(time.monotonic() - self._step_started)
+        result = self.env.step(speed, turn, target)
+        self.stats.steps += 1
+        if result.episode_done[0]:
+            self.frames.append(self._frame())
+            self._finish_episode(result)
+        else:
+            self._publish_step()
+
+    def _finish_episode(self, result) -> None:
+        record = result.records()[0]
+        self.results.append(record)
+        self.episode_frames.append(self.frames)
+        arrival = np.nan_to_num(result.arrival_time[0], nan=-1.0)
+        extra = result.extra_time[0]
+        msg = to_msg(EpisodeResult, {
+            "stamp_ns": stamp_ns_from_seconds(float(self.env.t[0] * self.config.dt)),
+            "episode": record["episode_id"],
+            "outcome": OUTCOME_CODES[record["outcome"]],
+            "steps": record["steps"],
+            "robot_ids": np.arange(self.config.num_robots),
+            "arrival_times": arrival,
+            "extra_time": -1.0 if np.isnan(extra) else float(extra),
+            "mean_reward": record["episode_reward"],
+        })
+        self.pub_result.publish(msg)
+        self.get_logger().info(
+            f"episode {record['episode_id']}: {record['outcome']} after {record['steps']} steps"
+        )
+        self._episode_index += 1
+        if self._episode_index >= int(self.params["episodes"]):
+            self.finished = True
+            self._phase = "finished"
+        else:
+            self._start_episode()
+
+    # ---- publishing --------------------------------------------------------------------------
+    def _frame(self) -> dict:
+        world = self.env.world_state()
+        return {key: np.asarray(value)[0] if np.ndim(value) else value
+                for key, value in world.items()}
+
+    def _publish_step(self) -> None:
+        frame = self._frame()
+        self.frames.append(frame)
+        sim_time = float(frame["time"])
+        stamp_ns = stamp_ns_from_seconds(sim_time)
+        clock = ClockMsg()
+        clock.clock.sec, clock.clock.nanosec = divmod(stamp_ns, 1_000_000_000)
+        self.pub_clock.publish(clock)
+        episode, step = self._current_key()
+        self.pub_world.publish(to_msg(WorldState, world_state_data(frame, episode, step, stamp_ns)))
+        self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
+        observations = observation_data(frame, self.config, episode, step, stamp_ns)
+        self._expected = set(observations)
+        self._commands = {}
+        for robot, data in observations.items():
+            self.pub_obs[robot].publish(to_msg(Observation, data))
+        self._step_started = time.monotonic()
+        if self.params["mode"] == "lockstep":
+            self._deadline = self._step_started + float(self.params["step_deadline"])
+        else:
+            self._deadline = self._step_started + 1.0 / float(self.params["rate"])
+
+
+def scenario_from_parameters(p: dict) -> ScenarioConfig:
+    """The validated scenario of the node's parameters (built-in, then file, then counts)."""
+    config = ScenarioConfig.builtin(p["scenario"])
+    if p["scenario_file"]:
+        config = ScenarioConfig.from_yaml(p["scenario_file"], base=config)
+    changes = {}
+    for param, key in (("robots", "num_robots"), ("obstacles", "num_obstacles"),
+                       ("static_obstacles", "num_static_obstacles")):
+        if p[param] >= 0:
+            changes[key] = p[param]
+    return config.replace(**changes) if changes else config
+
+
+def _status(frame: dict) -> np.ndarray:
+    return np.where(
+        frame["robot_collided"], RobotState.STATUS_COLLIDED,
+        np.where(frame["robot_arrived"], RobotState.STATUS_ARRIVED, RobotState.STATUS_ACTIVE),
+    ).astype(np.uint8)
+
+
+def _robot_state_matrix(frame: dict) -> np.ndarray:
+    return np.column_stack([
+        frame["robot_pos"], frame["robot_vel"], frame["robot_theta"], frame["robot_radius"],
+    ])
+
+
+def world_state_data(frame: dict, episode: int, step: int, stamp_ns: int) -> dict:
+    """WorldState plain data of one env's world-state frame."""
+    n_moving = int(frame["num_moving_obstacles"])
+    n_obstacles = len(frame["obstacle_radius"])
+    return {
+        "stamp_ns": stamp_ns,
+        "episode": episode,
+        "step": step,
+        "robot_ids": np.arange(len(frame["robot_pos"])),
+        "robot_states": _robot_state_matrix(frame),
+        "robot_claimed_target": frame["robot_claim"],
+        "robot_status": _status(frame),
+        "obstacle_ids": np.arange(n_obstacles),
+        "obstacle_states": np.column_stack(
+            [frame["obstacle_pos"], frame["obstacle_vel"], frame["obstacle_radius"]]
+        ),
+        "obstacle_static": np.arange(n_obstacles) >= n_moving,
+        "target_positions": frame["targets"],
+        "target_claimed_by": frame["target_claimed_by"],
+    }
+
+
+def observation_data(
+    frame: dict, config: ScenarioConfig, episode: int, step: int, stamp_ns: int
+) -> dict[int, dict]:
+    """Observation plain data for every robot still in the arena (active or parked).
+
+    A robot sees the robots still in the arena and the obstacles within the detection range
+    (centre distance <= d_d, as the core's `build_local_observation`), every target, and the
+    ids of the robots within communication range (its radio's neighbour table).
+    """
+    states = _robot_state_matrix(frame)
+    status = _status(frame)
+    pos = frame["robot_pos"]
+    present = frame["robot_active"] | frame["robot_arrived"]
+    d_rr = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+    d_ro = np.linalg.norm(pos[:, None, :] - frame["obstacle_pos"][None, :, :], axis=-1)
+    obstacle_states = np.column_stack(
+        [frame["obstacle_pos"], frame["obstacle_vel"], frame["obstacle_radius"]]
+    )
+    out: dict[int, dict] = {}
+    ids = np.arange(len(pos))
+    for i in np.flatnonzero(present):
+        others = present & (ids != i)
+        seen = others & (d_rr[i] <= config.detection_range)
+        seen_obstacles = d_ro[i] <= config.detection_range
+        out[int(i)] = {
+            "stamp_ns": stamp_ns,
+            "episode": episode,
+            "step": step,
+            "step_limit": config.max_steps,
+            "v_pref": config.v_pref,
+            "max_turn": config.max_turn,
+            "ego": {
+                "stamp_ns": stamp_ns, "id": int(i), "position": pos[i],
+                "velocity": frame["robot_vel"][i], "heading": float(frame["robot_theta"][i]),
+                "radius": float(frame["robot_radius"][i]),
+                "claimed_target": int(frame["robot_claim"][i]), "status": int(status[i]),
+            },
+            "robot_ids": ids[seen],
+            "robot_states": states[seen],
+            "obstacle_ids": np.flatnonzero(seen_obstacles),
+            "obstacle_states": obstacle_states[seen_obstacles],
+            "target_positions": frame["targets"],
+            "target_claimed_by": frame["target_claimed_by"],
+            "comm_neighbor_ids": ids[others & (d_rr[i] <= config.comm_range)],
+        }
+    return out
+
+
+def robot_states_from_observation(data: dict) -> dict[str, np.ndarray]:
+    """Observation plain data -> the world-frame arrays `build_local_observation` takes (B = 1),
+    with the ego robot as row 0 and the robots it sees after it."""
+    ego = data["ego"]
+    ego_row = np.array([[*ego["position"], *ego["velocity"], ego["heading"], ego["radius"]]])
+    rows = np.concatenate([ego_row, data["robot_states"]], axis=0)
+    return {"robot_states": rows[None]}
+
+
+def heading_is_finite(value: float) -> bool:
+    return math.isfinite(value)

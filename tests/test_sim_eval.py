@@ -1,0 +1,68 @@
+"""ORCA evaluation, seeded episodes shared by batch sizes, the eval JSON, PettingZoo API."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from hrmr_nodes.cli import main
+from sim_node import ScenarioConfig, make_parallel_env
+from sim_node.evaluate import evaluate
+from sim_node.orca_baseline import OrcaController, velocity_to_unicycle
+
+
+def test_orca_evaluation_is_sane_and_batch_independent():
+    cfg = ScenarioConfig.from_dict({"num_robots": 2})
+    a = evaluate(OrcaController(), cfg, episodes=6, seed=0, batch_size=6)
+    b = evaluate(OrcaController(), cfg, episodes=6, seed=0, batch_size=4)
+    m = a.metrics
+    assert m["success_rate"] + m["collision_rate"] + m["timeout_rate"] == pytest.approx(1.0)
+    assert m["success_rate"] >= 0.5 and m["episodes"] == 6
+    assert [r["episode_id"] for r in a.records] == list(range(6))
+    for ra, rb in zip(a.records, b.records, strict=True):
+        assert ra["outcome"] == rb["outcome"] and ra["steps"] == rb["steps"]
+        assert ra["episode_reward"] == pytest.approx(rb["episode_reward"])
+
+
+def test_velocity_to_unicycle_respects_the_bounds():
+    speed, turn = velocity_to_unicycle(np.array([[[0.0, 0.2], [-0.1, 0.0]]]),
+                                       np.array([[0.0, 0.0]]), np.pi / 3, 0.2)
+    assert turn[0, 0] == pytest.approx(np.pi / 3) and abs(turn[0, 1]) == pytest.approx(np.pi / 3)
+    assert speed[0, 0] == pytest.approx(0.2 * np.cos(np.pi / 6))
+    assert speed[0, 1] == 0.0  # wanted heading is behind the turned heading
+
+
+def test_hrmr_eval_writes_the_json_and_a_plot(tmp_path):
+    out = tmp_path / "orca.json"
+    rc = main(["eval", "--policy", "orca", "--robots", "2", "--obstacles", "2", "--episodes",
+               "3", "--seed", "1", "--json", str(out), "--plot", str(tmp_path / "plots"),
+               "--plot-episodes", "1", "--no-progress"])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    for key in ("success_rate", "collision_rate", "timeout_rate", "extra_time_mean",
+                "extra_time_std", "mean_episode_reward", "episodes", "robots", "obstacles",
+                "scenario", "seed"):
+        assert key in data, key
+    assert (data["episodes"], data["robots"], data["obstacles"], data["seed"]) == (3, 2, 2, 1)
+    assert len(data["records"]) == 3
+    assert (tmp_path / "plots" / "episode_0000.png").stat().st_size > 10_000
+
+
+def test_hrmr_eval_bad_policy_is_a_clear_error(capsys):
+    assert main(["eval", "--policy", "/nonexistent.pt", "--episodes", "1"]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+
+
+def test_pettingzoo_parallel_api():
+    from pettingzoo.test import parallel_api_test
+
+    env = make_parallel_env(num_robots=3, max_steps=40)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        parallel_api_test(env, num_cycles=60)
+    assert env.possible_agents == ["robot_0", "robot_1", "robot_2"]
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space("robot_0").contains(obs["robot_0"])
