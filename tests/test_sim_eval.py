@@ -66,3 +66,11 @@ def test_pettingzoo_parallel_api():
     assert env.possible_agents == ["robot_0", "robot_1", "robot_2"]
     obs, _ = env.reset(seed=0)
     assert env.observation_space("robot_0").contains(obs["robot_0"])
+
+
+def test_hrmr_plot_from_an_episode_record(tmp_path):
+    assert main(["eval", "--policy", "orca", "--robots", "1", "--episodes", "1",
+                 "--plot", str(tmp_path), "--plot-episodes", "1", "--no-progress"]) == 0
+    out = tmp_path / "again.png"
+    assert main(["plot", str(tmp_path / "episode_0000.json"), "--out", str(out)]) == 0
+    assert out.stat().st_size > 10_000
