@@ -207,3 +207,35 @@ def test_obstacles_move_exactly_as_rvo2():
                 got = np.array([[sim.get_agent_position(j).x, sim.get_agent_position(j).y]
                                 for j in range(4)])
                 np.testing.assert_array_equal(seen[t][b], got)
+
+
+def test_training_option_collided_robot_done_episode_goes_on():
+    env = hand_env(3, collision_ends_episode=False)
+    r = env.config.robot_radius
+    place(env, [[0.0, 0.0], [2 * r - 0.01, 0.0], [1.0, 1.0]],
+          targets=[[-1, -1], [1, -1], [-1, 1]])
+    res = env.step(np.zeros((1, 3)), np.zeros((1, 3)), np.array([[0, 1, 2]]))
+    assert res.collided.tolist() == [[True, True, False]]
+    assert res.robot_done.tolist() == [[True, True, False]] and not res.episode_done[0]
+    before = env.pos[0, :2].copy()
+    res = env.step(np.full((1, 3), 0.2), np.zeros((1, 3)), np.array([[0, 1, 2]]))
+    np.testing.assert_array_equal(env.pos[0, :2], before)  # done robots hold still
+    assert res.reward[0, :2].tolist() == [0.0, 0.0] and not res.robot_done.any()
+
+
+def test_random_rollout_invariants():
+    cfg = ScenarioConfig.from_dict({"num_robots": 4, "num_obstacles": 4})
+    env = BatchedNavEnv(cfg, 8, seed=2, auto_reset=True)
+    obs = env.reset()
+    rng = np.random.default_rng(1)
+    finished = 0
+    for _ in range(60):
+        res = env.step(*env.random_actions(rng))
+        finished += int(res.episode_done.sum())
+        assert res.reward.dtype == np.float32 and np.isfinite(res.reward).all()
+        assert (np.linalg.norm(env.vel, axis=-1) <= cfg.v_pref + 1e-12).all()
+        # each claimed target belongs to one robot, which claims exactly it
+        for b, t in zip(*np.nonzero(res.claimed_by >= 0), strict=True):
+            assert (res.claimed_by[b] == res.claimed_by[b, t]).sum() == 1
+        obs = res.obs
+    assert finished > 0 and obs.ego.shape == (8, 4, 6)
