@@ -77,6 +77,20 @@ class _Placer:
             f"after {_MAX_TRIES} tries (too many agents for the arena?)"
         )
 
+    def pick_pair(self, draw, starts, goals, radius: float, what: str):
+        """A (start, goal) pair drawn together, each clear of the earlier starts / goals."""
+        for _ in range(_MAX_TRIES):
+            p, g = draw()
+            p, g = self.clip(p, radius), self.clip(g, radius)
+            if all(np.hypot(*(p - q)) >= d for q, d in starts) and all(
+                np.hypot(*(g - q)) >= d for q, d in goals
+            ):
+                return p, g
+        raise ConfigError(
+            f"min_separation: could not place {what} {self.config.min_separation} m apart "
+            f"after {_MAX_TRIES} tries (too many agents for the arena?)"
+        )
+
 
 def sample_episode(config: ScenarioConfig, seed: int, episode_id: int) -> EpisodeSpec:
     """Draw episode `episode_id` of `seed`: the same whatever the batch it is part of."""
@@ -115,16 +129,18 @@ def sample_episode(config: ScenarioConfig, seed: int, episode_id: int) -> Episod
     targets = np.zeros((N, 2))
     for i in range(N):
         if circle:
-            p = placer.pick(lambda: circle_point() + placer.noise(), starts, config.robot_radius,
-                            "robot starts")
-            g = placer.pick(lambda p=p: -p + placer.noise(), goals, config.robot_radius,
-                            "targets")
+
+            def draw():
+                c = circle_point()
+                return c + placer.noise(), -c + placer.noise()
         else:
-            side = 1.0 if rng.random() < 0.5 else -1.0
-            p = placer.pick(lambda side=side: placer.square_side(side) + placer.noise(), starts,
-                            config.robot_radius, "robot starts")
-            g = placer.pick(lambda side=side: placer.square_side(-side) + placer.noise(), goals,
-                            config.robot_radius, "targets")
+
+            def draw():
+                side = 1.0 if rng.random() < 0.5 else -1.0
+                return (placer.square_side(side) + placer.noise(),
+                        placer.square_side(-side) + placer.noise())
+
+        p, g = placer.pick_pair(draw, starts, goals, config.robot_radius, "robots and targets")
         robot_start[i], targets[i] = p, g
         starts.append((p, sep))
         goals.append((g, sep))

@@ -14,7 +14,6 @@ seed S is exactly episode k of `hrmr eval --seed S`.  This module is the only pa
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -358,6 +357,7 @@ def observation_data(
             },
             "robot_ids": ids[seen],
             "robot_states": states[seen],
+            "robot_status": status[seen],
             "obstacle_ids": np.flatnonzero(seen_obstacles),
             "obstacle_states": obstacle_states[seen_obstacles],
             "target_positions": frame["targets"],
@@ -365,16 +365,3 @@ def observation_data(
             "comm_neighbor_ids": ids[others & (d_rr[i] <= config.comm_range)],
         }
     return out
-
-
-def robot_states_from_observation(data: dict) -> dict[str, np.ndarray]:
-    """Observation plain data -> the world-frame arrays `build_local_observation` takes (B = 1),
-    with the ego robot as row 0 and the robots it sees after it."""
-    ego = data["ego"]
-    ego_row = np.array([[*ego["position"], *ego["velocity"], ego["heading"], ego["radius"]]])
-    rows = np.concatenate([ego_row, data["robot_states"]], axis=0)
-    return {"robot_states": rows[None]}
-
-
-def heading_is_finite(value: float) -> bool:
-    return math.isfinite(value)

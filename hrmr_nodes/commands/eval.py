@@ -74,10 +74,13 @@ def run(args: argparse.Namespace) -> int:
     controller = load_controller(args.policy, deterministic=not args.stochastic)
     n_plot = args.plot_episodes if args.plot is not None else 0
     start = time.perf_counter()
-    result = evaluate(
-        controller, config, args.episodes, args.seed, batch_size=args.batch_size,
-        record_trajectories=n_plot, progress=not args.no_progress,
-    )
+    try:
+        result = evaluate(
+            controller, config, args.episodes, args.seed, batch_size=args.batch_size,
+            record_trajectories=n_plot, progress=not args.no_progress,
+        )
+    except ConfigError as err:
+        raise CommandError(str(err)) from err
     wall = time.perf_counter() - start
     metrics = dict(result.metrics, policy=args.policy, deterministic=not args.stochastic,
                    wall_s=round(wall, 3))
