@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from hrmr_msgs.msg import EpisodeResult, Observation, RobotCommand, RobotState, WorldState
@@ -118,9 +119,13 @@ class SimulatorNode(Node):
         self._episode_index = 0
         self._expected: set[int] = set()
         self._commands: dict[int, tuple[float, float, int]] = {}
-        self._deadline = 0.0
         self._step_started = 0.0
-        self.create_timer(0.001, self._tick, clock=self.wall)
+        # Event-driven: commands advance the step; timers only for start-up and deadlines.
+        self._startup_timer = self.create_timer(0.05, self._try_start, clock=self.wall)
+        period = (float(p["step_deadline"]) if p["mode"] == "lockstep"
+                  else 1.0 / float(p["rate"]))
+        self._step_timer = self.create_timer(period, self._on_step_timer, clock=self.wall)
+        self._step_timer.cancel()
         self.get_logger().info(
             f"{self.config.scenario}: {n} robots, {self.config.n_obstacles} moving and "
             f"{self.config.num_static_obstacles} static obstacles, {p['episodes']} episode(s) "
@@ -135,22 +140,18 @@ class SimulatorNode(Node):
         )
 
     # ---- protocol ----------------------------------------------------------------------------
-    def _tick(self) -> None:
-        if self.finished:
-            return
-        if self._phase == "starting":
-            if self._robots_connected() or time.monotonic() - self._started_at > float(
-                self.params["startup_timeout"]
-            ):
-                if not self._robots_connected():
-                    self.get_logger().warning("starting without every robot node connected")
-                self._start_episode()
-            return
-        now = time.monotonic()
-        if self.params["mode"] == "lockstep":
-            if self._expected <= set(self._commands) or now >= self._deadline:
-                self._advance()
-        elif now >= self._deadline:
+    def _try_start(self) -> None:
+        waited = time.monotonic() - self._started_at
+        connected = self._robots_connected()
+        if connected or waited > float(self.params["startup_timeout"]):
+            if not connected:
+                self.get_logger().warning("starting without every robot node connected")
+            self._startup_timer.cancel()
+            self._start_episode()
+
+    def _on_step_timer(self) -> None:
+        """Lockstep: the deadline passed with commands missing.  Realtime: the next tick."""
+        if self._phase == "running":
             self._advance()
 
     def _robots_connected(self) -> bool:
@@ -189,6 +190,7 @@ class SimulatorNode(Node):
         return int(self.env.episode_id[0]), int(self.env.t[0])
 
     def _advance(self) -> None:
+        self._step_timer.cancel()
         n = self.config.num_robots
         speed, turn = np.zeros((1, n)), np.zeros((1, n))
         target = self.env.selected.copy()
@@ -208,6 +210,9 @@ class SimulatorNode(Node):
         self.stats.step_wall_s.append(time.monotonic() - self._step_started)
         result = self.env.step(speed, turn, target)
         self.stats.steps += 1
+        if self.stats.steps % 20 == 0:
+            walls = self.stats.step_wall_s[-20:]
+            self.get_logger().debug(f"step wall time mean {1e3 * np.mean(walls):.1f} ms")
         if result.episode_done[0]:
             self.frames.append(self._frame())
             self._finish_episode(result)
@@ -264,23 +269,28 @@ class SimulatorNode(Node):
         for robot, data in observations.items():
             self.pub_obs[robot].publish(to_msg(Observation, data))
         self._step_started = time.monotonic()
-        if self.params["mode"] == "lockstep":
-            self._deadline = self._step_started + float(self.params["step_deadline"])
-        else:
-            self._deadline = self._step_started + 1.0 / float(self.params["rate"])
+        self._step_timer.reset()
 
 
 def scenario_from_parameters(p: dict) -> ScenarioConfig:
-    """The validated scenario of the node's parameters (built-in, then file, then counts)."""
-    config = ScenarioConfig.builtin(p["scenario"])
+    """The validated scenario of the node's parameters: built-in, then file, then counts,
+    merged first and validated once (a count may be what makes the file's values fit)."""
+    import yaml
+
+    data: dict = {}
     if p["scenario_file"]:
-        config = ScenarioConfig.from_yaml(p["scenario_file"], base=config)
-    changes = {}
+        try:
+            loaded = yaml.safe_load(Path(p["scenario_file"]).read_text()) or {}
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f"scenario_file: cannot read {p['scenario_file']}: {err}") from err
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"scenario_file: {p['scenario_file']} is not a mapping")
+        data.update(loaded)
     for param, key in (("robots", "num_robots"), ("obstacles", "num_obstacles"),
                        ("static_obstacles", "num_static_obstacles")):
         if p[param] >= 0:
-            changes[key] = p[param]
-    return config.replace(**changes) if changes else config
+            data[key] = p[param]
+    return ScenarioConfig.from_dict(data, base=ScenarioConfig.builtin(p["scenario"]))
 
 
 def _status(frame: dict) -> np.ndarray:

@@ -6,13 +6,20 @@
 std_msgs/Header header          # stamp = simulation time; frame_id = "world"
 uint32 episode                  # episode counter of the simulator, from 0
 uint32 step                     # step within the episode, from 0
+uint32 step_limit               # episode step limit (t_limit = step_limit * dt)
+float64 v_pref                  # the ego robot's preferred (maximum) speed [m/s]
+float64 max_turn                # bound of the heading change per step [rad]
 RobotState ego                  # the observing robot
 
 uint32[] robot_ids              # ids of the observed robots, length n_r
 float64[] robot_states          # n_r x 6, rows [px, py, vx, vy, heading, radius] [m, m/s, rad]
+uint8[] robot_status            # length n_r, RobotState.STATUS_* of each observed robot
 
 uint32[] obstacle_ids           # ids of the observed obstacles, length n_o
 float64[] obstacle_states       # n_o x 5, rows [px, py, vx, vy, radius] [m, m/s]
 
 float64[] target_positions      # n_t x 2, rows [px, py] [m]; all targets, known to every robot
 int32[] target_claimed_by       # length n_t: id of the robot that claimed each target, -1 if free
+
+uint32[] comm_neighbor_ids      # robots within communication range now (the radio's neighbour
+                                # table): whose CommMessages to wait for in each hop

@@ -1,0 +1,81 @@
+"""Process entry point of one node: `python -m hrmr_nodes.node_main simulator|robot [ROS args]`.
+
+Parameters come as ROS parameters (`--ros-args -p name:=value`, `--params-file file.yaml`).
+The simulator process exits 0 when its episodes are done; a robot process runs until it is
+interrupted (SIGINT/SIGTERM from the launcher).  A bad parameter ends the process with status
+2 and a one-line message naming it.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import time
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv if argv is None else argv)
+    if len(argv) < 2 or argv[1] not in ("simulator", "robot"):
+        print("usage: python -m hrmr_nodes.node_main simulator|robot [--ros-args ...]",
+              file=sys.stderr)
+        return 2
+    kind = argv.pop(1)
+    import torch
+
+    torch.set_num_threads(1)  # many node processes share few cores: no intra-op threads
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    rclpy.init(args=argv)
+    stop: list[int] = []
+    signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    try:
+        node = _make_node(kind)
+    except (ValueError, OSError) as err:  # ConfigError, CheckpointError are ValueErrors
+        print(f"{kind}: error: {err}", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        while rclpy.ok() and not stop and not getattr(node, "finished", False):
+            executor.spin_once(timeout_sec=0.05)
+        if getattr(node, "finished", False):  # let the last EpisodeResult reach its readers
+            end = time.monotonic() + 0.5
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        _report(kind, node)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _make_node(kind: str):
+    if kind == "simulator":
+        from sim_node.ros_node import SimulatorNode
+
+        return SimulatorNode()
+    from hrmr_nodes.robot_node import RobotNode
+
+    return RobotNode()
+
+
+def _report(kind: str, node) -> None:
+    stats = getattr(node, "stats", None)
+    if stats is None:
+        return
+    if kind == "robot":
+        dropped = dict(stats.dropped)
+        print(f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} messages "
+              f"used, {stats.messages_missing} missing at deadline, dropped {dropped}",
+              flush=True)
+    else:
+        print(f"simulator: {stats.steps} steps, {stats.robots_held} robot-steps held, "
+              f"commands dropped {stats.commands_dropped}", flush=True)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,301 @@
+"""The robot node: one robot's decision per step, from its own observation and its neighbours'
+messages only (namespace /robot_<i>).
+
+Per step (see docs/architecture.md):
+  Observation -> local encoding (h_hat, Q/K/V) -> for each of K hops: publish CommMessage,
+  gather the messages of the robots in its radio neighbour table for the same episode/step/
+  hop until all are in or `hop_deadline` passes, update -> act -> RobotCommand.
+
+Everything is callback-driven (no blocking waits), so any number of robot nodes can share one
+executor in one process.  Messages for a later step or hop are kept until their turn; stale,
+malformed, non-finite, out-of-range or unexpected ones are dropped and counted by reason.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from hrmr_msgs.msg import CommMessage, Observation, RobotCommand, RobotState
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from hrmr_msgs_py import topics
+from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
+from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+from policies.controller import load_model
+from policies.model import (
+    RobotState as PolicyState,
+)
+from policies.model import (
+    TorchObs,
+    act,
+    communication_hop,
+    local_encoding,
+    to_env_action,
+)
+from sim_node.observation import build_local_observation
+
+PARAMETERS: dict[str, tuple[object, str]] = {
+    "robot_id": (0, "this robot's index i (namespace /robot_<i>)"),
+    "policy": ("", "policy checkpoint (.pt) written by `hrmr train`"),
+    "deterministic": (True, "act with the Gaussian's mean and the most likely target"),
+    "hop_deadline": (0.2, "wall seconds to wait for the neighbours' messages of one hop"),
+    "comm_range": (1.5, "radio range [m]: messages from farther senders are dropped"),
+    "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
+    "seed": (0, "seed of the action sampler (stochastic mode)"),
+    "future_steps_kept": (2, "how many steps ahead early messages are kept for"),
+}
+_RANGE_SLACK = 1e-9  # m: the simulator's own `<= comm_range` test, with float rounding
+
+
+@dataclass
+class RobotNodeStats:
+    steps: int = 0
+    messages_used: int = 0
+    messages_missing: int = 0
+    dropped: dict[str, int] = field(default_factory=lambda: defaultdict(int))
+    decision_wall_s: list[float] = field(default_factory=list)
+
+
+class RobotNode(Node):
+    def __init__(self, robot_id: int | None = None,
+                 parameter_overrides: list[Parameter] | None = None, model=None):
+        # In its own process the launcher puts the node in /robot_<i> with `-r __ns:=...`; in a
+        # shared process the namespace comes from `robot_id` here.
+        overrides = list(parameter_overrides or [])
+        namespace = None
+        if robot_id is not None:
+            overrides.append(Parameter("robot_id", value=int(robot_id)))
+            group = _override(overrides, "group", -1)
+            namespace = topics.robot_namespace(robot_id, None if group < 0 else group)
+        super().__init__("robot", namespace=namespace, parameter_overrides=overrides)
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+        self.robot_id = int(self.get_parameter("robot_id").value)
+        if self.robot_id < 0:
+            raise ValueError(f"robot_id: must be >= 0, got {self.robot_id}")
+        self.deterministic = bool(self.get_parameter("deterministic").value)
+        self.hop_deadline = float(self.get_parameter("hop_deadline").value)
+        self.comm_range = float(self.get_parameter("comm_range").value)
+        self.future_steps = int(self.get_parameter("future_steps_kept").value)
+        if model is None:
+            policy = str(self.get_parameter("policy").value)
+            if not policy:
+                raise ValueError("policy: a checkpoint path is required")
+            model, _ = load_model(policy)
+        self.model = model.eval()
+        self.hops = int(self.model.config.hops)
+        self.dim = int(self.model.config.hidden)
+        self.generator = torch.Generator().manual_seed(
+            int(self.get_parameter("seed").value) * 1000 + self.robot_id
+        )
+        group_index = int(self.get_parameter("group").value)
+        group_arg = None if group_index < 0 else group_index
+        self.pub_comm = self.create_publisher(
+            CommMessage, topics.group_topic(topics.COMM, group_arg), COMM_QOS
+        )
+        self.pub_command = self.create_publisher(
+            RobotCommand, topics.robot_topic(self.robot_id, topics.COMMAND, group_arg),
+            CONTROL_QOS,
+        )
+        self.create_subscription(
+            Observation, topics.robot_topic(self.robot_id, topics.OBSERVATION, group_arg),
+            self._on_observation, CONTROL_QOS,
+        )
+        self.create_subscription(
+            CommMessage, topics.group_topic(topics.COMM, group_arg), self._on_comm, COMM_QOS
+        )
+        self.stats = RobotNodeStats()
+        self._key: tuple[int, int] | None = None  # (episode, step) being decided
+        self._hop = 0
+        self._state: PolicyState | None = None
+        self._obs: dict | None = None
+        self._expected: set[int] = set()
+        self._inbox: dict[tuple[int, int, int], dict[int, dict]] = defaultdict(dict)
+        self._decision_started = 0.0
+        self._waiting = False
+        self._hop_timer = self.create_timer(
+            self.hop_deadline, self._on_hop_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME)
+        )
+        self._hop_timer.cancel()
+
+    # ---- observation -> local encoding -------------------------------------------------------
+    def _on_observation(self, msg: Observation) -> None:
+        try:
+            data = from_msg(msg)
+        except MessageError as err:
+            self._drop("malformed observation", err)
+            return
+        if data["ego"]["id"] != self.robot_id:
+            self._drop("observation for another robot")
+            return
+        key = (int(data["episode"]), int(data["step"]))
+        if self._key is not None and key <= self._key:
+            self._drop("stale observation")
+            return
+        if self._waiting:
+            self.get_logger().warning(
+                f"new observation {key} before finishing {self._key}: abandoning that step"
+            )
+        self._decision_started = time.perf_counter()
+        self._key, self._hop, self._obs = key, 0, data
+        self._expected = {int(j) for j in data["comm_neighbor_ids"]} - {self.robot_id}
+        self._forget_before(key)
+        with torch.no_grad():
+            self._state = local_encoding(self.model, local_observation(data))
+        self._start_hop()
+
+    def _start_hop(self) -> None:
+        if self._hop >= self.hops:
+            self._finish()
+            return
+        q, k, v = self._state.message()
+        episode, step = self._key
+        self.pub_comm.publish(to_msg(CommMessage, {
+            "stamp_ns": self._obs["stamp_ns"], "sender_id": self.robot_id, "episode": episode,
+            "step": step, "hop": self._hop, "sender_position": self._obs["ego"]["position"],
+            "query": q.numpy(), "key": k.numpy(), "value": v.numpy(),
+        }))
+        self._waiting = True
+        self._hop_timer.reset()
+        self._check_hop()
+
+    # ---- communication -----------------------------------------------------------------------
+    def _on_comm(self, msg: CommMessage) -> None:
+        if msg.sender_id == self.robot_id:
+            return  # our own transmission on the shared channel
+        try:
+            data = from_msg(msg)
+        except MessageError as err:
+            self._drop("malformed message", err)
+            return
+        if len(data["query"]) != self.dim:
+            self._drop("wrong embedding size")
+            return
+        key = (int(data["episode"]), int(data["step"]), int(data["hop"]))
+        if data["hop"] >= max(self.hops, 1):
+            self._drop("hop out of range")
+            return
+        if self._key is not None:
+            if key[:2] < self._key or (key[:2] == self._key and key[2] < self._hop):
+                self._drop("stale message")
+                return
+            if key[0] == self._key[0] and key[1] > self._key[1] + self.future_steps:
+                self._drop("message too far ahead")
+                return
+        self._inbox[key][int(data["sender_id"])] = data
+        if self._waiting and key == (*self._key, self._hop):
+            self._check_hop()
+
+    def _on_hop_deadline(self) -> None:
+        self._check_hop(timed_out=True)
+
+    def _check_hop(self, timed_out: bool = False) -> None:
+        if not self._waiting:
+            return
+        box = self._inbox.get((*self._key, self._hop), {})
+        if not (timed_out or self._expected <= set(box)):
+            return
+        self._hop_timer.cancel()
+        self._waiting = False
+        usable = self._usable(box)
+        missing = self._expected - set(usable)
+        self.stats.messages_missing += len(missing)
+        self.stats.messages_used += len(usable)
+        senders = sorted(usable)  # the batched model's neighbour order
+        if senders:
+            qkv = tuple(
+                torch.from_numpy(np.stack([usable[j][name] for j in senders]))
+                for name in ("query", "key", "value")
+            )
+        else:
+            empty = torch.zeros((0, self.dim))
+            qkv = (empty, empty, empty)
+        with torch.no_grad():
+            self._state = communication_hop(self.model, self._state, qkv)
+        self._inbox.pop((*self._key, self._hop), None)
+        self._hop += 1
+        self._start_hop()
+
+    def _usable(self, box: dict[int, dict]) -> dict[int, dict]:
+        """The messages of this hop from robots in the neighbour table and in radio range."""
+        own = np.asarray(self._obs["ego"]["position"])
+        usable = {}
+        for sender, data in box.items():
+            if sender not in self._expected:
+                self._drop("sender not a neighbour")
+                continue
+            if np.linalg.norm(np.asarray(data["sender_position"]) - own) > (
+                self.comm_range + _RANGE_SLACK
+            ):
+                self._drop("sender out of range")
+                continue
+            usable[sender] = data
+        return usable
+
+    # ---- act ---------------------------------------------------------------------------------
+    def _finish(self) -> None:
+        self._waiting = False
+        with torch.no_grad():
+            out = act(self.model, self._state, deterministic=self.deterministic,
+                      generator=self.generator)
+            v_pref = torch.tensor(np.float32(self._obs["v_pref"]))
+            speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]))
+        episode, step = self._key
+        self.pub_command.publish(to_msg(RobotCommand, {
+            "stamp_ns": self._obs["stamp_ns"], "robot_id": self.robot_id, "episode": episode,
+            "step": step, "speed": float(np.float32(speed.item())),
+            "heading_change": float(np.float32(turn.item())),
+            "target_index": int(out.target.item()),
+        }))
+        self.stats.steps += 1
+        self.stats.decision_wall_s.append(time.perf_counter() - self._decision_started)
+
+    def _forget_before(self, key: tuple[int, int]) -> None:
+        for stale in [k for k in self._inbox if k[:2] < key]:
+            del self._inbox[stale]
+
+    def _drop(self, why: str, err: Exception | None = None) -> None:
+        self.stats.dropped[why] += 1
+        if self.stats.dropped[why] in (1, 10, 100, 1000):
+            detail = f": {err}" if err else ""
+            self.get_logger().warning(
+                f"dropped {self.stats.dropped[why]} x {why}{detail}"
+            )
+
+
+def local_observation(data: dict) -> TorchObs:
+    """One robot's model input from its Observation plain data, through the same
+    `build_local_observation` the batched core uses (ego as row 0, observed robots after)."""
+    ego = data["ego"]
+    ego_row = np.array([[*ego["position"], *ego["velocity"], ego["heading"], ego["radius"]]])
+    robot_states = np.concatenate([ego_row, data["robot_states"]], axis=0)[None]
+    status = np.concatenate([[ego["status"]], data["robot_status"]])[None]
+    obstacles = data["obstacle_states"][None]
+    local = build_local_observation(
+        robot_states,
+        status == RobotState.STATUS_ARRIVED,
+        status == RobotState.STATUS_ACTIVE,
+        obstacles,
+        np.ones(obstacles.shape[:2], dtype=bool),
+        data["target_positions"][None],
+        (data["target_claimed_by"] >= 0)[None],
+        float(data["v_pref"]),
+        np.array([data["step"] / data["step_limit"]]),
+        np.inf,  # the simulator sent only what is within detection range
+        0.0,
+    )
+    return TorchObs.from_numpy(local).robot(0, 0)
+
+
+def _override(overrides: list[Parameter], name: str, default):
+    for p in overrides:
+        if p.name == name:
+            return p.value
+    return default
