@@ -47,7 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        _report(kind, node)
+        line = report_line(node)
+        if line:
+            print(line, flush=True)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
@@ -63,18 +65,17 @@ def _make_node(kind: str):
     return RobotNode()
 
 
-def _report(kind: str, node) -> None:
+def report_line(node) -> str | None:
+    """One line of what a node counted, printed when it stops (the launcher collects these)."""
     stats = getattr(node, "stats", None)
     if stats is None:
-        return
-    if kind == "robot":
-        dropped = dict(stats.dropped)
-        print(f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} messages "
-              f"used, {stats.messages_missing} missing at deadline, dropped {dropped}",
-              flush=True)
-    else:
-        print(f"simulator: {stats.steps} steps, {stats.robots_held} robot-steps held, "
-              f"commands dropped {stats.commands_dropped}", flush=True)
+        return None
+    if hasattr(node, "robot_id"):
+        return (f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} "
+                f"messages used, {stats.messages_missing} missing at deadline, dropped "
+                f"{dict(stats.dropped)}")
+    return (f"simulator: {stats.steps} steps, {stats.robots_held} robot-steps held, "
+            f"commands dropped {stats.commands_dropped}")
 
 
 if __name__ == "__main__":

@@ -33,8 +33,8 @@ def message_class(type_name: str) -> type:
 
 
 class RecorderNode(Node):
-    def __init__(self, output: Path, discovery_period_s: float = 0.25):
-        super().__init__("recorder")
+    def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None):
+        super().__init__("recorder", context=context)
         self.bag = BagWriter(output)
         self._recorded: dict[str, object] = {}
         self.create_timer(discovery_period_s, self.discover)

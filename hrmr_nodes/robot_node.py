@@ -65,7 +65,7 @@ class RobotNodeStats:
 
 class RobotNode(Node):
     def __init__(self, robot_id: int | None = None,
-                 parameter_overrides: list[Parameter] | None = None, model=None):
+                 parameter_overrides: list[Parameter] | None = None, model=None, context=None):
         # In its own process the launcher puts the node in /robot_<i> with `-r __ns:=...`; in a
         # shared process the namespace comes from `robot_id` here.
         overrides = list(parameter_overrides or [])
@@ -74,7 +74,8 @@ class RobotNode(Node):
             overrides.append(Parameter("robot_id", value=int(robot_id)))
             group = _override(overrides, "group", -1)
             namespace = topics.robot_namespace(robot_id, None if group < 0 else group)
-        super().__init__("robot", namespace=namespace, parameter_overrides=overrides)
+        super().__init__("robot", namespace=namespace, parameter_overrides=overrides,
+                         context=context)
         for name, (default, description) in PARAMETERS.items():
             self.declare_parameter(name, default, ParameterDescriptor(description=description))
         self.robot_id = int(self.get_parameter("robot_id").value)

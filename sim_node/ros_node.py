@@ -72,8 +72,9 @@ class SimulatorStats:
 
 
 class SimulatorNode(Node):
-    def __init__(self, parameter_overrides: list[Parameter] | None = None):
-        super().__init__("simulator", parameter_overrides=parameter_overrides or [])
+    def __init__(self, parameter_overrides: list[Parameter] | None = None, context=None):
+        super().__init__("simulator", parameter_overrides=parameter_overrides or [],
+                         context=context)
         for name, (default, description) in PARAMETERS.items():
             self.declare_parameter(name, default, ParameterDescriptor(description=description))
         p = {name: self.get_parameter(name).value for name in PARAMETERS}

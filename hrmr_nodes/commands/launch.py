@@ -1,16 +1,128 @@
-"""`hrmr launch`: start the simulator, robot nodes (and trainer/recorder) as ROS processes."""
+"""`hrmr launch`: the decentralised runtime (simulator, one node per robot, recorder) over ROS 2."""
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from hrmr_nodes.commands import not_implemented
+from hrmr_nodes.commands import CommandError
+
+DEFAULT_POLICY_NAMES = ("hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
+
+
+def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> None:
+    """The flags of `hrmr launch` (shared with `hrmr run`)."""
+    parser.add_argument("--policy", type=Path, default=None,
+                        help="policy checkpoint (default: the shipped one in "
+                        "policies/checkpoints/)")
+    parser.add_argument("--robots", type=int, default=5, help="number of robots N (5)")
+    parser.add_argument("--obstacles", type=int, default=-1,
+                        help="moving obstacles M (default: the scenario's, M = N)")
+    parser.add_argument("--static-obstacles", type=int, default=-1,
+                        help="static obstacles (default: the scenario's)")
+    parser.add_argument("--scenario", default="square_crossing",
+                        help="built-in scenario (square_crossing, circle_crossing, hybrid, "
+                        "scalability)")
+    parser.add_argument("--scenario-file", type=Path, default=None,
+                        help="YAML of scenario parameters applied on top of --scenario")
+    parser.add_argument("--episodes", type=int, default=episodes,
+                        help=f"episodes to run ({episodes})")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="evaluation seed: episode k is episode k of `hrmr eval --seed`")
+    parser.add_argument("--first-episode", type=int, default=0, help="first episode id (0)")
+    parser.add_argument("--record", type=Path, default=None, help="record everything to MCAP")
+    parser.add_argument("--single-process", action="store_true",
+                        help="all nodes in this process on one executor")
+    parser.add_argument("--domain-id", type=int, default=None,
+                        help="ROS_DOMAIN_ID (default: a free one in 1..101)")
+    parser.add_argument("--params", type=Path, default=None,
+                        help="ROS 2 parameters YAML passed to every node (--params-file)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep (default) or fixed-rate real time")
+    parser.add_argument("--step-deadline", type=float, default=2.0,
+                        help="lockstep: seconds to wait for commands before holding a robot")
+    parser.add_argument("--hop-deadline", type=float, default=0.2,
+                        help="seconds a robot waits for its neighbours' messages per hop")
+    parser.add_argument("--stochastic", action="store_true",
+                        help="sample actions instead of taking the most likely ones")
+    parser.add_argument("--results", type=Path, default=None,
+                        help="write metrics and episode records to this JSON file")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "launch",
-        help="start simulator, robot nodes, optional trainer and recorder over ROS 2",
-        description="Starts the decentralised runtime on an isolated ROS domain.",
+        help="start simulator, robot nodes and recorder over ROS 2 and run episodes",
+        description="Starts the simulator and one node per robot (each its own process, or "
+        "all in one with --single-process) on an isolated ROS domain, runs the seeded "
+        "episodes in lockstep, prints the results and exits non-zero if a node failed.",
     )
-    parser.set_defaults(handler=not_implemented(5))
+    add_launch_arguments(parser)
+    parser.add_argument("--train", action="store_true",
+                        help="training mode with the trainer node (not implemented yet)")
+    parser.set_defaults(handler=run)
+
+
+def default_policy() -> Path:
+    """The shipped policy `make run` uses: the 5-robot one, else the best available."""
+    import policies
+
+    folder = Path(policies.__file__).parent / "checkpoints"
+    for name in DEFAULT_POLICY_NAMES:
+        if (folder / name).is_file():
+            return folder / name
+    candidates = sorted(folder.glob("*.pt"))
+    if not candidates:
+        raise CommandError(f"no shipped policy in {folder}; pass --policy PATH "
+                           "(train one with `hrmr train`)")
+    return candidates[0]
+
+
+def config_from_args(args: argparse.Namespace):
+    from hrmr_nodes.launcher import LaunchConfig
+
+    if args.episodes < 1:
+        raise CommandError("--episodes must be >= 1")
+    return LaunchConfig(
+        policy=args.policy or default_policy(), robots=args.robots, obstacles=args.obstacles,
+        static_obstacles=args.static_obstacles, scenario=args.scenario,
+        scenario_file=args.scenario_file, episodes=args.episodes, seed=args.seed,
+        first_episode=args.first_episode, record=args.record,
+        single_process=args.single_process, domain_id=args.domain_id,
+        params_file=args.params, mode=args.mode, step_deadline=args.step_deadline,
+        hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.quiet,
+    )
+
+
+def launch_and_report(cfg, results_path: Path | None):
+    """Run, print the node reports and the metrics table; returns the LaunchResult."""
+    from hrmr_nodes.launcher import launch, metrics_of, write_results
+    from sim_node.evaluate import format_table
+
+    try:
+        result = launch(cfg)
+    except (ValueError, FileNotFoundError) as err:
+        raise CommandError(str(err)) from err
+    for line in result.node_reports:
+        print(line)
+    metrics = metrics_of(result.records) if result.records else {}
+    metrics.update(scenario=cfg.scenario, robots=cfg.robots, seed=cfg.seed)
+    mode = "one process" if cfg.single_process else "one process per node"
+    print(format_table(metrics, title=f"ROS 2 run ({mode}, domain {result.domain_id}, "
+                                      f"{result.wall_s:.1f} s)"))
+    if cfg.record is not None:
+        print(f"recorded {cfg.record}")
+    if results_path is not None:
+        write_results(results_path, cfg, result)
+        print(f"wrote {results_path}")
+    for failure in result.failures:
+        print(f"FAILED: {failure}")
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.train:
+        raise CommandError("--train (the trainer node) is not implemented yet (issue 5)")
+    result = launch_and_report(config_from_args(args), args.results)
+    return result.exit_code

@@ -1,0 +1,361 @@
+"""The launcher: starts the simulator, one node per robot and the recorder on an isolated ROS
+domain, watches them, shows progress and stops everything at the end.
+
+Process mode (default): every node is its own Python process (`hrmr_nodes.node_main`), with
+its parameters as ROS parameters.  Single-process mode: all nodes share one executor in this
+process (for many robots on a small machine).  Either way the simulator's episodes are the
+seeded episodes of `hrmr eval`, and the launcher reads every `EpisodeResult` over DDS.
+
+A robot process that dies does not stop the run (the simulator holds that robot still after
+its step deadline); the launcher reports it and exits non-zero after the run.  Ctrl-C is
+forwarded to every child, which shuts down cleanly (the recorder closes its file).
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from hrmr_nodes.domains import pick_domain_id, ros_environment
+
+OUTCOME_NAMES = {0: "success", 1: "collision", 2: "timeout"}
+
+
+@dataclass
+class LaunchConfig:
+    """What `hrmr launch` starts.  Scenario values of -1 mean: the scenario's own."""
+
+    policy: Path
+    robots: int = 5
+    obstacles: int = -1
+    static_obstacles: int = -1
+    scenario: str = "square_crossing"
+    scenario_file: Path | None = None
+    episodes: int = 3
+    seed: int = 0
+    first_episode: int = 0
+    record: Path | None = None
+    single_process: bool = False
+    domain_id: int | None = None
+    params_file: Path | None = None
+    mode: str = "lockstep"
+    step_deadline: float = 2.0
+    hop_deadline: float = 0.2
+    stochastic: bool = False
+    timeout_s: float = 3600.0
+    quiet: bool = False
+
+    def simulator_parameters(self) -> dict:
+        return {
+            "scenario": self.scenario,
+            "scenario_file": str(self.scenario_file or ""),
+            "robots": self.robots,
+            "obstacles": self.obstacles,
+            "static_obstacles": self.static_obstacles,
+            "seed": self.seed,
+            "first_episode": self.first_episode,
+            "episodes": self.episodes,
+            "mode": self.mode,
+            "step_deadline": self.step_deadline,
+        }
+
+    def robot_parameters(self, robot_id: int, comm_range: float) -> dict:
+        return {
+            "robot_id": robot_id,
+            "policy": str(self.policy),
+            "deterministic": not self.stochastic,
+            "hop_deadline": self.hop_deadline,
+            "comm_range": comm_range,
+            "seed": self.seed,
+        }
+
+
+@dataclass
+class LaunchResult:
+    records: list[dict] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+    domain_id: int = 0
+    wall_s: float = 0.0
+    interrupted: bool = False
+    node_reports: list[str] = field(default_factory=list)
+
+    @property
+    def exit_code(self) -> int:
+        if self.interrupted:
+            return 130
+        return 1 if self.failures else 0
+
+
+def _ros_args(params: dict, namespace: str | None = None, params_file: Path | None = None):
+    args = ["--ros-args"]
+    if namespace:
+        args += ["-r", f"__ns:={namespace}"]
+    for name, value in params.items():
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        elif isinstance(value, str):
+            value = json.dumps(value)  # a YAML string, also when empty or numeric-looking
+        args += ["-p", f"{name}:={value}"]
+    if params_file is not None:
+        args += ["--params-file", str(params_file)]
+    return args
+
+
+def _episode_record(msg) -> dict:
+    """An EpisodeResult message as the record format of `sim_node.evaluate`."""
+    from hrmr_msgs_py.convert import from_msg
+
+    data = from_msg(msg)
+    return {
+        "episode_id": int(data["episode"]),
+        "outcome": OUTCOME_NAMES.get(int(data["outcome"]), "timeout"),
+        "steps": int(data["steps"]),
+        "episode_reward": float(data["mean_reward"]),
+        "arrival_time": [None if t < 0 else float(t) for t in data["arrival_times"]],
+        "extra_time": None if data["extra_time"] < 0 and int(data["outcome"]) != 0
+        else float(data["extra_time"]),
+    }
+
+
+class _ResultListener:
+    """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
+
+    def __init__(self, context, episodes: int, quiet: bool):
+        import rclpy
+        from hrmr_msgs.msg import EpisodeResult
+
+        from hrmr_msgs_py import topics
+        from hrmr_msgs_py.qos import CONTROL_QOS
+
+        self.node = rclpy.create_node("launcher", context=context)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.records: list[dict] = []
+        self.node.create_subscription(
+            EpisodeResult, topics.group_topic(topics.EPISODE_RESULT), self._on_result,
+            CONTROL_QOS,
+        )
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=episodes, desc="episodes", unit="ep", disable=quiet,
+                        dynamic_ncols=True)
+
+    def _on_result(self, msg) -> None:
+        record = _episode_record(msg)
+        if any(r["episode_id"] == record["episode_id"] for r in self.records):
+            return
+        self.records.append(record)
+        successes = sum(r["outcome"] == "success" for r in self.records)
+        self.bar.set_postfix(last=record["outcome"], success=f"{successes}/{len(self.records)}")
+        self.bar.update(1)
+        self.bar.write(f"episode {record['episode_id']}: {record['outcome']} in "
+                       f"{record['steps']} steps, reward {record['episode_reward']:.3f}")
+
+    def spin(self, seconds: float) -> None:
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def close(self) -> None:
+        self.bar.close()
+        self.node.destroy_node()
+
+
+def _comm_range(cfg: LaunchConfig) -> float:
+    from sim_node.ros_node import scenario_from_parameters
+
+    return float(scenario_from_parameters(cfg.simulator_parameters()).comm_range)
+
+
+def launch(cfg: LaunchConfig) -> LaunchResult:
+    """Run the whole system once; returns what happened (never raises for a failed node)."""
+    if not Path(cfg.policy).is_file():
+        raise FileNotFoundError(f"policy checkpoint {cfg.policy} does not exist")
+    from policies.controller import load_model
+
+    load_model(cfg.policy)  # a bad checkpoint fails here, once, with its own message
+    comm_range = _comm_range(cfg)  # a bad scenario fails here too
+    if cfg.single_process:
+        return _launch_single_process(cfg, comm_range)
+    return _launch_processes(cfg, comm_range)
+
+
+def _launch_processes(cfg: LaunchConfig, comm_range: float) -> LaunchResult:
+    import rclpy
+
+    domain_id = cfg.domain_id if cfg.domain_id is not None else pick_domain_id()
+    env = ros_environment(domain_id)
+    result = LaunchResult(domain_id=domain_id)
+    n = _robot_count(cfg)
+    python = [sys.executable, "-m"]
+    children: dict[str, subprocess.Popen] = {}
+    started = time.monotonic()
+
+    def start(name: str, argv: list[str]) -> None:
+        children[name] = subprocess.Popen(
+            python + argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        )
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    listener = _ResultListener(context, cfg.episodes, cfg.quiet)
+    try:
+        if cfg.record is not None:
+            start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record)])
+        for i in range(n):
+            start(f"robot_{i}", ["hrmr_nodes.node_main", "robot"] + _ros_args(
+                cfg.robot_parameters(i, comm_range), f"/robot_{i}", cfg.params_file))
+        start("simulator", ["hrmr_nodes.node_main", "simulator"] + _ros_args(
+            cfg.simulator_parameters(), None, cfg.params_file))
+        while True:
+            listener.spin(0.05)
+            for name, child in children.items():
+                code = child.poll()
+                if code is not None and code != 0 and not any(name in f for f in
+                                                                result.failures):
+                    result.failures.append(f"{name} exited with status {code}")
+                    listener.bar.write(f"launcher: {name} failed (exit {code}); "
+                                       "the run goes on without it")
+            sim_code = children["simulator"].poll()
+            if sim_code is not None:
+                end = time.monotonic() + 2.0  # results still in flight
+                while len(listener.records) < cfg.episodes and time.monotonic() < end:
+                    listener.spin(0.05)
+                break
+            if time.monotonic() - started > cfg.timeout_s:
+                result.failures.append(f"run exceeded its {cfg.timeout_s:.0f} s time limit")
+                break
+    except KeyboardInterrupt:
+        result.interrupted = True
+    finally:
+        result.node_reports = _stop_all(children, result)
+        result.records = sorted(listener.records, key=lambda r: r["episode_id"])
+        listener.close()
+        rclpy.shutdown(context=context)
+        result.wall_s = time.monotonic() - started
+    if len(result.records) < cfg.episodes and not result.interrupted:
+        result.failures.append(
+            f"only {len(result.records)} of {cfg.episodes} episode results arrived")
+    return result
+
+
+def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult) -> list[str]:
+    """SIGINT to every child still running (the simulator last, the recorder after the robots),
+    then wait; SIGKILL after 10 s.  Returns the children's closing report lines."""
+    order = [n for n in children if n.startswith("robot_")] + [
+        n for n in ("simulator", "recorder") if n in children]
+    for name in order:
+        if children[name].poll() is None:
+            children[name].send_signal(signal.SIGINT)
+    reports = []
+    for name in order:
+        child = children[name]
+        try:
+            out, _ = child.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            child.kill()
+            out, _ = child.communicate()
+            result.failures.append(f"{name} did not stop within 10 s and was killed")
+        lines = (out or "").splitlines()
+        reports += [line for line in lines if line.startswith((f"{name}:", "recorder:"))]
+        errors = [line for line in lines if "error" in line.lower() or "Traceback" in line]
+        if child.returncode not in (0, -signal.SIGINT) and errors:
+            reports.append(f"{name}: " + errors[-1])
+    return reports
+
+
+def _robot_count(cfg: LaunchConfig) -> int:
+    from sim_node.ros_node import scenario_from_parameters
+
+    return int(scenario_from_parameters(cfg.simulator_parameters()).num_robots)
+
+
+def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult:
+    import rclpy
+    import torch
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.recorder import RecorderNode
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+    from sim_node.ros_node import SimulatorNode
+
+    torch.set_num_threads(1)
+    domain_id = cfg.domain_id if cfg.domain_id is not None else pick_domain_id()
+    result = LaunchResult(domain_id=domain_id)
+    args = ["hrmr"] + (["--ros-args", "--params-file", str(cfg.params_file)]
+                       if cfg.params_file else [])
+    context = rclpy.Context()
+    rclpy.init(args=args, context=context, domain_id=domain_id)
+    started = time.monotonic()
+    model, _ = load_model(cfg.policy)
+    nodes = []
+    listener = _ResultListener(context, cfg.episodes, cfg.quiet)
+    try:
+        if cfg.record is not None:
+            nodes.append(RecorderNode(cfg.record, context=context))
+        sim = SimulatorNode(
+            [Parameter(k, value=v) for k, v in cfg.simulator_parameters().items()],
+            context=context,
+        )
+        for i in range(sim.config.num_robots):
+            params = cfg.robot_parameters(i, comm_range)
+            params.pop("robot_id")
+            nodes.append(RobotNode(
+                robot_id=i, model=model, context=context,
+                parameter_overrides=[Parameter(k, value=v) for k, v in params.items()],
+            ))
+        nodes.append(sim)
+        for node in nodes:
+            listener.executor.add_node(node)
+        while not sim.finished:
+            listener.spin(0.05)
+            if time.monotonic() - started > cfg.timeout_s:
+                result.failures.append(f"run exceeded its {cfg.timeout_s:.0f} s time limit")
+                break
+        end = time.monotonic() + 1.0
+        while len(listener.records) < cfg.episodes and time.monotonic() < end:
+            listener.spin(0.05)
+    except KeyboardInterrupt:
+        result.interrupted = True
+    finally:
+        from hrmr_nodes.node_main import report_line
+
+        result.node_reports = [line for node in nodes if (line := report_line(node))]
+        for node in nodes:
+            if hasattr(node, "close"):
+                node.close()
+            node.destroy_node()
+        result.records = sorted(listener.records, key=lambda r: r["episode_id"])
+        listener.close()
+        rclpy.shutdown(context=context)
+        result.wall_s = time.monotonic() - started
+    return result
+
+
+def metrics_of(records: list[dict]) -> dict:
+    from sim_node.evaluate import compute_metrics
+
+    return compute_metrics(records)
+
+
+def write_results(path: Path, cfg: LaunchConfig, result: LaunchResult) -> None:
+    """The run's metrics and records as JSON, written atomically."""
+    data = {
+        "metrics": metrics_of(result.records),
+        "records": result.records,
+        "failures": result.failures,
+        "domain_id": result.domain_id,
+        "wall_s": round(result.wall_s, 3),
+        "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=lambda o: o.item()
+                              if isinstance(o, np.generic) else str(o)) + "\n")
+    tmp.replace(path)
