@@ -5,7 +5,9 @@
 - lockstep control (observations, commands): reliable and shallow: the simulator waits for
   them, a loss costs a deadline;
 - experience and policy updates: reliable; policy updates also transient-local so that a robot
-  that starts late still gets the current weights.
+  that starts late still gets the current weights;
+- episode results: reliable and transient-local, so a late reader (launcher, recorder) still
+  gets every result of the run.
 """
 
 from __future__ import annotations
@@ -40,6 +42,12 @@ EXPERIENCE_QOS = QoSProfile(
     depth=1000,
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.VOLATILE,
+)
+RESULT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 POLICY_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,

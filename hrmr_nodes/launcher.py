@@ -64,6 +64,7 @@ class LaunchConfig:
             "episodes": self.episodes,
             "mode": self.mode,
             "step_deadline": self.step_deadline,
+            "wait_for_recorder": self.record is not None,
         }
 
     def robot_parameters(self, robot_id: int, comm_range: float) -> dict:
@@ -132,7 +133,7 @@ class _ResultListener:
         from hrmr_msgs.msg import EpisodeResult
 
         from hrmr_msgs_py import topics
-        from hrmr_msgs_py.qos import CONTROL_QOS
+        from hrmr_msgs_py.qos import RESULT_QOS
 
         self.node = rclpy.create_node("launcher", context=context)
         self.executor = rclpy.executors.SingleThreadedExecutor(context=context)
@@ -140,7 +141,7 @@ class _ResultListener:
         self.records: list[dict] = []
         self.node.create_subscription(
             EpisodeResult, topics.group_topic(topics.EPISODE_RESULT), self._on_result,
-            CONTROL_QOS,
+            RESULT_QOS,
         )
         from tqdm import tqdm
 

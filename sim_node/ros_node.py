@@ -28,7 +28,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 
 from hrmr_msgs_py import topics
 from hrmr_msgs_py.convert import MessageError, from_msg, stamp_ns_from_seconds, to_msg
-from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, STATE_QOS
+from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, RESULT_QOS, STATE_QOS
 from sim_node.config import ConfigError, ScenarioConfig
 from sim_node.env import BatchedNavEnv
 from sim_node.markers import world_markers
@@ -54,6 +54,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "rate": (4.0, "realtime: steps per wall second"),
     "startup_timeout": (30.0, "wall seconds to wait for every robot node before starting"),
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
+    "wait_for_recorder": (False, "start only once a recorder subscribes to every topic"),
 }
 
 
@@ -95,7 +96,7 @@ class SimulatorNode(Node):
         )
         self.pub_markers = self._marker_publisher(group)
         self.pub_result = self.create_publisher(
-            EpisodeResult, topics.group_topic(topics.EPISODE_RESULT, group), CONTROL_QOS
+            EpisodeResult, topics.group_topic(topics.EPISODE_RESULT, group), RESULT_QOS
         )
         self.pub_obs = [
             self.create_publisher(
@@ -156,9 +157,13 @@ class SimulatorNode(Node):
             self._advance()
 
     def _robots_connected(self) -> bool:
-        return all(p.get_subscription_count() > 0 for p in self.pub_obs) and all(
-            self.count_publishers(s.topic_name) > 0 for s in self.subs
-        )
+        readers = 2 if self.params["wait_for_recorder"] else 1  # the robot (+ the recorder)
+        recorded = not self.params["wait_for_recorder"] or all(
+            p.get_subscription_count() > 0 for p in (self.pub_world, self.pub_markers,
+                                                     self.pub_clock, self.pub_result))
+        observed = all(p.get_subscription_count() >= readers for p in self.pub_obs)
+        commanded = all(self.count_publishers(s.topic_name) > 0 for s in self.subs)
+        return recorded and observed and commanded
 
     def _start_episode(self) -> None:
         episode_id = int(self.params["first_episode"]) + self._episode_index
@@ -215,7 +220,12 @@ class SimulatorNode(Node):
             walls = self.stats.step_wall_s[-20:]
             self.get_logger().debug(f"step wall time mean {1e3 * np.mean(walls):.1f} ms")
         if result.episode_done[0]:
-            self.frames.append(self._frame())
+            final = self._frame()
+            self.frames.append(final)
+            episode, step = self._current_key()
+            stamp_ns = stamp_ns_from_seconds(float(final["time"]))
+            self.pub_world.publish(to_msg(WorldState, world_state_data(
+                final, self.config, episode, step, stamp_ns)))
             self._finish_episode(result)
         else:
             self._publish_step()
@@ -262,7 +272,8 @@ class SimulatorNode(Node):
         clock.clock.sec, clock.clock.nanosec = divmod(stamp_ns, 1_000_000_000)
         self.pub_clock.publish(clock)
         episode, step = self._current_key()
-        self.pub_world.publish(to_msg(WorldState, world_state_data(frame, episode, step, stamp_ns)))
+        self.pub_world.publish(
+            to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns)))
         self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
         observations = observation_data(frame, self.config, episode, step, stamp_ns)
         self._expected = set(observations)
@@ -307,7 +318,9 @@ def _robot_state_matrix(frame: dict) -> np.ndarray:
     ])
 
 
-def world_state_data(frame: dict, episode: int, step: int, stamp_ns: int) -> dict:
+def world_state_data(
+    frame: dict, config: ScenarioConfig, episode: int, step: int, stamp_ns: int
+) -> dict:
     """WorldState plain data of one env's world-state frame."""
     n_moving = int(frame["num_moving_obstacles"])
     n_obstacles = len(frame["obstacle_radius"])
@@ -315,6 +328,8 @@ def world_state_data(frame: dict, episode: int, step: int, stamp_ns: int) -> dic
         "stamp_ns": stamp_ns,
         "episode": episode,
         "step": step,
+        "arena_size": config.arena_size,
+        "dt": config.dt,
         "robot_ids": np.arange(len(frame["robot_pos"])),
         "robot_states": _robot_state_matrix(frame),
         "robot_claimed_target": frame["robot_claim"],

@@ -4,6 +4,8 @@
 std_msgs/Header header          # stamp = simulation time; frame_id = "world"
 uint32 episode                  # episode counter, from 0
 uint32 step                     # step within the episode, from 0
+float64 arena_size              # side of the square arena centred at the origin [m]
+float64 dt                      # simulation time step [s]
 
 uint32[] robot_ids              # length N
 float64[] robot_states          # N x 6, rows [px, py, vx, vy, heading, radius]
