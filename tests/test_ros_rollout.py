@@ -1,0 +1,74 @@
+"""The ROS runtime computes exactly what the in-process core and policy compute.
+
+Same seed, same checkpoint, deterministic actions: the robots' trajectories recorded from
+real nodes over DDS (one process per node) equal the batched in-process rollout, and the
+episode outcomes match.  This is what makes `hrmr eval` numbers valid for the ROS product.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from hrmr_nodes.bag_episodes import episodes_from_bag
+from hrmr_nodes.launcher import LaunchConfig, launch
+from policies.checkpoint import save_checkpoint
+from policies.config import ModelConfig, to_dict
+from policies.controller import load_controller
+from policies.model import HRMRNavi
+from sim_node.config import ScenarioConfig
+from sim_node.env import BatchedNavEnv
+
+pytestmark = pytest.mark.slow
+SEED, EPISODES, ROBOTS = 3, 2, 3
+
+
+def write_policy(path: Path, seed: int = 0, **model) -> Path:
+    """A randomly initialised but real HRMR-Navi checkpoint (what `hrmr train` would load)."""
+    torch.manual_seed(seed)
+    config = ModelConfig(**model)
+    save_checkpoint(path, {
+        "model": HRMRNavi(config).state_dict(), "model_config": to_dict(config),
+        "meppo_config": {}, "run_config": {}, "scenario": {}, "counters": {},
+    })
+    return path
+
+
+def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int):
+    controller = load_controller(policy, deterministic=True)
+    env = BatchedNavEnv(config, num_envs=1, seed=SEED, auto_reset=False)
+    obs = env.reset(episode_ids=np.array([episode]))
+    controller.reset(env)
+    positions = [env.pos[0].copy()]
+    while True:
+        result = env.step(*controller.act(env, obs))
+        obs = result.obs
+        positions.append(env.pos[0].copy())
+        if result.episode_done[0]:
+            return np.stack(positions), result.records()[0]
+
+
+@pytest.mark.parametrize("single_process", [False, True], ids=["processes", "one-process"])
+def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_process: bool):
+    policy = write_policy(tmp_path / "policy.pt", hidden=32)
+    bag = tmp_path / "run.mcap"
+    result = launch(LaunchConfig(
+        policy=policy, robots=ROBOTS, episodes=EPISODES, seed=SEED, record=bag,
+        domain_id=ros_domain, single_process=single_process, quiet=True, timeout_s=240,
+    ))
+    assert result.exit_code == 0, result.failures
+    recorded = {e["episode_id"]: e["trajectory"] for e in episodes_from_bag(bag)}
+    config = ScenarioConfig.builtin("square_crossing").replace(num_robots=ROBOTS)
+    assert sorted(recorded) == list(range(EPISODES))
+    for record in result.records:
+        k = record["episode_id"]
+        expected_pos, expected = in_process_rollout(policy, config, k)
+        got = np.asarray(recorded[k]["robot_pos"])
+        assert got.shape == expected_pos.shape, f"episode {k}: step counts differ"
+        np.testing.assert_allclose(got, expected_pos, atol=1e-6, err_msg=f"episode {k}")
+        assert record["outcome"] == expected["outcome"]
+        assert record["steps"] == expected["steps"]
+        assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)
