@@ -14,12 +14,11 @@ POLICY_UPDATE = "/policy_update"  # hrmr_msgs/PolicyUpdate: trainer -> every rob
 WORLD_STATE = "world_state"  # hrmr_msgs/WorldState, simulator -> recorder, trainer
 EPISODE_RESULT = "episode_result"  # hrmr_msgs/EpisodeResult, simulator -> launcher, recorder
 MARKERS = "markers"  # visualization_msgs/MarkerArray, simulator -> Foxglove
-COMM = "comm"  # hrmr_msgs/CommMessage: the shared radio channel every robot of a group hears
+COMM = "comm"  # hrmr_msgs/CommMessage: the shared radio channel; receivers filter by range
 
 # Topics of one robot (relative to its namespace).
 OBSERVATION = "observation"  # hrmr_msgs/Observation, simulator -> robot
 COMMAND = "command"  # hrmr_msgs/RobotCommand, robot -> simulator
-COMM_OUT = "comm_out"  # hrmr_msgs/CommMessage, robot -> its neighbours (its own transmissions)
 TRANSITION = "transition"  # hrmr_msgs/Transition, robot -> trainer (training mode)
 
 
@@ -41,7 +40,7 @@ def robot_namespace(robot_id: int, env: int | None = None) -> str:
 
 def robot_topic(robot_id: int, name: str, env: int | None = None) -> str:
     """Absolute name of one of a robot's topics, e.g. robot_topic(3, OBSERVATION)."""
-    if name not in (OBSERVATION, COMMAND, COMM_OUT, TRANSITION):
+    if name not in (OBSERVATION, COMMAND, TRANSITION):
         raise ValueError(f"{name!r} is not a per-robot topic")
     return f"{robot_namespace(robot_id, env)}/{name}"
 

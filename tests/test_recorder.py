@@ -28,7 +28,7 @@ def _publish_until_recorded(context, recorder, count: int) -> list:
     node = rclpy.create_node("recorder_test_publisher", context=context)
     rng = np.random.default_rng(5)
     Comm, Obs = message_class("CommMessage"), message_class("Observation")
-    comm_pub = node.create_publisher(Comm, "/robot_0/comm_out", COMM_QOS)
+    comm_pub = node.create_publisher(Comm, "/comm", COMM_QOS)
     obs_pub = node.create_publisher(Obs, "/robot_0/observation", CONTROL_QOS)
     deadline = time.monotonic() + 20
     while comm_pub.get_subscription_count() == 0 or obs_pub.get_subscription_count() == 0:
@@ -74,14 +74,14 @@ def test_recorder_writes_decodable_bag(tmp_path: Path, ros_domain: int) -> None:
         schemas = {s.name: s.encoding for s in summary.schemas.values()}
         assert schemas["hrmr_msgs/msg/Observation"] == "ros2msg"
         channels = {c.topic: c for c in summary.channels.values()}
-        assert channels["/robot_0/comm_out"].message_encoding == "cdr"
+        assert channels["/comm"].message_encoding == "cdr"
         assert "reliability: 1" in channels["/robot_0/observation"].metadata["offered_qos_profiles"]
-        steps = {"/robot_0/observation": [], "/robot_0/comm_out": []}
+        steps = {"/robot_0/observation": [], "/comm": []}
         for _, channel, _, decoded in reader.iter_decoded_messages():
             if channel.topic in steps:
                 steps[channel.topic].append(decoded.step)
     assert steps["/robot_0/observation"] == sent  # reliable: every one, in order
-    assert len(steps["/robot_0/comm_out"]) >= 0.9 * len(sent)  # best effort
+    assert len(steps["/comm"]) >= 0.9 * len(sent)  # best effort
     from rosbags.highlevel import AnyReader  # an independent reader of ROS 2 bags
 
     with AnyReader([path]) as bag:
