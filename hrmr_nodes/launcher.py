@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from rclpy.executors import ExternalShutdownException
 
 from hrmr_nodes.domains import pick_domain_id, ros_environment
 
@@ -231,13 +232,13 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float) -> LaunchResult:
             if time.monotonic() - started > cfg.timeout_s:
                 result.failures.append(f"run exceeded its {cfg.timeout_s:.0f} s time limit")
                 break
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: rclpy may see it first
         result.interrupted = True
     finally:
         result.node_reports = _stop_all(children, result)
         result.records = sorted(listener.records, key=lambda r: r["episode_id"])
         listener.close()
-        rclpy.shutdown(context=context)
+        rclpy.try_shutdown(context=context)
         result.wall_s = time.monotonic() - started
     if len(result.records) < cfg.episodes and not result.interrupted:
         result.failures.append(
@@ -322,7 +323,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         end = time.monotonic() + 1.0
         while len(listener.records) < cfg.episodes and time.monotonic() < end:
             listener.spin(0.05)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: rclpy may see it first
         result.interrupted = True
     finally:
         from hrmr_nodes.node_main import report_line
@@ -334,7 +335,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
             node.destroy_node()
         result.records = sorted(listener.records, key=lambda r: r["episode_id"])
         listener.close()
-        rclpy.shutdown(context=context)
+        rclpy.try_shutdown(context=context)
         result.wall_s = time.monotonic() - started
     return result
 
