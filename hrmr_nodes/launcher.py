@@ -52,6 +52,10 @@ class LaunchConfig:
     stochastic: bool = False
     timeout_s: float = 3600.0
     quiet: bool = False
+    train: bool = False
+    steps_per_update: int = 64
+    train_output: Path = Path("runs/ros_train.pt")
+    policy_version: int = -1  # training: version of `policy` (-1: its update counter)
 
     def simulator_parameters(self) -> dict:
         return {
@@ -66,16 +70,27 @@ class LaunchConfig:
             "mode": self.mode,
             "step_deadline": self.step_deadline,
             "wait_for_recorder": self.record is not None,
+            "train": self.train,
         }
 
     def robot_parameters(self, robot_id: int, comm_range: float) -> dict:
         return {
             "robot_id": robot_id,
             "policy": str(self.policy),
-            "deterministic": not self.stochastic,
+            "deterministic": not (self.stochastic or self.train),
             "hop_deadline": self.hop_deadline,
             "comm_range": comm_range,
             "seed": self.seed,
+            "train": self.train,
+            "policy_version": self.policy_version,
+        }
+
+    def trainer_parameters(self, robots: int) -> dict:
+        return {
+            "policy": str(self.policy),
+            "output": str(self.train_output),
+            "steps_per_update": self.steps_per_update,
+            "robots": robots,
         }
 
 
@@ -209,6 +224,8 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float) -> LaunchResult:
     try:
         if cfg.record is not None:
             start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record)])
+        if cfg.train:
+            _start_trainer_process(cfg, n, start, children, listener, result)
         for i in range(n):
             start(f"robot_{i}", ["hrmr_nodes.node_main", "robot"] + _ros_args(
                 cfg.robot_parameters(i, comm_range), f"/robot_{i}", cfg.params_file))
@@ -250,7 +267,7 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult) -> li
     """SIGINT to every child still running (the simulator last, the recorder after the robots),
     then wait; SIGKILL after 10 s.  Returns the children's closing report lines."""
     order = [n for n in children if n.startswith("robot_")] + [
-        n for n in ("simulator", "recorder") if n in children]
+        n for n in ("trainer", "simulator", "recorder") if n in children]
     for name in order:
         if children[name].poll() is None:
             children[name].send_signal(signal.SIGINT)
@@ -269,6 +286,21 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult) -> li
         if child.returncode not in (0, -signal.SIGINT) and errors:
             reports.append(f"{name}: " + errors[-1])
     return reports
+
+
+def _start_trainer_process(cfg, n, start, children, listener, result) -> None:
+    """Training: the trainer process first, and its subscriptions discovered (it announces
+    itself with its PolicyUpdate publisher) before any robot can publish a transition."""
+    from hrmr_msgs_py import topics
+
+    start("trainer", ["hrmr_nodes.trainer_node"] + _ros_args(cfg.trainer_parameters(n), None,
+                                                              cfg.params_file))
+    deadline = time.monotonic() + 60.0
+    while listener.node.count_publishers(topics.POLICY_UPDATE) == 0:
+        if children["trainer"].poll() is not None or time.monotonic() > deadline:
+            result.failures.append("trainer did not come up")
+            return
+        listener.spin(0.05)
 
 
 def _robot_count(cfg: LaunchConfig) -> int:
@@ -295,7 +327,11 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
     context = rclpy.Context()
     rclpy.init(args=args, context=context, domain_id=domain_id)
     started = time.monotonic()
-    model, _ = load_model(cfg.policy)
+    model, checkpoint = load_model(cfg.policy)
+    if cfg.train and cfg.policy_version < 0:
+        from dataclasses import replace
+
+        cfg = replace(cfg, policy_version=int(checkpoint["counters"]["update"]))
     nodes = []
     listener = _ResultListener(context, cfg.episodes, cfg.quiet)
     try:
@@ -305,6 +341,12 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
             [Parameter(k, value=v) for k, v in cfg.simulator_parameters().items()],
             context=context,
         )
+        if cfg.train:
+            from hrmr_nodes.trainer_node import TrainerNode
+
+            nodes.append(TrainerNode([Parameter(k, value=v) for k, v in
+                                      cfg.trainer_parameters(sim.config.num_robots).items()],
+                                     context=context))
         for i in range(sim.config.num_robots):
             params = cfg.robot_parameters(i, comm_range)
             params.pop("robot_id")
@@ -323,12 +365,18 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         end = time.monotonic() + 1.0
         while len(listener.records) < cfg.episodes and time.monotonic() < end:
             listener.spin(0.05)
+        if cfg.train:  # the last transitions (terminal observations) reach the trainer
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                listener.spin(0.05)
     except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: rclpy may see it first
         result.interrupted = True
     finally:
         from hrmr_nodes.node_main import report_line
 
         result.node_reports = [line for node in nodes if (line := report_line(node))]
+        result.node_reports += [node.summary_line() for node in nodes
+                                if hasattr(node, "summary_line")]
         for node in nodes:
             if hasattr(node, "close"):
                 node.close()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -50,6 +51,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
     "seed": (0, "seed of the action sampler (stochastic mode)"),
     "future_steps_kept": (2, "how many steps ahead early messages are kept for"),
+    "train": (False, "training mode: sample actions, publish Transitions, load PolicyUpdates"),
+    "policy_version": (-1, "version of the initial policy (-1: the checkpoint's update count)"),
 }
 _RANGE_SLACK = 1e-9  # m: the simulator's own `<= comm_range` test, with float rounding
 
@@ -85,11 +88,12 @@ class RobotNode(Node):
         self.hop_deadline = float(self.get_parameter("hop_deadline").value)
         self.comm_range = float(self.get_parameter("comm_range").value)
         self.future_steps = int(self.get_parameter("future_steps_kept").value)
+        checkpoint = None
         if model is None:
             policy = str(self.get_parameter("policy").value)
             if not policy:
                 raise ValueError("policy: a checkpoint path is required")
-            model, _ = load_model(policy)
+            model, checkpoint = load_model(policy)
         self.model = model.eval()
         self.hops = int(self.model.config.hops)
         self.dim = int(self.model.config.hidden)
@@ -125,6 +129,9 @@ class RobotNode(Node):
             self.hop_deadline, self._on_hop_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
         self._hop_timer.cancel()
+        self.train = bool(self.get_parameter("train").value)
+        if self.train:
+            self._init_training(checkpoint, group_arg)
 
     # ---- observation -> local encoding -------------------------------------------------------
     def _on_observation(self, msg: Observation) -> None:
@@ -139,6 +146,8 @@ class RobotNode(Node):
         key = (int(data["episode"]), int(data["step"]))
         if self._key is not None and key <= self._key:
             self._drop("stale observation")
+            return
+        if (self.train or data["terminal"]) and not self._training_observation(data, key):
             return
         if self._waiting:
             self.get_logger().warning(
@@ -257,6 +266,96 @@ class RobotNode(Node):
         }))
         self.stats.steps += 1
         self.stats.decision_wall_s.append(time.perf_counter() - self._decision_started)
+        if self.train:
+            self._remember_action(out, speed, turn)
+
+    # ---- training mode (issue 5 item 3): transitions out, policy updates in ------------------
+    def _init_training(self, checkpoint: dict | None, group) -> None:
+        from hrmr_msgs.msg import PolicyUpdate, Transition
+
+        from hrmr_msgs_py.qos import EXPERIENCE_QOS, POLICY_QOS
+
+        self.deterministic = False  # on-policy samples
+        version = int(self.get_parameter("policy_version").value)
+        if version < 0:
+            version = int(checkpoint["counters"]["update"]) if checkpoint else 0
+        self.training = RobotTrainingStats(version=version)
+        self._pending: dict | None = None  # the acted step whose outcome is not known yet
+        self._next_policy: tuple | None = None  # (model, version, sha256) verified, not live
+        self.pub_transition = self.create_publisher(
+            Transition, topics.robot_topic(self.robot_id, topics.TRANSITION, group),
+            EXPERIENCE_QOS,
+        )
+        self.create_subscription(PolicyUpdate, topics.POLICY_UPDATE, self._on_policy_update,
+                                 POLICY_QOS)
+
+    def _training_observation(self, data: dict, key: tuple[int, int]) -> bool:
+        """Between two steps: go live with a verified new policy, close the previous step's
+        transition with the outcome this observation carries.  False: terminal, do not act."""
+        if self.train:
+            if self._next_policy is not None:
+                self.model, version, sha = self._next_policy
+                self._next_policy = None
+                self.training.version = version
+                self.training.updates_loaded += 1
+                self.get_logger().info(f"policy version {version} live (sha256 {sha[:12]})")
+            pending, self._pending = self._pending, None
+            if pending is not None:
+                if key == (pending["key"][0], pending["key"][1] + 1):
+                    self._publish_transition(pending, data)
+                else:
+                    self.training.transitions_lost += 1
+                    self._drop("transition without outcome (next observation missed)")
+        if not data["terminal"]:
+            return True
+        if self._waiting:
+            self._hop_timer.cancel()
+            self._waiting = False
+        self._key = key
+        if self.train:  # the scene after the last step: the trainer bootstraps from it
+            self._publish_transition({"data": data, "raw": np.zeros(2, np.float32),
+                                      "speed": 0.0, "turn": 0.0, "target": -1,
+                                      "log_prob": 0.0, "entropy": 0.0, "value": 0.0,
+                                      "version": self.training.version}, data)
+        return False
+
+    def _remember_action(self, out, speed, turn) -> None:
+        self._pending = {
+            "key": self._key, "data": self._obs, "raw": out.raw.numpy().astype(np.float32),
+            "speed": float(np.float32(speed.item())), "turn": float(np.float32(turn.item())),
+            "target": int(out.target.item()), "log_prob": float(out.log_prob.item()),
+            "entropy": float(out.entropy.item()), "value": float(out.value.item()),
+            "version": self.training.version,
+        }
+
+    def _publish_transition(self, step: dict, outcome: dict) -> None:
+        from hrmr_msgs.msg import Transition
+
+        self.pub_transition.publish(to_msg(Transition, {
+            "stamp_ns": step["data"]["stamp_ns"], "robot_id": self.robot_id,
+            "policy_version": step["version"], "observation": step["data"],
+            "raw_action": step["raw"], "speed": step["speed"], "heading_change": step["turn"],
+            "target_index": step["target"], "log_prob": step["log_prob"],
+            "entropy": step["entropy"], "value": step["value"],
+            "reward": float(outcome["reward"]), "done": bool(outcome["done"]),
+            "truncated": bool(outcome["truncated"]),
+        }))
+        self.training.transitions_published += 1
+
+    def _on_policy_update(self, msg) -> None:
+        """Verify sha256 over the checkpoint bytes, load with weights_only, keep it ready for
+        the next step.  A bad update is rejected (logged, counted); the current policy stays."""
+        version = int(msg.version)
+        if version <= self.training.version:
+            return  # the one we run (transient local replays it to late joiners)
+        try:
+            model = verified_policy(msg, self.dim, self.hops)
+        except PolicyUpdateError as err:
+            self.training.updates_rejected += 1
+            self.get_logger().error(f"rejected policy update v{version}: {err}; "
+                                    f"keeping version {self.training.version}")
+            return
+        self._next_policy = (model, version, str(msg.sha256))
 
     def _forget_before(self, key: tuple[int, int]) -> None:
         for stale in [k for k in self._inbox if k[:2] < key]:
@@ -269,6 +368,65 @@ class RobotNode(Node):
             self.get_logger().warning(
                 f"dropped {self.stats.dropped[why]} x {why}{detail}"
             )
+
+
+@dataclass
+class RobotTrainingStats:
+    version: int = 0
+    transitions_published: int = 0
+    transitions_lost: int = 0
+    updates_loaded: int = 0
+    updates_rejected: int = 0
+
+
+class PolicyUpdateError(ValueError):
+    """A PolicyUpdate that must not be loaded (says why)."""
+
+
+def policy_update_bytes(msg) -> bytes:
+    """The checkpoint bytes of a PolicyUpdate: inline, or read from its file:// URI."""
+    from urllib.parse import unquote, urlparse
+
+    if msg.uri:
+        url = urlparse(msg.uri)
+        if url.scheme != "file":
+            raise PolicyUpdateError(f"unsupported URI {msg.uri!r} (only file://)")
+        try:
+            return Path(unquote(url.path)).read_bytes()
+        except OSError as err:
+            raise PolicyUpdateError(f"cannot read {msg.uri}: {err}") from None
+    if not len(msg.checkpoint):
+        raise PolicyUpdateError("neither checkpoint bytes nor a URI")
+    return bytes(msg.checkpoint)
+
+
+def verified_policy(msg, hidden: int, hops: int):
+    """The model of a PolicyUpdate after its sha256 matched, loaded with weights_only=True
+    (`policies.checkpoint`) from a private copy of exactly the bytes that were hashed."""
+    import hashlib
+    import os
+    import tempfile
+
+    from policies.checkpoint import CheckpointError
+
+    blob = policy_update_bytes(msg)
+    digest = hashlib.sha256(blob).hexdigest()
+    if digest != str(msg.sha256).strip().lower():
+        raise PolicyUpdateError(f"sha256 mismatch (announced {str(msg.sha256)[:16]}..., "
+                                f"bytes hash to {digest[:16]}...)")
+    fd, tmp = tempfile.mkstemp(suffix=".pt", prefix="hrmr-policy-")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        model, _ = load_model(tmp)
+    except CheckpointError as err:
+        raise PolicyUpdateError(str(err).replace(tmp, "<update>")) from None
+    finally:
+        os.unlink(tmp)
+    if (model.config.hidden, model.config.hops) != (hidden, hops):
+        raise PolicyUpdateError(f"model shape changed (hidden {model.config.hidden}, hops "
+                                f"{model.config.hops}; running {hidden}, {hops})")
+    return model.eval()
 
 
 def local_observation(data: dict) -> TorchObs:

@@ -233,6 +233,20 @@ class Trainer:
             self._max_turn = scenario.max_turn
         return self._env
 
+    def apply_update(self, rollout: Rollout, env_steps: int) -> tuple[dict, float]:
+        """The learning step shared by `hrmr train` and the ROS trainer node: MEPPO/PPO2
+        update on `rollout`, the temperature step, counters.  Returns (loss parts, alpha)."""
+        cfg = self.meppo_config
+        alpha = math.exp(self.log_alpha)
+        parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator)
+        if cfg.auto_alpha:
+            self.log_alpha = update_log_alpha(
+                self.log_alpha, parts["rollout_entropy"], cfg.target_entropy, cfg.alpha_lr
+            )
+        self.update_index += 1
+        self.global_step += int(env_steps)
+        return parts, alpha
+
     def train_update(self) -> dict:
         """One iteration: fresh episodes, rollout, update; returns the CSV row."""
         run, cfg = self.run_config, self.meppo_config
@@ -243,14 +257,7 @@ class Trainer:
         rollout, stats, _ = collect_rollout(
             env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma
         )
-        alpha = math.exp(self.log_alpha)
-        parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator)
-        if cfg.auto_alpha:
-            self.log_alpha = update_log_alpha(
-                self.log_alpha, parts["rollout_entropy"], cfg.target_entropy, cfg.alpha_lr
-            )
-        self.update_index += 1
-        self.global_step += run.batch_steps
+        parts, alpha = self.apply_update(rollout, run.batch_steps)
         elapsed = time.perf_counter() - start
         self.wall_s += elapsed
         row = {

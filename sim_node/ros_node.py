@@ -55,6 +55,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "startup_timeout": (30.0, "wall seconds to wait for every robot node before starting"),
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
     "wait_for_recorder": (False, "start only once a recorder subscribes to every topic"),
+    "train": (False, "training: after a robot's last step of an episode, send it a terminal "
+                     "observation that carries that step's reward (closes its transition)"),
 }
 
 
@@ -121,6 +123,7 @@ class SimulatorNode(Node):
         self._episode_index = 0
         self._expected: set[int] = set()
         self._commands: dict[int, tuple[float, float, int]] = {}
+        self._outcome: dict | None = None  # reward/done of the last step, for the observations
         self._step_started = 0.0
         # Event-driven: commands advance the step; timers only for start-up and deadlines.
         self._startup_timer = self.create_timer(0.05, self._try_start, clock=self.wall)
@@ -170,6 +173,8 @@ class SimulatorNode(Node):
         self.env.reset(episode_ids=np.array([episode_id]))
         self.frames = []
         self._phase = "running"
+        self._outcome = None
+        self._expected = set()
         self._publish_step()
 
     def _on_command(self, robot: int, msg: RobotCommand) -> None:
@@ -216,6 +221,8 @@ class SimulatorNode(Node):
         self.stats.step_wall_s.append(time.monotonic() - self._step_started)
         result = self.env.step(speed, turn, target)
         self.stats.steps += 1
+        self._outcome = {"reward": result.reward[0], "done": result.robot_done[0],
+                         "truncated": bool(result.truncated[0])}
         if self.stats.steps % 20 == 0:
             walls = self.stats.step_wall_s[-20:]
             self.get_logger().debug(f"step wall time mean {1e3 * np.mean(walls):.1f} ms")
@@ -226,6 +233,8 @@ class SimulatorNode(Node):
             stamp_ns = stamp_ns_from_seconds(float(final["time"]))
             self.pub_world.publish(to_msg(WorldState, world_state_data(
                 final, self.config, episode, step, stamp_ns)))
+            if self.params["train"]:
+                self._publish_terminal(sorted(self._expected))
             self._finish_episode(result)
         else:
             self._publish_step()
@@ -275,13 +284,30 @@ class SimulatorNode(Node):
         self.pub_world.publish(
             to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns)))
         self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
-        observations = observation_data(frame, self.config, episode, step, stamp_ns)
+        observations = observation_data(frame, self.config, episode, step, stamp_ns,
+                                        self._outcome)
+        if self.params["train"]:  # robots that left the arena (collided) get a terminal one
+            self._publish_terminal(sorted(self._expected - set(observations)), frame)
         self._expected = set(observations)
         self._commands = {}
         for robot, data in observations.items():
             self.pub_obs[robot].publish(to_msg(Observation, data))
         self._step_started = time.monotonic()
         self._step_timer.reset()
+
+
+    def _publish_terminal(self, robots: list[int], frame: dict | None = None) -> None:
+        """Training: the observation after a robot's last step of the episode, flagged terminal
+        (no command wanted); it carries that step's reward and done flags."""
+        if not robots:
+            return
+        frame = frame if frame is not None else self.frames[-1]
+        episode, step = self._current_key()
+        stamp_ns = stamp_ns_from_seconds(float(frame["time"]))
+        observations = observation_data(frame, self.config, episode, step, stamp_ns,
+                                        self._outcome, robots=robots)
+        for robot, data in observations.items():
+            self.pub_obs[robot].publish(to_msg(Observation, data))
 
 
 def scenario_from_parameters(p: dict) -> ScenarioConfig:
@@ -345,9 +371,14 @@ def world_state_data(
 
 
 def observation_data(
-    frame: dict, config: ScenarioConfig, episode: int, step: int, stamp_ns: int
+    frame: dict, config: ScenarioConfig, episode: int, step: int, stamp_ns: int,
+    outcome: dict | None = None, robots: list[int] | None = None,
 ) -> dict[int, dict]:
     """Observation plain data for every robot still in the arena (active or parked).
+
+    `outcome` (reward, done (N,), truncated) of the step that led here fills the training
+    fields (zeros when None: the first step).  `robots` given: terminal observations for
+    those robots instead (present or not), whose `present_ids` are those robots.
 
     A robot sees the robots still in the arena and the obstacles within the detection range
     (centre distance <= d_d, as the core's `build_local_observation`), every target, and the
@@ -364,7 +395,12 @@ def observation_data(
     )
     out: dict[int, dict] = {}
     ids = np.arange(len(pos))
-    for i in np.flatnonzero(present):
+    n = len(pos)
+    reward = np.zeros(n) if outcome is None else np.asarray(outcome["reward"], dtype=np.float64)
+    done = np.zeros(n, bool) if outcome is None else np.asarray(outcome["done"], dtype=bool)
+    truncated = False if outcome is None else bool(outcome["truncated"])
+    receivers = np.flatnonzero(present) if robots is None else np.asarray(robots, dtype=int)
+    for i in receivers:
         others = present & (ids != i)
         seen = others & (d_rr[i] <= config.detection_range)
         seen_obstacles = d_ro[i] <= config.detection_range
@@ -389,5 +425,10 @@ def observation_data(
             "target_positions": frame["targets"],
             "target_claimed_by": frame["target_claimed_by"],
             "comm_neighbor_ids": ids[others & (d_rr[i] <= config.comm_range)],
+            "reward": float(reward[i]),
+            "done": bool(done[i]),
+            "truncated": truncated,
+            "terminal": robots is not None,
+            "present_ids": receivers,
         }
     return out

@@ -60,7 +60,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_launch_arguments(parser)
     parser.add_argument("--train", action="store_true",
-                        help="training mode with the trainer node (not implemented yet)")
+                        help="distributed training: robots sample and publish Transitions, "
+                        "a trainer node runs MEPPO updates and publishes PolicyUpdates; "
+                        "--policy is the checkpoint to start from")
+    parser.add_argument("--steps-per-update", type=int, default=64,
+                        help="--train: complete steps (all robots of a step) per update (64)")
+    parser.add_argument("--train-output", type=Path, default=Path("runs/ros_train.pt"),
+                        help="--train: checkpoint written after every update "
+                        "(runs/ros_train.pt)")
     parser.set_defaults(handler=run)
 
 
@@ -92,7 +99,17 @@ def config_from_args(args: argparse.Namespace):
         single_process=args.single_process, domain_id=args.domain_id,
         params_file=args.params, mode=args.mode, step_deadline=args.step_deadline,
         hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.quiet,
+        **_train_options(args),
     )
+
+
+def _train_options(args: argparse.Namespace) -> dict:
+    if not getattr(args, "train", False):
+        return {}
+    if args.steps_per_update < 1:
+        raise CommandError("--steps-per-update must be >= 1")
+    return {"train": True, "steps_per_update": args.steps_per_update,
+            "train_output": args.train_output}
 
 
 def launch_and_report(cfg, results_path: Path | None):
@@ -122,7 +139,5 @@ def launch_and_report(cfg, results_path: Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.train:
-        raise CommandError("--train (the trainer node) is not implemented yet (issue 5)")
     result = launch_and_report(config_from_args(args), args.results)
     return result.exit_code

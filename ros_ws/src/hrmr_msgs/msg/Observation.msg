@@ -23,3 +23,13 @@ int32[] target_claimed_by       # length n_t: id of the robot that claimed each 
 
 uint32[] comm_neighbor_ids      # robots within communication range now (the radio's neighbour
                                 # table): whose CommMessages to wait for in each hop
+
+# Training (filled in every observation; robots in training mode read them): the outcome of
+# the ego robot's previous action, i.e. of the step (step - 1) -> step of this episode.
+float32 reward                  # extrinsic reward r_ex of that action (0 at step 0)
+bool done                       # the ego robot's return ended with it (arrived, collided, end)
+bool truncated                  # the episode ended at its step limit with it
+bool terminal                   # the episode is over for this robot: no command is wanted; the
+                                # observation only closes the previous transition (training)
+uint32[] present_ids            # every robot in the arena at this step (the trainer's scene);
+                                # for a terminal observation: the robots it goes to
