@@ -1,0 +1,157 @@
+"""Distributed training over real ROS 2 (Fast DDS): robots publish Transitions, the trainer node
+updates with the shared MEPPO code and publishes PolicyUpdates that the robots verify and load.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policies.config import MEPPOConfig, ModelConfig, RunConfig
+from policies.trainer import Trainer
+from sim_node.config import ScenarioConfig
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture
+def tiny_policy(tmp_path: Path) -> Path:
+    torch.set_num_threads(1)
+    scenario = ScenarioConfig.builtin("square_crossing").replace(
+        num_robots=2, num_targets=None, num_obstacles=0)
+    path = tmp_path / "init.pt"
+    Trainer(scenario, ModelConfig(hidden=32), MEPPOConfig(),
+            RunConfig(num_envs=1, steps_per_update=8)).save(path)
+    return path
+
+
+@pytest.fixture
+def short_episodes(tmp_path: Path) -> Path:
+    path = tmp_path / "short.yaml"
+    path.write_text("max_steps: 30\n")
+    return path
+
+
+def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes, tmp_path):
+    """1 simulator, 2 robot processes, trainer process: updates happen, robots switch to the
+    new version (their transitions carry it), and received = used + dropped + pending."""
+    from hrmr_nodes.launcher import LaunchConfig, launch
+    from hrmr_nodes.trainer_node import version_path
+    from policies.controller import load_model
+
+    out = tmp_path / "ros_train.pt"
+    cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
+                       scenario_file=short_episodes, episodes=2, train=True,
+                       steps_per_update=16, train_output=out, domain_id=ros_domain,
+                       quiet=True, timeout_s=90)
+    result = launch(cfg)
+    assert result.exit_code == 0, (result.failures, result.node_reports)
+    assert len(result.records) == 2
+    line = next(r for r in result.node_reports if r.startswith("trainer:"))
+    updates = int(re.search(r"trainer: (\d+) updates", line).group(1))
+    assert updates >= 1, line
+    assert "(adds up)" in line, line
+    received = int(re.search(r"received (\d+)", line).group(1))
+    used = int(re.search(r"used (\d+)", line).group(1))
+    dropped = int(re.search(r"dropped (\d+)", line).group(1))
+    pending = int(re.search(r"pending (\d+)", line).group(1))
+    assert received == used + dropped + pending and used > 0
+    # every transition was received: 2 robots x (2 episodes x 30 steps + 1 terminal each)
+    assert received == 2 * (2 * 30 + 2), line
+    by_version = eval(re.search(r"by policy version (\{[^}]*\})", line).group(1))
+    assert any(v >= 1 and n > 0 for v, n in by_version.items()), line  # robots switched
+    model, data = load_model(out)  # weights_only, the same format as `hrmr train`
+    assert data["counters"]["update"] == updates and model.config.hidden == 32
+    announced = version_path(out, updates)
+    assert hashlib.sha256(announced.read_bytes()).hexdigest() == hashlib.sha256(
+        out.read_bytes()).hexdigest()
+
+
+def test_bad_policy_updates_rejected_good_one_loaded(ros_domain, tiny_policy, short_episodes,
+                                                     tmp_path):
+    """A wrong-sha256 update and a corrupt checkpoint are rejected (robots keep acting with
+    their policy); a good inline one goes live; rewards in the transitions add up to the
+    episode's return."""
+    import rclpy
+    from hrmr_msgs.msg import EpisodeResult, PolicyUpdate, Transition
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.convert import from_msg, to_msg
+    from hrmr_msgs_py.qos import CONTROL_QOS, EXPERIENCE_QOS, POLICY_QOS
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+    from sim_node.ros_node import SimulatorNode
+
+    torch.set_num_threads(1)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    nodes = []
+    try:
+        sim = SimulatorNode([Parameter("robots", value=2), Parameter("obstacles", value=0),
+                             Parameter("static_obstacles", value=0),
+                             Parameter("scenario_file", value=str(short_episodes)),
+                             Parameter("train", value=True)], context=context)
+        robots = []
+        for i in range(2):
+            model, _ = load_model(tiny_policy)
+            robots.append(RobotNode(robot_id=i, model=model, context=context, parameter_overrides=[
+                Parameter("train", value=True), Parameter("comm_range", value=1.5)]))
+        probe = rclpy.create_node("probe", context=context)
+        nodes = [sim, *robots, probe]
+        transitions: list[dict] = []
+        results: list[dict] = []
+        for i in range(2):
+            probe.create_subscription(Transition, topics.robot_topic(i, topics.TRANSITION),
+                                      lambda m: transitions.append(from_msg(m)), EXPERIENCE_QOS)
+        probe.create_subscription(EpisodeResult, topics.group_topic(topics.EPISODE_RESULT),
+                                  lambda m: results.append(from_msg(m)), CONTROL_QOS)
+        pub = probe.create_publisher(PolicyUpdate, topics.POLICY_UPDATE, POLICY_QOS)
+        good = tiny_policy.read_bytes()
+        updates = [  # (at simulator step, message data)
+            (0, {"version": 5, "sha256": "0" * 64, "uri": tiny_policy.as_uri(),
+                 "checkpoint": np.zeros(0, np.uint8)}),
+            (6, {"version": 6, "sha256": hashlib.sha256(b"not a checkpoint").hexdigest(),
+                 "uri": "", "checkpoint": np.frombuffer(b"not a checkpoint", np.uint8)}),
+            (12, {"version": 7, "sha256": hashlib.sha256(good).hexdigest(), "uri": "",
+                  "checkpoint": np.frombuffer(good, np.uint8)}),
+        ]
+        executor = SingleThreadedExecutor(context=context)
+        for node in nodes:
+            executor.add_node(node)
+        deadline = time.monotonic() + 45
+        while not sim.finished and time.monotonic() < deadline:
+            if updates and sim.stats.steps >= updates[0][0]:
+                pub.publish(to_msg(PolicyUpdate, updates.pop(0)[1]))
+            executor.spin_once(timeout_sec=0.02)
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.02)
+        assert sim.finished, "the episode did not finish in time"
+        steps = sim.stats.steps
+        assert sim.stats.robots_held == 0  # the robots kept acting through the bad updates
+        for robot in robots:
+            assert robot.training.updates_rejected == 2
+            assert robot.training.updates_loaded == 1 and robot.training.version == 7
+            assert robot.stats.steps == steps
+        versions = {t["policy_version"] for t in transitions}
+        assert versions == {0, 7}, versions  # never 5 or 6
+        acted = [t for t in transitions if not t["observation"]["terminal"]]
+        assert len(acted) == 2 * steps and len(transitions) == 2 * (steps + 1)
+        # the simulator's reward of step t reaches transition t: the sums are the returns
+        assert len(results) == 1
+        total = sum(t["reward"] for t in acted)
+        assert total / 2 == pytest.approx(results[0]["mean_reward"], abs=1e-4)
+        last = [t for t in acted if t["observation"]["step"] == steps - 1]
+        assert all(t["done"] for t in last)
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.shutdown(context=context)
