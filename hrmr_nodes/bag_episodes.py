@@ -30,6 +30,7 @@ def episodes_from_bag(path: Path, topic: str = "/world_state") -> list[dict]:
         records.append({
             "episode_id": episode,
             "trajectory": {
+                "steps": [int(m.step) for m in steps],  # WorldState is best effort: gaps
                 "dt": float(first.dt),
                 "arena_size": float(first.arena_size),
                 "robot_radius": float(robots[0][0, 5]) if len(robots[0]) else 0.1,

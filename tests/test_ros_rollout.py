@@ -67,8 +67,9 @@ def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_p
         k = record["episode_id"]
         expected_pos, expected = in_process_rollout(policy, config, k)
         got = np.asarray(recorded[k]["robot_pos"])
-        assert got.shape == expected_pos.shape, f"episode {k}: step counts differ"
-        np.testing.assert_allclose(got, expected_pos, atol=1e-6, err_msg=f"episode {k}")
+        steps = recorded[k]["steps"]  # world states are best effort: a sample may be lost
+        assert len(steps) >= 0.9 * len(expected_pos) and steps[-1] == len(expected_pos) - 1
+        np.testing.assert_allclose(got, expected_pos[steps], atol=1e-6, err_msg=f"episode {k}")
         assert record["outcome"] == expected["outcome"]
         assert record["steps"] == expected["steps"]
         assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)

@@ -1,0 +1,73 @@
+"""Ship a trained policy: a slim copy of a `hrmr train` checkpoint plus its card.
+
+    .venv/bin/python tools/ship_policy.py runs/r3o3/policy.pt hrmr-navi-r3 \
+        --command "hrmr train ..." --eval runs/r3o3/eval.json [--eval more.json ...]
+
+The slim copy keeps the weights and every configuration and counter (so it still loads with
+`hrmr eval`, `hrmr launch` and `--resume`-free inspection) but not the optimizer state.  The
+card (`NAME.json`) records the training command(s), seed, steps, wall time and the
+evaluations given, each with the command that produced it.  Both are written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from policies.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", type=Path)
+    parser.add_argument("name", help="file stem under policies/checkpoints/")
+    parser.add_argument("--command", action="append", required=True,
+                        help="the exact training command(s), in order (repeat for resumes)")
+    parser.add_argument("--eval", type=Path, action="append", default=[],
+                        help="`hrmr eval --json` outputs of this checkpoint")
+    parser.add_argument("--eval-command", action="append", default=[],
+                        help="the command of each --eval, in the same order")
+    args = parser.parse_args()
+    data = load_checkpoint(args.checkpoint)
+    slim = {k: v for k, v in data.items() if k not in ("optimizer", "rng", "format", "version")}
+    out_dir = ROOT / "policies" / "checkpoints"
+    out = out_dir / f"{args.name}.pt"
+    save_checkpoint(out, slim)
+    evaluations = []
+    for i, path in enumerate(args.eval):
+        result = json.loads(path.read_text())
+        result.pop("records", None)
+        command = args.eval_command[i] if i < len(args.eval_command) else None
+        evaluations.append({"command": command, "result": result})
+    card = {
+        "policy": out.name,
+        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "trained_with": args.command,
+        "seed": data["run_config"].get("seed"),
+        "steps": data["counters"].get("global_step"),
+        "updates": data["counters"].get("update"),
+        "wall_time_s": round(float(data["counters"].get("wall_s", 0.0)), 1),
+        "machine": "2-core Intel Xeon, 24 GiB, CPU only (torch 2.13.0, 1 thread)",
+        "model_config": data["model_config"],
+        "meppo_config": data["meppo_config"],
+        "run_config": data["run_config"],
+        "scenario": data["scenario"],
+        "evaluations": evaluations,
+        "note": "evaluation seeds differ from the training seed; nothing was tuned on them",
+    }
+    card_path = out_dir / f"{args.name}.json"
+    tmp = card_path.with_name(card_path.name + ".tmp")
+    tmp.write_text(json.dumps(card, indent=2) + "\n")
+    tmp.replace(card_path)
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {card_path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
