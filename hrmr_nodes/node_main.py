@@ -74,8 +74,31 @@ def report_line(node) -> str | None:
         return (f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} "
                 f"messages used, {stats.messages_missing} missing at deadline, dropped "
                 f"{dict(stats.dropped)}")
-    return (f"simulator: {stats.steps} steps, {stats.robots_held} robot-steps held, "
-            f"commands dropped {stats.commands_dropped}")
+    return (f"simulator: {stats.steps} steps{_stepping(stats)}, {stats.robots_held} robot-steps "
+            f"held, commands dropped {stats.commands_dropped}{_window(stats)}")
+
+
+def _stepping(stats) -> str:
+    """' in 12.3 s (16.3 steps/s; observations -> commands p50 .. ms, p99 .. ms)'."""
+    started, finished = getattr(stats, "run_started", None), getattr(stats, "run_finished", None)
+    if started is None or not stats.step_wall_s:
+        return ""
+    import numpy as np
+
+    run_s = (finished if finished is not None else time.monotonic()) - started
+    p50, p99 = 1e3 * np.percentile(stats.step_wall_s, [50, 99])
+    rate = stats.steps / run_s if run_s > 0 else float("nan")
+    return (f" in {run_s:.3f} s ({rate:.2f} steps/s; observations -> commands p50 {p50:.2f} ms, "
+            f"p99 {p99:.2f} ms)")
+
+
+def _window(stats) -> str:
+    """The stepping window in time.monotonic() seconds (system-wide: `hrmr bench ros` reads
+    the CPU time of every process over it)."""
+    started, finished = getattr(stats, "run_started", None), getattr(stats, "run_finished", None)
+    if started is None or finished is None:
+        return ""
+    return f" [monotonic {started:.3f}..{finished:.3f}]"
 
 
 if __name__ == "__main__":

@@ -69,6 +69,8 @@ class SimulatorStats:
     commands_dropped: dict[str, int] = field(default_factory=dict)
     robots_held: int = 0
     step_wall_s: list[float] = field(default_factory=list)
+    run_started: float | None = None  # time.monotonic() of the first step's observations
+    run_finished: float | None = None  # time.monotonic() when the last episode ended
 
     def drop(self, why: str) -> None:
         self.commands_dropped[why] = self.commands_dropped.get(why, 0) + 1
@@ -173,6 +175,8 @@ class SimulatorNode(Node):
         self.env.reset(episode_ids=np.array([episode_id]))
         self.frames = []
         self._phase = "running"
+        if self.stats.run_started is None:
+            self.stats.run_started = time.monotonic()
         self._outcome = None
         self._expected = set()
         self._publish_step()
@@ -262,6 +266,7 @@ class SimulatorNode(Node):
         self._episode_index += 1
         if self._episode_index >= int(self.params["episodes"]):
             self.finished = True
+            self.stats.run_finished = time.monotonic()
             self._phase = "finished"
         else:
             self._start_episode()
