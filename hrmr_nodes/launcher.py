@@ -144,7 +144,7 @@ def _episode_record(msg) -> dict:
 class _ResultListener:
     """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
 
-    def __init__(self, context, episodes: int, quiet: bool):
+    def __init__(self, context, episodes: int, quiet: bool, events: bool = False):
         import rclpy
         from hrmr_msgs.msg import EpisodeResult
 
@@ -152,7 +152,8 @@ class _ResultListener:
         from hrmr_msgs_py.qos import RESULT_QOS
 
         self.node = rclpy.create_node("launcher", context=context)
-        self.executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        self.executor = _executor(context) if events else (
+            rclpy.executors.SingleThreadedExecutor(context=context))
         self.executor.add_node(self.node)
         self.records: list[dict] = []
         self.node.create_subscription(
@@ -183,6 +184,20 @@ class _ResultListener:
         self.node.destroy_node()
 
 
+def _executor(context):
+    """The executor of many nodes in one process: rclpy's EventsExecutor (C++ event queue) where
+    there is one.  The SingleThreadedExecutor rebuilds its wait set over every entity of every
+    node for each callback, which with 20 robot nodes cost more than the robots' own work and
+    made their messages miss the hop deadlines (`hrmr bench ros`)."""
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:  # an rclpy without it
+        import rclpy
+
+        return rclpy.executors.SingleThreadedExecutor(context=context)
+    return EventsExecutor(context=context)
+
+
 def _comm_range(cfg: LaunchConfig) -> float:
     from sim_node.ros_node import scenario_from_parameters
 
@@ -193,9 +208,13 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
     """Run the whole system once; returns what happened (never raises for a failed node)."""
     if not Path(cfg.policy).is_file():
         raise FileNotFoundError(f"policy checkpoint {cfg.policy} does not exist")
+    from policies.checkpoint import CheckpointError
     from policies.controller import load_model
 
-    load_model(cfg.policy)  # a bad checkpoint fails here, once, with its own message
+    try:
+        load_model(cfg.policy)  # a bad checkpoint fails here, once, naming the parameter
+    except CheckpointError as err:
+        raise CheckpointError(f"policy: {err}") from err
     comm_range = _comm_range(cfg)  # a bad scenario fails here too
     if cfg.single_process:
         return _launch_single_process(cfg, comm_range)
@@ -333,7 +352,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
 
         cfg = replace(cfg, policy_version=int(checkpoint["counters"]["update"]))
     nodes = []
-    listener = _ResultListener(context, cfg.episodes, cfg.quiet)
+    listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True)
     try:
         if cfg.record is not None:
             nodes.append(RecorderNode(cfg.record, context=context))

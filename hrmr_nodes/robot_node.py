@@ -180,6 +180,12 @@ class RobotNode(Node):
     def _on_comm(self, msg: CommMessage) -> None:
         if msg.sender_id == self.robot_id:
             return  # our own transmission on the shared channel
+        if (self._key is not None and (msg.episode, msg.step) == self._key
+                and msg.sender_id not in self._expected and 0 <= msg.hop < max(self.hops, 1)):
+            # From a robot outside this step's neighbour table: never used, so dropped before
+            # the conversion (with many robots, most of the shared channel's traffic).
+            self._drop("stale message" if msg.hop < self._hop else "sender not a neighbour")
+            return
         try:
             data = from_msg(msg)
         except MessageError as err:

@@ -288,7 +288,8 @@ class SimulatorNode(Node):
         episode, step = self._current_key()
         self.pub_world.publish(
             to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns)))
-        self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
+        if self.pub_markers.get_subscription_count():  # ~100 Marker objects: only for a reader
+            self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
         observations = observation_data(frame, self.config, episode, step, stamp_ns,
                                         self._outcome)
         if self.params["train"]:  # robots that left the arena (collided) get a terminal one
