@@ -1,0 +1,412 @@
+"""The runtime under bad input and failures: real rclpy nodes over Fast DDS, isolated domains.
+
+- a robot node drops and counts malformed, non-finite, wrong-step, wrong-hop, unknown-sender,
+  out-of-range and wrong-size CommMessages and never uses them (its command equals that of a
+  clean run, while different neighbour values do change it);
+- the simulator drops commands for the wrong step or robot and non-finite ones, and holds the
+  robot without a command still;
+- a robot process killed mid-episode: the others and the simulator finish the run, `hrmr
+  launch` exits non-zero after it;
+- bad parameters fail at start with one line naming the parameter, no traceback;
+- `hrmr launch --single-process` gives the episode outcomes of the process mode.
+"""
+
+from __future__ import annotations
+
+import array
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from policies.checkpoint import save_checkpoint
+from policies.config import ModelConfig, to_dict
+from policies.model import HRMRNavi
+
+HRMR = [sys.executable, "-m", "hrmr_nodes.cli"]
+HIDDEN = 32
+
+
+def write_policy(path: Path, seed: int = 0, **model) -> Path:
+    torch.manual_seed(seed)
+    config = ModelConfig(hidden=HIDDEN, **model)
+    save_checkpoint(path, {
+        "model": HRMRNavi(config).state_dict(), "model_config": to_dict(config),
+        "meppo_config": {}, "run_config": {}, "scenario": {}, "counters": {},
+    })
+    return path
+
+
+@pytest.fixture
+def ros_context(ros_domain: int):
+    import rclpy
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    yield context
+    rclpy.try_shutdown(context=context)
+
+
+def spin_until(executor, condition, timeout: float, what: str) -> None:
+    end = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        executor.spin_once(timeout_sec=0.02)
+
+
+def spin_for(executor, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.02)
+
+
+# ---- robot node: bad CommMessages ------------------------------------------------------------
+STEP = 5
+
+
+def _robot0_observation(step: int) -> dict:
+    """Robot 0's Observation data from a real frame; robots 1 and 2 in its neighbour table."""
+    from sim_node.config import ScenarioConfig
+    from sim_node.env import BatchedNavEnv
+    from sim_node.ros_node import observation_data
+
+    config = ScenarioConfig.builtin("square_crossing")
+    env = BatchedNavEnv(config, num_envs=1, seed=0, auto_reset=False)
+    env.reset(episode_ids=np.array([0]))
+    frame = {k: np.asarray(v)[0] if np.ndim(v) else v for k, v in env.world_state().items()}
+    data = observation_data(frame, config, 0, step, 1_250_000_000)[0]
+    data["comm_neighbor_ids"] = np.array([1, 2], dtype=np.uint32)
+    return data
+
+
+def _comm(sender: int, step: int, hop: int, position, values: np.ndarray):
+    from hrmr_msgs.msg import CommMessage
+
+    from hrmr_msgs_py.convert import to_msg
+
+    return to_msg(CommMessage, {
+        "stamp_ns": 0, "sender_id": sender, "episode": 0, "step": step, "hop": hop,
+        "sender_position": np.asarray(position, dtype=float),
+        "query": values[0], "key": values[1], "value": values[2],
+    })
+
+
+def _bad_messages(hop: int, near, far) -> list:
+    """One of each kind a robot must drop (robot 1 is a neighbour in range, 2 a neighbour out
+    of range, 9 unknown); values that would change the command if used."""
+    big = np.full((3, HIDDEN), 7.0, dtype=np.float32)
+    malformed = _comm(1, STEP, hop, near, big)
+    malformed.key = array.array("f", [1.0] * (HIDDEN // 2))  # Q/K/V lengths differ
+    nan = _comm(1, STEP, hop, near, big)
+    nan.query[3] = float("nan")
+    inf_position = _comm(1, STEP, hop, near, big)
+    inf_position.sender_position[0] = float("inf")
+    return [
+        malformed, nan, inf_position,
+        _comm(1, STEP - 1, hop, near, big),  # stale step
+        _comm(1, STEP + 10, hop, near, big),  # too far ahead
+        _comm(1, STEP, 7, near, big),  # hop out of range
+        _comm(9, STEP, hop, near, big),  # unknown sender
+        _comm(2, STEP, hop, far, big),  # neighbour, but its position is out of radio range
+        _comm(1, STEP, hop, near, np.full((3, HIDDEN // 2), 7.0, np.float32)),  # wrong size
+    ]
+
+
+EXPECTED_DROPS = {  # per run of 2 hops
+    "malformed message": 6, "stale message": 2, "message too far ahead": 2,
+    "hop out of range": 2, "sender not a neighbour": 2, "sender out of range": 2,
+    "wrong embedding size": 2,
+}
+
+
+def _decide(context, model, inject: bool, scale: float) -> tuple[tuple, dict, int, int]:
+    """One robot-0 decision over DDS with a scripted neighbour 1 (and injected junk)."""
+    import rclpy
+    from hrmr_msgs.msg import CommMessage, Observation, RobotCommand
+    from rclpy.parameter import Parameter
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.convert import from_msg, to_msg
+    from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+    from hrmr_nodes.robot_node import RobotNode
+
+    obs = _robot0_observation(STEP)
+    own = np.asarray(obs["ego"]["position"])
+    near, far = own + np.array([0.5, 0.0]), own + np.array([5.0, 0.0])
+    robot = RobotNode(robot_id=0, model=model, context=context, parameter_overrides=[
+        Parameter("hop_deadline", value=0.5), Parameter("comm_range", value=1.5)])
+    helper = rclpy.create_node("scripted_neighbours", context=context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=context)
+    executor.add_node(robot)
+    executor.add_node(helper)
+    commands: list[dict] = []
+    pub_obs = helper.create_publisher(Observation, topics.robot_topic(0, topics.OBSERVATION),
+                                      CONTROL_QOS)
+    pub_comm = helper.create_publisher(CommMessage, topics.group_topic(topics.COMM), COMM_QOS)
+
+    def on_comm(msg):
+        if msg.sender_id != 0:
+            return
+        if inject:
+            for bad in _bad_messages(msg.hop, near, far):
+                pub_comm.publish(bad)
+        values = scale * np.random.default_rng(100 + msg.hop).normal(
+            size=(3, HIDDEN)).astype(np.float32)
+        pub_comm.publish(_comm(1, STEP, msg.hop, near, values))
+
+    helper.create_subscription(CommMessage, topics.group_topic(topics.COMM), on_comm, COMM_QOS)
+    helper.create_subscription(RobotCommand, topics.robot_topic(0, topics.COMMAND),
+                               lambda m: commands.append(from_msg(m)), CONTROL_QOS)
+    try:
+        spin_until(executor, lambda: pub_obs.get_subscription_count() >= 1
+                   and pub_comm.get_subscription_count() >= 2
+                   and helper.count_publishers(topics.group_topic(topics.COMM)) >= 2
+                   and helper.count_publishers(topics.robot_topic(0, topics.COMMAND)) >= 1,
+                   20, "the robot node's endpoints")
+        spin_for(executor, 0.3)  # graph seen: let the matching finish on both sides
+        pub_obs.publish(to_msg(Observation, obs))
+        spin_until(executor, lambda: commands, 20, "the robot's command")
+        spin_until(executor, lambda: robot._hop_timer.is_canceled(), 2, "the hop timer")
+        command = commands[0]
+        assert (command["episode"], command["step"], command["robot_id"]) == (0, STEP, 0)
+        return ((command["speed"], command["heading_change"], command["target_index"]),
+                dict(robot.stats.dropped), robot.stats.messages_used,
+                robot.stats.messages_missing)
+    finally:
+        executor.shutdown(timeout_sec=1)
+        robot.destroy_node()
+        helper.destroy_node()
+
+
+def test_robot_drops_bad_comm_messages_and_never_uses_them(tmp_path, ros_context):
+    from policies.controller import load_model
+
+    model, _ = load_model(write_policy(tmp_path / "p.pt", hops=2))
+    clean, clean_drops, clean_used, clean_missing = _decide(ros_context, model, False, 1.0)
+    dirty, dirty_drops, dirty_used, dirty_missing = _decide(ros_context, model, True, 1.0)
+    other, _, _, _ = _decide(ros_context, model, False, 3.0)
+    assert clean_drops == {}
+    assert dirty_drops == EXPECTED_DROPS
+    assert clean_used == dirty_used == 2  # robot 1's message in each of the 2 hops
+    assert clean_missing == dirty_missing == 2  # robot 2 never had a usable message
+    assert dirty == clean  # bit for bit: none of the junk reached the policy
+    assert other != clean  # ... while the neighbour's values do matter
+
+
+# ---- simulator node: bad commands -------------------------------------------------------------
+def test_simulator_drops_bad_commands_and_holds_a_silent_robot(ros_context):
+    import rclpy
+    from hrmr_msgs.msg import Observation, RobotCommand
+    from rclpy.parameter import Parameter
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.convert import from_msg, to_msg
+    from hrmr_msgs_py.qos import CONTROL_QOS
+    from sim_node.ros_node import SimulatorNode
+
+    sim = SimulatorNode([Parameter("robots", value=2), Parameter("obstacles", value=0),
+                         Parameter("episodes", value=1), Parameter("step_deadline", value=0.5)],
+                        context=ros_context)
+    robots = rclpy.create_node("scripted_robots", context=ros_context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(sim)
+    executor.add_node(robots)
+    seen: list[dict] = []
+    pubs = [robots.create_publisher(RobotCommand, topics.robot_topic(i, topics.COMMAND),
+                                    CONTROL_QOS) for i in range(2)]
+
+    def command(robot_id, step, speed=0.2, episode=0):
+        return to_msg(RobotCommand, {"stamp_ns": 0, "robot_id": robot_id, "episode": episode,
+                                     "step": step, "speed": speed, "heading_change": 0.0,
+                                     "target_index": 0})
+
+    def on_obs(msg):
+        data = from_msg(msg)
+        seen.append(data)
+        if data["step"] != 0:
+            return
+        if data["ego"]["id"] == 0:  # robot 0 only sends junk: the simulator must hold it
+            nan = command(0, 0)
+            nan.speed = float("nan")
+            for bad in (command(1, 0), command(0, 7), command(0, 0, episode=5), nan):
+                pubs[0].publish(bad)
+        else:
+            pubs[1].publish(command(1, 0))
+
+    for i in range(2):
+        robots.create_subscription(Observation, topics.robot_topic(i, topics.OBSERVATION),
+                                   on_obs, CONTROL_QOS)
+    try:
+        spin_until(executor, lambda: any(d["step"] == 1 for d in seen), 30,
+                   "the simulator's second step")
+        assert sim.stats.commands_dropped == {"wrong robot": 1, "wrong step": 2, "malformed": 1}
+        assert sim.stats.robots_held == 1
+        assert sim.stats.step_wall_s[0] >= 0.45  # it waited for the deadline
+        before, after = sim.frames[0], sim.frames[1]
+        np.testing.assert_array_equal(after["robot_pos"][0], before["robot_pos"][0])
+        np.testing.assert_array_equal(after["robot_vel"][0], [0.0, 0.0])
+        assert np.linalg.norm(after["robot_pos"][1] - before["robot_pos"][1]) > 0.04
+    finally:
+        executor.shutdown(timeout_sec=1)
+        sim.destroy_node()
+        robots.destroy_node()
+
+
+# ---- processes ------------------------------------------------------------------------------
+def _scenario_file(path: Path, max_steps: int) -> Path:
+    """Small bodies in a roomy arena: random policies rarely collide, episodes last."""
+    path.write_text(
+        f"arena_size: 5.0\nmax_steps: {max_steps}\nrobot_radius: 0.01\nmin_separation: 0.2\n"
+        "obstacle_radius: {mean: 0.01, std: 0.0, low: 0.01, high: 0.01}\n")
+    return path
+
+
+def _descendants(pid: int) -> list[int]:
+    children: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            children.setdefault(int(stat[stat.rindex(")") + 2:].split()[1]), []).append(
+                int(entry))
+    out, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            out.append(child)
+            todo.append(child)
+    return out
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text().split("\0")
+    except OSError:
+        return []
+
+
+def _end(process: subprocess.Popen) -> None:
+    """Stop a launcher we started and everything it started (its own session)."""
+    if process.poll() is None:
+        os.killpg(process.pid, signal.SIGINT)
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(timeout=5)
+
+
+@pytest.mark.slow
+def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_context, ros_domain):
+    import rclpy
+    from rosgraph_msgs.msg import Clock
+
+    from hrmr_msgs_py.qos import CLOCK_QOS
+
+    policy = write_policy(tmp_path / "p.pt", hops=1)
+    results = tmp_path / "results.json"
+    steps = 80
+    launcher = subprocess.Popen(
+        HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
+                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
+                "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
+                "--domain-id", str(ros_domain), "--quiet", "--results", str(results)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+    try:
+        watcher = rclpy.create_node("clock_watcher", context=ros_context)
+        executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+        executor.add_node(watcher)
+        clock: list[float] = []
+        watcher.create_subscription(
+            Clock, "/clock", lambda m: clock.append(m.clock.sec + 1e-9 * m.clock.nanosec),
+            CLOCK_QOS)
+        spin_until(executor, lambda: clock and clock[-1] >= 1.0 or launcher.poll() is not None,
+                   90, "sim time 1 s (step 4)")
+        assert launcher.poll() is None, (clock[-3:], launcher.communicate()[0])
+        victims = [pid for pid in _descendants(launcher.pid)
+                   if "robot_id:=1" in _cmdline(pid)]
+        assert len(victims) == 1, [(_cmdline(p)) for p in _descendants(launcher.pid)]
+        os.kill(victims[0], signal.SIGKILL)
+        killed_at = clock[-1]
+        executor.shutdown(timeout_sec=1)
+        watcher.destroy_node()
+        out, _ = launcher.communicate(timeout=90)
+    finally:
+        _end(launcher)
+    assert launcher.returncode == 1, out
+    assert "robot_1 exited with status -9" in out
+    data = json.loads(results.read_text())
+    (record,) = data["records"]
+    assert record["steps"] * 0.25 > killed_at + 0.5  # the episode went on well after the kill
+    sim_line = next(line for line in out.splitlines() if line.startswith("simulator:"))
+    held = int(sim_line.split(" robot-steps held")[0].rsplit(" ", 1)[1])
+    assert held >= record["steps"] - killed_at / 0.25 - 2  # robot 1 held still from then on
+    robot0 = next(line for line in out.splitlines() if line.startswith("robot_0:"))
+    assert robot0.startswith(f"robot_0: {record['steps']} decisions")  # it decided every step
+
+
+@pytest.mark.parametrize("args, name", [
+    (["--scenario", "no_such_scenario"], "scenario"),
+    (["--episodes", "-1"], "episodes"),
+    (["--policy", "MISSING"], "policy"),
+    (["--policy", "CORRUPT"], "policy"),
+])
+def test_launch_rejects_bad_parameters_in_one_line(tmp_path, ros_domain, args, name):
+    policy = write_policy(tmp_path / "p.pt")
+    (tmp_path / "corrupt.pt").write_bytes(b"not a checkpoint\n" * 10)
+    args = [{"MISSING": str(tmp_path / "missing.pt"),
+             "CORRUPT": str(tmp_path / "corrupt.pt")}.get(a, a) for a in args]
+    done = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--quiet", *args],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and name in lines[0] and "Traceback" not in done.stderr, done.stderr
+    assert done.stdout == ""  # nothing was started
+
+
+@pytest.mark.parametrize("kind, param, name", [
+    ("simulator", "scenario:=no_such_scenario", "scenario"),
+    ("simulator", "episodes:=-1", "episodes"),
+    ("robot", "policy:=''", "policy"),
+])
+def test_node_process_rejects_bad_parameter_in_one_line(ros_domain, kind, param, name):
+    done = subprocess.run(
+        [sys.executable, "-m", "hrmr_nodes.node_main", kind, "--ros-args", "-p", param],
+        capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{kind}: error: {name}"), done.stderr
+
+
+@pytest.mark.slow
+def test_single_process_gives_the_outcomes_of_process_mode(tmp_path, ros_domain):
+    policy = write_policy(tmp_path / "p.pt", seed=1, hops=2)
+    outcomes = {}
+    for mode in ("processes", "single"):
+        results = tmp_path / f"{mode}.json"
+        done = subprocess.run(
+            HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--episodes", "3",
+                    "--seed", "4", "--hop-deadline", "2.0", "--step-deadline", "10",
+                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results)]
+            + (["--single-process"] if mode == "single" else []),
+            capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stdout + done.stderr
+        robots = [line for line in done.stdout.splitlines() if line.startswith("robot_")]
+        assert len(robots) == 3 and all(", 0 missing at deadline" in r for r in robots), robots
+        outcomes[mode] = json.loads(results.read_text())["records"]
+    assert [r["episode_id"] for r in outcomes["single"]] == [0, 1, 2]
+    for one, many in zip(outcomes["single"], outcomes["processes"], strict=True):
+        assert (one["episode_id"], one["outcome"], one["steps"]) == (
+            many["episode_id"], many["outcome"], many["steps"])
+        assert one["episode_reward"] == pytest.approx(many["episode_reward"], abs=1e-9)
+        assert one["arrival_time"] == many["arrival_time"]
