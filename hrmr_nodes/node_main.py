@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{kind}: error: {err}", file=sys.stderr)
         rclpy.try_shutdown()
         return 2
-    executor = SingleThreadedExecutor()
+    executor = _executor(SingleThreadedExecutor)
     executor.add_node(node)
     try:
         while rclpy.ok() and not stop and not getattr(node, "finished", False):
@@ -53,6 +53,17 @@ def main(argv: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _executor(fallback):
+    """rclpy's EventsExecutor where there is one: a robot takes N x K messages a step from the
+    shared /comm channel, and the SingleThreadedExecutor's per-callback wait-set rebuild and
+    task bookkeeping in Python cost more than the robot's own work (`hrmr bench ros`)."""
+    try:
+        from rclpy.experimental import EventsExecutor
+    except ImportError:
+        return fallback()
+    return EventsExecutor()
 
 
 def _make_node(kind: str):
