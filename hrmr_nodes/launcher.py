@@ -70,6 +70,7 @@ class LaunchConfig:
             "mode": self.mode,
             "step_deadline": self.step_deadline,
             "wait_for_recorder": self.record is not None,
+            "result_readers": 1 + (self.record is not None),  # the launcher (+ the recorder)
             "train": self.train,
         }
 

@@ -24,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)  # many node processes share few cores: no intra-op threads
     import rclpy
+    from rclpy.duration import Duration
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     rclpy.init(args=argv)
@@ -41,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
         while rclpy.ok() and not stop and not getattr(node, "finished", False):
             executor.spin_once(timeout_sec=0.05)
         if getattr(node, "finished", False):  # let the last EpisodeResult reach its readers
+            node.pub_result.wait_for_all_acked(Duration(seconds=5))
             end = time.monotonic() + 0.5
             while time.monotonic() < end:
                 executor.spin_once(timeout_sec=0.05)

@@ -55,6 +55,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "startup_timeout": (30.0, "wall seconds to wait for every robot node before starting"),
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
     "wait_for_recorder": (False, "start only once a recorder subscribes to every topic"),
+    "result_readers": (0, "start only once this many nodes read the episode results"),
     "train": (False, "training: after a robot's last step of an episode, send it a terminal "
                      "observation that carries that step's reward (closes its transition)"),
 }
@@ -165,10 +166,12 @@ class SimulatorNode(Node):
         readers = 2 if self.params["wait_for_recorder"] else 1  # the robot (+ the recorder)
         recorded = not self.params["wait_for_recorder"] or all(
             p.get_subscription_count() > 0 for p in (self.pub_world, self.pub_markers,
-                                                     self.pub_clock, self.pub_result))
+                                                     self.pub_clock))
+        results_read = self.pub_result.get_subscription_count() >= int(
+            self.params["result_readers"])
         observed = all(p.get_subscription_count() >= readers for p in self.pub_obs)
         commanded = all(self.count_publishers(s.topic_name) > 0 for s in self.subs)
-        return recorded and observed and commanded
+        return recorded and results_read and observed and commanded
 
     def _start_episode(self) -> None:
         episode_id = int(self.params["first_episode"]) + self._episode_index
