@@ -315,6 +315,14 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_context, ros_d
     policy = write_policy(tmp_path / "p.pt", hops=1)
     results = tmp_path / "results.json"
     steps = 80
+    # The watcher exists before the run, so it is matched while the robot nodes start up.
+    watcher = rclpy.create_node("clock_watcher", context=ros_context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(watcher)
+    clock: list[float] = []
+    watcher.create_subscription(
+        Clock, "/clock", lambda m: clock.append(m.clock.sec + 1e-9 * m.clock.nanosec),
+        CLOCK_QOS)
     launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
                 "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
@@ -323,13 +331,6 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_context, ros_d
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )
     try:
-        watcher = rclpy.create_node("clock_watcher", context=ros_context)
-        executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
-        executor.add_node(watcher)
-        clock: list[float] = []
-        watcher.create_subscription(
-            Clock, "/clock", lambda m: clock.append(m.clock.sec + 1e-9 * m.clock.nanosec),
-            CLOCK_QOS)
         spin_until(executor, lambda: clock and clock[-1] >= 1.0 or launcher.poll() is not None,
                    90, "sim time 1 s (step 4)")
         assert launcher.poll() is None, (clock[-3:], launcher.communicate()[0])
