@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,7 @@ import torch
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state
 from policies.config import ModelConfig, from_dict
 from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
+from sim_node.observation import LocalObservation
 
 
 class PolicyController:
@@ -33,17 +35,26 @@ class PolicyController:
     def act(self, env, obs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         if self.max_turn is None:
             self.reset(env)
-        tobs = TorchObs.from_numpy(obs)
+        running = np.asarray(getattr(env, "running", np.ones(obs.num_envs, bool)), dtype=bool)
+        shape = (obs.num_envs, obs.num_robots)
+        speed = np.zeros(shape, np.float32)
+        turn = np.zeros(shape, np.float32)
+        target = np.zeros(shape, np.int64)
+        if not running.any():
+            return speed, turn, target
+        # Finished envs are frozen: compute only the running ones (the tail of a batch).
+        live = obs if running.all() else LocalObservation(
+            **{f.name: getattr(obs, f.name)[running] for f in fields(LocalObservation)})
+        tobs = TorchObs.from_numpy(live)
         with torch.no_grad():
             out = batched_forward(
                 self.model, tobs, deterministic=self.deterministic, generator=self.generator
             )
-            speed, turn = to_env_action(out.raw, tobs.ego[..., 3], self.max_turn)
-        return (
-            speed.numpy().astype(np.float32),
-            turn.numpy().astype(np.float32),
-            out.target.numpy().astype(np.int64),
-        )
+            v, w = to_env_action(out.raw, tobs.ego[..., 3], self.max_turn)
+        speed[running] = v.numpy()
+        turn[running] = w.numpy()
+        target[running] = out.target.numpy()
+        return speed, turn, target
 
 
 def load_model(path: str | Path) -> tuple[HRMRNavi, dict]:

@@ -37,6 +37,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--plot-episodes", type=int, default=3, help="episodes to plot")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch threads (1: the model's small batched ops gain nothing from more, and "
+        "spinning threads cost ~100x when another process uses the cores)",
+    )
     add_scenario_arguments(parser)
     parser.set_defaults(handler=run)
 
@@ -71,6 +76,11 @@ def run(args: argparse.Namespace) -> int:
         config = scenario_from_args(args)
     except ConfigError as err:
         raise CommandError(str(err)) from err
+    if args.threads < 1:
+        raise CommandError("--threads must be >= 1")
+    import torch
+
+    torch.set_num_threads(args.threads)
     controller = load_controller(args.policy, deterministic=not args.stochastic)
     n_plot = args.plot_episodes if args.plot is not None else 0
     start = time.perf_counter()
