@@ -47,6 +47,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--log", type=Path, default=None, help="CSV log (default: OUT.csv)")
     g.add_argument("--resume", type=Path, default=None, help="continue this checkpoint exactly")
+    g.add_argument(
+        "--init-from", type=Path, default=None,
+        help="start from this checkpoint's weights (fine-tuning, e.g. a 3-robot policy for 5 "
+        "robots); its model config must match the flags",
+    )
     g.add_argument("--checkpoint-every", type=float, default=180.0, help="seconds")
     g.add_argument("--threads", type=int, default=0, help="torch threads (0 = machine cores)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -100,6 +105,14 @@ def _handler(args: argparse.Namespace) -> int:
                     curriculum=curriculum,
                 ),
             )
+        if args.init_from is not None:
+            if args.resume is not None:
+                raise CommandError("--init-from and --resume exclude each other")
+            from policies.checkpoint import load_checkpoint, load_model_state
+
+            load_model_state(args.init_from, trainer.model,
+                             load_checkpoint(args.init_from)["model"])
+            print(f"initialised from the weights of {args.init_from}", flush=True)
     except (CheckpointError, ConfigError, ValueError) as exc:
         raise CommandError(str(exc)) from exc
     sc = trainer.scenario
