@@ -54,6 +54,10 @@ class BagWriter:
     def has_channel(self, topic: str) -> bool:
         return topic in self._channels
 
+    def count(self, topic: str) -> int:
+        """Messages written on `topic` so far."""
+        return self._sequence.get(topic, 0)
+
     def write(self, topic: str, cdr: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         self._writer.add_message(
             channel_id=self._channels[topic], log_time=log_time_ns, data=cdr,

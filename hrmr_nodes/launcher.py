@@ -355,8 +355,10 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
     nodes = []
     listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True)
     try:
+        recorder = None
         if cfg.record is not None:
-            nodes.append(RecorderNode(cfg.record, context=context))
+            recorder = RecorderNode(cfg.record, context=context)
+            nodes.append(recorder)
         sim = SimulatorNode(
             [Parameter(k, value=v) for k, v in cfg.simulator_parameters().items()],
             context=context,
@@ -382,8 +384,8 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
             if time.monotonic() - started > cfg.timeout_s:
                 result.failures.append(f"run exceeded its {cfg.timeout_s:.0f} s time limit")
                 break
-        end = time.monotonic() + 1.0
-        while len(listener.records) < cfg.episodes and time.monotonic() < end:
+        end = time.monotonic() + 2.0
+        while not _all_delivered(listener, recorder, cfg.episodes) and time.monotonic() < end:
             listener.spin(0.05)
         if cfg.train:  # the last transitions (terminal observations) reach the trainer
             end = time.monotonic() + 1.0
@@ -406,6 +408,15 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         rclpy.try_shutdown(context=context)
         result.wall_s = time.monotonic() - started
     return result
+
+
+def _all_delivered(listener: _ResultListener, recorder, episodes: int) -> bool:
+    """Every episode result reached the launcher and, when recording, the bag."""
+    from hrmr_msgs_py import topics
+
+    recorded = recorder is None or recorder.bag.count(
+        topics.group_topic(topics.EPISODE_RESULT)) >= episodes
+    return len(listener.records) >= episodes and recorded
 
 
 def metrics_of(records: list[dict]) -> dict:

@@ -92,6 +92,7 @@ class SimulatorNode(Node):
                 raise ConfigError(f"{name}: must be > 0, got {p[name]}")
         self.params = p
         group = None if p["group"] < 0 else p["group"]
+        self._group = group
         self.env = BatchedNavEnv(self.config, num_envs=1, seed=p["seed"], auto_reset=False)
         n = self.config.num_robots
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
@@ -171,6 +172,11 @@ class SimulatorNode(Node):
             self.params["result_readers"])
         observed = all(p.get_subscription_count() >= readers for p in self.pub_obs)
         commanded = all(self.count_publishers(s.topic_name) > 0 for s in self.subs)
+        if self.params["wait_for_recorder"]:  # the recorder also reads what robots publish
+            commanded = commanded and all(
+                self.count_subscribers(s.topic_name) >= 2 for s in self.subs)
+            comm = topics.group_topic(topics.COMM, self._group)
+            recorded = recorded and self.count_subscribers(comm) >= len(self.subs) + 1
         return recorded and results_read and observed and commanded
 
     def _start_episode(self) -> None:

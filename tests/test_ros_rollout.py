@@ -58,6 +58,8 @@ def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_p
     result = launch(LaunchConfig(
         policy=policy, robots=ROBOTS, episodes=EPISODES, seed=SEED, record=bag,
         domain_id=ros_domain, single_process=single_process, quiet=True, timeout_s=240,
+        # equality needs every message: deadlines far beyond any load-induced delay
+        step_deadline=30.0, hop_deadline=10.0,
     ))
     assert result.exit_code == 0, result.failures
     recorded = {e["episode_id"]: e["trajectory"] for e in episodes_from_bag(bag)}
@@ -73,3 +75,34 @@ def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_p
         assert record["outcome"] == expected["outcome"]
         assert record["steps"] == expected["steps"]
         assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)
+    check_bag_decodes(bag, result.records)
+
+
+def check_bag_decodes(bag: Path, records: list[dict]) -> None:
+    """Both independent readers decode every message of the bag, with the expected topics
+    and counts; rosbags registers our types from the schemas stored in the file."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.highlevel import AnyReader
+
+    steps = sum(r["steps"] for r in records)
+    counts: dict[str, int] = {}
+    with bag.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, _ in reader.iter_decoded_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    expected_topics = {"/clock", "/world_state", "/episode_result", "/comm"} | {
+        f"/robot_{i}/{name}" for i in range(ROBOTS) for name in ("observation", "command")}
+    assert expected_topics <= set(counts), sorted(counts)
+    assert counts["/episode_result"] == len(records)
+    for i in range(ROBOTS):  # reliable topics: one observation and one command per step
+        assert counts[f"/robot_{i}/observation"] == steps
+        assert counts[f"/robot_{i}/command"] == steps
+    with AnyReader([bag]) as rosbag:
+        decoded: dict[str, int] = {}
+        for connection, _, raw in rosbag.messages():
+            msg = rosbag.deserialize(raw, connection.msgtype)
+            decoded[connection.topic] = decoded.get(connection.topic, 0) + 1
+            if connection.topic == "/episode_result":
+                assert msg.episode in {r["episode_id"] for r in records}
+    assert decoded == counts
