@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=100, help="timed steps per batch size")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-vmas", action="store_true", help="skip the VMAS measurement")
+    parser.add_argument("--threads", type=int, default=0,
+                        help="torch threads for VMAS (0: torch's default, the machine's cores)")
 
 
 def _batch_sizes(args) -> list[int]:
@@ -76,6 +78,10 @@ def run(args: argparse.Namespace) -> dict:
     from hrmr_nodes.machine import machine_info, machine_line
 
     sizes = _batch_sizes(args)
+    if args.threads > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     vmas_missing = None
     if not args.no_vmas:
         try:
