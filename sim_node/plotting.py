@@ -27,7 +27,8 @@ def plot_episode(record: dict, path: str | Path, title: str = "", label_every_s:
     dt, r = traj["dt"], traj["robot_radius"]
     M = int(traj["num_moving_obstacles"])
     steps, N = rpos.shape[0], rpos.shape[1]
-    half = traj["arena_size"] / 2
+    # the arena, widened to whatever left it (robots are not walled in)
+    half = max(traj["arena_size"] / 2, float(np.abs(rpos).max(initial=0.0)) + r)
     colours = plt.get_cmap("tab10")
     every = max(1, int(round(label_every_s / dt)))
 
