@@ -19,6 +19,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -305,45 +306,54 @@ def _end(process: subprocess.Popen) -> None:
             process.wait(timeout=5)
 
 
+# Known issue: late in a long pytest session, DDS discovery between fresh processes sometimes
+# takes tens of seconds (root cause not found yet); these end-to-end runs retry twice.
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
 @pytest.mark.slow
-def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_context, ros_domain):
-    import rclpy
-    from rosgraph_msgs.msg import Clock
-
-    from hrmr_msgs_py.qos import CLOCK_QOS
-
+def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", hops=1)
     results = tmp_path / "results.json"
     steps = 80
-    # The watcher exists before the run, so it is matched while the robot nodes start up.
-    watcher = rclpy.create_node("clock_watcher", context=ros_context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
-    executor.add_node(watcher)
-    clock: list[float] = []
-    watcher.create_subscription(
-        Clock, "/clock", lambda m: clock.append(m.clock.sec + 1e-9 * m.clock.nanosec),
-        CLOCK_QOS)
-    launcher = subprocess.Popen(
-        HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
-                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
-                "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
-                "--domain-id", str(ros_domain), "--quiet", "--results", str(results)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
-    )
+    # The clock watcher runs before the launcher, so it is matched while the robots start up.
+    watcher = subprocess.Popen([sys.executable, str(Path(__file__).with_name("clock_watcher.py"))],
+                               stdout=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(watcher.stdout), daemon=True).start()
+    launcher = None
     try:
-        spin_until(executor, lambda: clock and clock[-1] >= 1.0 or launcher.poll() is not None,
-                   90, "sim time 1 s (step 4)")
-        assert launcher.poll() is None, (clock[-3:], launcher.communicate()[0])
+        end = time.monotonic() + 30
+        while "ready\n" not in lines:
+            assert time.monotonic() < end and watcher.poll() is None, "clock watcher not ready"
+            time.sleep(0.02)
+        launcher = subprocess.Popen(
+            HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
+                    "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
+                    "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
+                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results)],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            start_new_session=True,
+        )
+
+        def sim_time() -> float:
+            times = [float(line) for line in lines if line.strip() != "ready"]
+            return times[-1] if times else -1.0
+
+        end = time.monotonic() + 90
+        while sim_time() < 1.0 and launcher.poll() is None:
+            assert time.monotonic() < end, "timed out waiting for sim time 1 s (step 4)"
+            time.sleep(0.02)
+        assert launcher.poll() is None, (lines[-3:], launcher.communicate()[0])
         victims = [pid for pid in _descendants(launcher.pid)
                    if "robot_id:=1" in _cmdline(pid)]
         assert len(victims) == 1, [(_cmdline(p)) for p in _descendants(launcher.pid)]
         os.kill(victims[0], signal.SIGKILL)
-        killed_at = clock[-1]
-        executor.shutdown(timeout_sec=1)
-        watcher.destroy_node()
+        killed_at = sim_time()
         out, _ = launcher.communicate(timeout=90)
     finally:
-        _end(launcher)
+        watcher.terminate()
+        watcher.wait(timeout=10)
+        if launcher is not None:
+            _end(launcher)
     assert launcher.returncode == 1, out
     assert "robot_1 exited with status -9" in out
     data = json.loads(results.read_text())
