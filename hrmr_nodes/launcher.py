@@ -48,7 +48,7 @@ class LaunchConfig:
     params_file: Path | None = None
     mode: str = "lockstep"
     step_deadline: float = 2.0
-    hop_deadline: float = 0.2
+    hop_deadline: float = 0.5
     stochastic: bool = False
     timeout_s: float = 3600.0
     quiet: bool = False

@@ -46,7 +46,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "robot_id": (0, "this robot's index i (namespace /robot_<i>)"),
     "policy": ("", "policy checkpoint (.pt) written by `hrmr train`"),
     "deterministic": (True, "act with the Gaussian's mean and the most likely target"),
-    "hop_deadline": (0.2, "wall seconds to wait for the neighbours' messages of one hop"),
+    "hop_deadline": (0.5, "wall seconds to wait for the neighbours' messages of one hop"),
     "comm_range": (1.5, "radio range [m]: messages from farther senders are dropped"),
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
     "seed": (0, "seed of the action sampler (stochastic mode)"),
@@ -96,6 +96,7 @@ class RobotNode(Node):
             model, checkpoint = load_model(policy)
         self.model = model.eval()
         self.hops = int(self.model.config.hops)
+        self._warm_up()
         self.dim = int(self.model.config.hidden)
         self.generator = torch.Generator().manual_seed(
             int(self.get_parameter("seed").value) * 1000 + self.robot_id
@@ -367,6 +368,16 @@ class RobotNode(Node):
         for stale in [k for k in self._inbox if k[:2] < key]:
             del self._inbox[stale]
 
+    def _warm_up(self) -> None:
+        """One decision before the first step: torch's first calls are slow (lazy set-up), and a
+        robot that misses its neighbours' hop deadline at step 0 acts on less information."""
+        with torch.no_grad():
+            state = local_encoding(self.model, local_observation(_warm_up_observation()))
+            for _ in range(self.hops):
+                q, k, v = state.message()
+                state = communication_hop(self.model, state, (q[None], k[None], v[None]))
+            act(self.model, state, deterministic=True)
+
     def _drop(self, why: str, err: Exception | None = None) -> None:
         self.stats.dropped[why] += 1
         if self.stats.dropped[why] in (1, 10, 100, 1000):
@@ -433,6 +444,16 @@ def verified_policy(msg, hidden: int, hops: int):
         raise PolicyUpdateError(f"model shape changed (hidden {model.config.hidden}, hops "
                                 f"{model.config.hops}; running {hidden}, {hops})")
     return model.eval()
+
+
+def _warm_up_observation() -> dict:
+    """A lone robot's observation: enough to run every layer once before the first step."""
+    ego = {"stamp_ns": 0, "id": 0, "position": np.zeros(2), "velocity": np.zeros(2),
+           "heading": 0.0, "radius": 0.1, "claimed_target": -1, "status": 0}
+    return {"ego": ego, "robot_states": np.zeros((1, 6)) + [0.5, 0, 0, 0, 0, 0.1],
+            "robot_status": np.zeros(1, np.uint8), "obstacle_states": np.zeros((1, 5)) + 0.1,
+            "target_positions": np.ones((2, 2)), "target_claimed_by": np.full(2, -1),
+            "v_pref": 0.2, "step": 0, "step_limit": 1}
 
 
 def local_observation(data: dict) -> TorchObs:

@@ -41,7 +41,7 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
                         help="lockstep (default) or fixed-rate real time")
     parser.add_argument("--step-deadline", type=float, default=2.0,
                         help="lockstep: seconds to wait for commands before holding a robot")
-    parser.add_argument("--hop-deadline", type=float, default=0.2,
+    parser.add_argument("--hop-deadline", type=float, default=0.5,
                         help="seconds a robot waits for its neighbours' messages per hop")
     parser.add_argument("--stochastic", action="store_true",
                         help="sample actions instead of taking the most likely ones")
