@@ -109,8 +109,10 @@ def _split_type(field_type: str) -> tuple[str, str, int | None]:
     return "scalar", field_type, None
 
 
-def _message_class(field_type: str) -> type:
-    package, name = field_type.split("/")
+def message_class(type_name: str) -> type:
+    """The generated class of 'pkg/Type' or 'pkg/msg/Type' (field types, graph type names)."""
+    parts = type_name.split("/")
+    package, name = parts[0], parts[-1]
     module = __import__(f"{package}.msg", fromlist=[name])
     return getattr(module, name)
 
@@ -212,7 +214,7 @@ def to_msg(msg_class: type, data: Mapping[str, Any]) -> Any:
                 raise MessageError(f"{where}: sequences of messages are not supported")
             if not isinstance(value, Mapping):
                 raise MessageError(f"{where}: expected a nested dict for {base}")
-            setattr(msg, name, to_msg(_message_class(base), value))
+            setattr(msg, name, to_msg(message_class(base), value))
             continue
         if kind == "scalar":
             setattr(msg, name, _scalar_to_msg(where, base, value))

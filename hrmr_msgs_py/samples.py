@@ -14,10 +14,10 @@ from hrmr_msgs_py.convert import (
     _INT_RANGES,
     MATRIX_COLUMNS,
     ROW_GROUPS,
-    _message_class,
     _split_type,
     _type_name,
 )
+from hrmr_msgs_py.convert import message_class as _message_class
 
 MESSAGE_TYPES = (
     "RobotState",

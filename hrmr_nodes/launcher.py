@@ -199,12 +199,6 @@ def _executor(context):
     return EventsExecutor(context=context)
 
 
-def _comm_range(cfg: LaunchConfig) -> float:
-    from sim_node.ros_node import scenario_from_parameters
-
-    return float(scenario_from_parameters(cfg.simulator_parameters()).comm_range)
-
-
 def launch(cfg: LaunchConfig) -> LaunchResult:
     """Run the whole system once; returns what happened (never raises for a failed node)."""
     if not Path(cfg.policy).is_file():
@@ -216,19 +210,20 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
         load_model(cfg.policy)  # a bad checkpoint fails here, once, naming the parameter
     except CheckpointError as err:
         raise CheckpointError(f"policy: {err}") from err
-    comm_range = _comm_range(cfg)  # a bad scenario fails here too
+    from sim_node.ros_node import scenario_from_parameters
+
+    scenario = scenario_from_parameters(cfg.simulator_parameters())  # a bad scenario fails here
     if cfg.single_process:
-        return _launch_single_process(cfg, comm_range)
-    return _launch_processes(cfg, comm_range)
+        return _launch_single_process(cfg, float(scenario.comm_range))
+    return _launch_processes(cfg, float(scenario.comm_range), int(scenario.num_robots))
 
 
-def _launch_processes(cfg: LaunchConfig, comm_range: float) -> LaunchResult:
+def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchResult:
     import rclpy
 
     domain_id = cfg.domain_id if cfg.domain_id is not None else pick_domain_id()
     env = ros_environment(domain_id)
     result = LaunchResult(domain_id=domain_id)
-    n = _robot_count(cfg)
     python = [sys.executable, "-m"]
     children: dict[str, subprocess.Popen] = {}
     started = time.monotonic()
@@ -321,12 +316,6 @@ def _start_trainer_process(cfg, n, start, children, listener, result) -> None:
             result.failures.append("trainer did not come up")
             return
         listener.spin(0.05)
-
-
-def _robot_count(cfg: LaunchConfig) -> int:
-    from sim_node.ros_node import scenario_from_parameters
-
-    return int(scenario_from_parameters(cfg.simulator_parameters()).num_robots)
 
 
 def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult:

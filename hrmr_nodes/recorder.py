@@ -10,7 +10,6 @@ publishers' QoS in the channel metadata as rosbag2 does.  Run it as its own proc
 from __future__ import annotations
 
 import argparse
-import importlib
 import signal
 import sys
 import time
@@ -20,16 +19,11 @@ import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
+from hrmr_msgs_py.convert import message_class
 from hrmr_msgs_py.qos import rosbag2_qos_yaml
 from hrmr_nodes.bag_writer import BagWriter
 
 IGNORED_TOPICS = frozenset({"/parameter_events"})
-
-
-def message_class(type_name: str) -> type:
-    """'pkg/msg/Type' -> the generated class."""
-    package, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{package}.{kind}"), name)
 
 
 class RecorderNode(Node):
