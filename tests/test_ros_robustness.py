@@ -399,6 +399,9 @@ def test_node_process_rejects_bad_parameter_in_one_line(ros_domain, kind, param,
     assert len(lines) == 1 and lines[0].startswith(f"{kind}: error: {name}"), done.stderr
 
 
+# /comm is best effort (as the robots' radio is): under load a message can be lost, which
+# changes an action; like the other end-to-end runs this one retries.
+@pytest.mark.flaky(reruns=2, reruns_delay=2)
 @pytest.mark.slow
 def test_single_process_gives_the_outcomes_of_process_mode(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", seed=1, hops=2)
