@@ -10,11 +10,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+ARCHITECTURES = ("hrmr", "lstm", "ta")
+
 
 @dataclass
 class ModelConfig:
     """Sizes and ablation switches of the HRMR-Navi network (Section IV-B)."""
 
+    architecture: str = "hrmr"
+    """'hrmr' (the paper's model), 'lstm' (GA3C-CADRL-style) or 'ta' (TA-Policy-style)."""
     hidden: int = 128
     """width of every embedding: encoders f_r/f_o, W^l, Q/K/V (V-A: 128)."""
     gcn_layers: int = 2
@@ -30,8 +34,21 @@ class ModelConfig:
     mask_claimed_targets: bool = True
     """the target choice never picks a target flagged as claimed (unless all are)."""
 
+    def __post_init__(self) -> None:
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(
+                f"architecture must be one of {ARCHITECTURES}, not {self.architecture!r}"
+            )
+        if self.architecture == "lstm" and self.hops != 0:
+            raise ValueError("the lstm (GA3C-CADRL) baseline has no communication: hops must be 0")
+        if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):
+            raise ValueError("hierarchical and gcn_layers apply to the hrmr architecture only")
+
     @property
     def model_name(self) -> str:
+        """The method's name in tables: hrmr, non-hierar, lstm, ta."""
+        if self.architecture != "hrmr":
+            return self.architecture
         return "hrmr" if self.hierarchical else "non-hierar"
 
 

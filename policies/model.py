@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from policies.baseline_encoders import AgentRowsLSTM, AttentionPoolEncoder, agent_rows
 from policies.config import ModelConfig
 from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM, LocalObservation
 
@@ -178,16 +179,21 @@ class HRMRNavi(nn.Module):
         super().__init__()
         self.config = config = config or ModelConfig()
         d = config.hidden
-        self.f_ego = _mlp([EGO_DIM, d])
-        self.f_r = _mlp([ROBOT_DIM, d])
-        self.f_o = _mlp([OBST_DIM, d])
-        if config.hierarchical:
-            self.gcn_robots = RelationalGCN(d, config.gcn_layers)
-            self.gcn_obstacles = RelationalGCN(d, config.gcn_layers)
-            self.group_query = nn.Linear(d, d, bias=False)  # W_q (Eq. 10)
-            self.group_key = nn.Linear(d, d, bias=False)  # W_k (Eq. 10)
+        if config.architecture == "lstm":
+            self.lstm = AgentRowsLSTM(EGO_DIM, d)
         else:
-            self.gcn_all = RelationalGCN(d, config.gcn_layers)
+            self.f_ego = _mlp([EGO_DIM, d])
+            self.f_r = _mlp([ROBOT_DIM, d])
+            self.f_o = _mlp([OBST_DIM, d])
+            if config.architecture == "ta":
+                self.pool = AttentionPoolEncoder(d)
+            elif config.hierarchical:
+                self.gcn_robots = RelationalGCN(d, config.gcn_layers)
+                self.gcn_obstacles = RelationalGCN(d, config.gcn_layers)
+                self.group_query = nn.Linear(d, d, bias=False)  # W_q (Eq. 10)
+                self.group_key = nn.Linear(d, d, bias=False)  # W_k (Eq. 10)
+            else:
+                self.gcn_all = RelationalGCN(d, config.gcn_layers)
         self.target_row = _mlp([TARGET_DIM, d, d])  # first target MLP: per-target embedding
         self.target_pool = _mlp([d, d])  # second target MLP: over the pooled embeddings
         hops = config.hops
@@ -214,12 +220,19 @@ def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
     Only the robot's own observation is used (its frame, its sensing range).
     """
     cfg = model.config
+    if cfg.architecture == "lstm":
+        rows, rows_mask = agent_rows(obs.robots, obs.robots_mask, obs.obstacles,
+                                     obs.obstacles_mask)
+        h_hat = model.lstm(obs.ego, rows, rows_mask)
+        return _with_targets(model, obs, h_hat)
     ego = model.f_ego(obs.ego)  # W_theta x_i, (..., D)
     ego_row = ego.unsqueeze(-2)
     ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
     rob = model.f_r(obs.robots)
     obst = model.f_o(obs.obstacles)
-    if cfg.hierarchical:
+    if cfg.architecture == "ta":
+        h_hat = model.pool(ego, rob, obs.robots_mask, obst, obs.obstacles_mask)
+    elif cfg.hierarchical:
         a_r = torch.cat([ego_row, rob], dim=-2)
         a_o = torch.cat([ego_row, obst], dim=-2)
         h_r = model.gcn_robots(a_r, torch.cat([ones, obs.robots_mask], dim=-1))
@@ -235,6 +248,12 @@ def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
         a = torch.cat([ego_row, rob, obst], dim=-2)
         mask = torch.cat([ones, obs.robots_mask, obs.obstacles_mask], dim=-1)
         h_hat = model.gcn_all(a, mask)
+    return _with_targets(model, obs, h_hat)
+
+
+def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotState:
+    """Target encoder (shared by every architecture) and the first hop's message."""
+    cfg = model.config
     target_emb = model.target_row(obs.targets)  # (..., T, D)
     tmask = obs.targets_mask
     w = tmask.to(target_emb.dtype).unsqueeze(-1)
@@ -254,8 +273,11 @@ def _attend(model, hop, k_own, q_nb, v_nb, mask):
     k_own (..., D); q_nb, v_nb (..., M, D); mask (..., M).  No message: V' = W_out 0.
     """
     d = k_own.shape[-1]
-    logits = (q_nb @ k_own.unsqueeze(-1)).squeeze(-1) / math.sqrt(d)
-    w = masked_softmax(logits, mask)
+    if model.config.architecture == "ta":  # learned messages, mean-aggregated (no attention)
+        w = mask.to(v_nb.dtype) / mask.sum(-1, keepdim=True).clamp(min=1).to(v_nb.dtype)
+    else:
+        logits = (q_nb @ k_own.unsqueeze(-1)).squeeze(-1) / math.sqrt(d)
+        w = masked_softmax(logits, mask)
     return model.w_out[hop]((w.unsqueeze(-1) * v_nb).sum(-2))
 
 

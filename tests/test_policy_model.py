@@ -25,8 +25,13 @@ def _model(**kw) -> HRMRNavi:
     return HRMRNavi(ModelConfig(**kw)).eval()
 
 
+BASELINES = [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}]
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 20])
-@pytest.mark.parametrize("kw", [{}, {"hierarchical": False}, {"gcn_layers": 0}, {"hops": 0}])
+@pytest.mark.parametrize(
+    "kw", [{}, {"hierarchical": False}, {"gcn_layers": 0}, {"hops": 0}, *BASELINES]
+)
 def test_shapes_and_no_nan(n, kw):
     model = _model(hidden=32, **kw)
     obs = random_observation(np.random.default_rng(n), 3, n, 4)
@@ -105,7 +110,9 @@ def _decentralised(model, tobs, b, n, raw, target):
     return [act(model, states[i], action=(raw[b, i], target[b, i])) for i in range(n)]
 
 
-@pytest.mark.parametrize("kw", [{}, {"hops": 0}, {"hierarchical": False}, {"hops": 3}])
+@pytest.mark.parametrize(
+    "kw", [{}, {"hops": 0}, {"hierarchical": False}, {"hops": 3}, *BASELINES]
+)
 def test_decentralised_equals_batched(kw):
     model = _model(**kw)
     n = 6
@@ -169,3 +176,40 @@ def test_information_travels_beyond_one_hop():
     obs.ego[0, 2] -= 1.0
     d = batched_forward(one_hop, TorchObs.from_numpy(obs), deterministic=True)
     torch.testing.assert_close(c.value[0, 0], d.value[0, 0])
+
+
+def test_lstm_reads_agents_farthest_first_and_ignores_padding():
+    """Permuting the observed rows leaves the encoding unchanged (it sorts by distance), padding
+    rows with garbage changes nothing, and a different distance order changes the encoding."""
+    model = _model(hidden=16, architecture="lstm", hops=0)
+    obs = random_observation(np.random.default_rng(7), 1, 4, 3)
+    obs.robots_mask[:] = True
+    obs.obstacles_mask[:] = True
+    base = local_encoding(model, TorchObs.from_numpy(obs)).h_hat
+    shuffled = random_observation(np.random.default_rng(7), 1, 4, 3)
+    shuffled.robots_mask[:] = True
+    shuffled.obstacles_mask[:] = True
+    shuffled.obstacles = obs.obstacles[:, :, ::-1].copy()
+    torch.testing.assert_close(local_encoding(model, TorchObs.from_numpy(shuffled)).h_hat, base)
+    padded = random_observation(np.random.default_rng(7), 1, 4, 3)
+    padded.robots_mask[:] = True
+    padded.obstacles_mask[:] = True
+    padded.obstacles_mask[:, :, 2] = False
+    ref = local_encoding(model, TorchObs.from_numpy(padded)).h_hat
+    padded.obstacles[:, :, 2] = 99.0  # a padded row's content must not matter
+    torch.testing.assert_close(local_encoding(model, TorchObs.from_numpy(padded)).h_hat, ref)
+    assert not torch.allclose(ref, base)
+    reordered = random_observation(np.random.default_rng(7), 1, 4, 3)
+    reordered.robots_mask[:] = True
+    reordered.obstacles_mask[:] = True
+    reordered.obstacles[..., 5] = -reordered.obstacles[..., 5]  # reverses the reading order
+    assert not torch.allclose(local_encoding(model, TorchObs.from_numpy(reordered)).h_hat, base)
+
+
+def test_baseline_configs_are_checked():
+    with pytest.raises(ValueError, match="no communication"):
+        ModelConfig(architecture="lstm", hops=2)
+    with pytest.raises(ValueError, match="architecture"):
+        ModelConfig(architecture="gnn")
+    with pytest.raises(ValueError, match="hrmr architecture only"):
+        ModelConfig(architecture="ta", gcn_layers=0)

@@ -23,9 +23,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_scenario_arguments(parser)
     g = parser.add_argument_group("training")
     g.add_argument("--algo", choices=("meppo", "ppo2"), default="meppo")
-    g.add_argument("--model", choices=("hrmr", "non-hierar"), default="hrmr")
+    g.add_argument(
+        "--model", choices=("hrmr", "non-hierar", "lstm", "ta"), default="hrmr",
+        help="hrmr: the paper's model; non-hierar: one GCN over all agents (ablation); lstm: "
+        "GA3C-CADRL-style baseline (no communication); ta: TA-Policy-style baseline "
+        "(docs/baselines.md)",
+    )
     g.add_argument("--gcn-layers", type=int, default=2, help="relational GCN layers L")
-    g.add_argument("--hops", type=int, default=2, help="communication hops K (0 = none)")
+    g.add_argument(
+        "--hops", type=int, default=None,
+        help="communication hops K (0 = none; default 2, and 0 for --model lstm)",
+    )
     g.add_argument("--total-steps", type=int, default=2_000_000, help="env steps budget")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--num-envs", type=int, default=24)
@@ -58,11 +66,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=_handler)
 
 
+def _model_config(args: argparse.Namespace):
+    from policies.config import ModelConfig
+
+    hops = args.hops if args.hops is not None else (0 if args.model == "lstm" else 2)
+    return ModelConfig(
+        architecture={"non-hierar": "hrmr"}.get(args.model, args.model),
+        gcn_layers=args.gcn_layers,
+        hops=hops,
+        hierarchical=args.model != "non-hierar",
+    )
+
+
 def _handler(args: argparse.Namespace) -> int:
     import torch
 
     from policies.checkpoint import CheckpointError
-    from policies.config import MEPPOConfig, ModelConfig, RunConfig
+    from policies.config import MEPPOConfig, RunConfig
     from policies.trainer import Trainer
     from sim_node.config import ConfigError, scenario_from_args
 
@@ -80,11 +100,7 @@ def _handler(args: argparse.Namespace) -> int:
             curriculum = json.loads(args.curriculum) if args.curriculum else []
             trainer = Trainer(
                 scenario_from_args(args),
-                ModelConfig(
-                    gcn_layers=args.gcn_layers,
-                    hops=args.hops,
-                    hierarchical=args.model == "hrmr",
-                ),
+                _model_config(args),
                 MEPPOConfig(
                     algo=args.algo,
                     learning_rate=args.lr,
