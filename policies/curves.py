@@ -37,8 +37,12 @@ def plot_curves(
     out_png: str | Path,
     labels: list[str] | None = None,
     smooth: float = 0.6,
+    max_steps: int | None = None,
 ) -> Path:
-    """One line per run (exponentially smoothed, raw values faint); writes `out_png`."""
+    """One line per run (exponentially smoothed, raw values faint); writes `out_png`.
+
+    max_steps: drop the updates after this many environment steps, so that runs of different
+    lengths are compared over their common budget."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -47,6 +51,9 @@ def plot_curves(
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for i, path in enumerate(csv_paths):
         steps, rewards = read_curve(path)
+        if max_steps is not None:
+            keep = [i for i, s in enumerate(steps) if s <= max_steps]
+            steps, rewards = [steps[i] for i in keep], [rewards[i] for i in keep]
         label = labels[i] if labels else Path(path).parent.name or Path(path).stem
         (line,) = ax.plot(steps, _smooth(rewards, smooth), label=label)
         ax.plot(steps, rewards, color=line.get_color(), alpha=0.25, linewidth=0.8)

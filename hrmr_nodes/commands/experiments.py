@@ -3,14 +3,190 @@
 from __future__ import annotations
 
 import argparse
+import time
 
-from hrmr_nodes.commands import not_implemented
+from hrmr_nodes.commands import CommandError
+
+_HELP = """experiments (each names its checkpoints, seeds and command in its section):
+  table2  Table II + Figs. 5-6: success/extra time, 1..5 robots, every method (500 episodes)
+  table5  Table V: the hybrid scenario (+2 static obstacles)
+  table3  Table III + Fig. 7a: 3-robot policies on 2..7 robots (radii halved above 5)
+  table4  Table IV + Fig. 7b: 5-robot policies on 1..8 robots
+  table6  Table VI: scalability, 12/15/18/20 robots, 10 obstacles (100 episodes)
+  fig4    Fig. 4: training curves of every learned method over the common budget
+  fig8    Fig. 8: trajectories for 3/4/5 robots, from a recorded ROS 2 run (MCAP)
+  fig9    Fig. 9: trajectories with L = 0 and L = 2 GCN layers
+  all     every one of them, in this order"""
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "experiments",
         help="regenerate a paper table or figure into docs/results.md and docs/figures/",
-        description="Reproduces Tables II-VI and Figs. 4-9 from the shipped checkpoints.",
+        description="Evaluates the shipped checkpoints (policies/checkpoints/) on the seeded "
+        "evaluation episodes and rewrites that experiment's section of docs/results.md, its "
+        "figures under docs/figures/ and its raw numbers under docs/results/. Evaluations are "
+        "cached under runs/experiments/cache by checkpoint hash, scenario, episodes and seed.",
+        epilog=_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.set_defaults(handler=not_implemented(6))
+    parser.add_argument("names", nargs="*", metavar="NAME", help="experiments to run (see below)")
+    parser.add_argument("--list", action="store_true", help="list methods and checkpoints")
+    parser.add_argument(
+        "--episodes", type=int, default=None,
+        help="episodes per cell instead of the table's own (a quick look: the result is printed "
+        "and written under runs/experiments/, docs/ stays as it is)",
+    )
+    parser.add_argument("--fresh", action="store_true", help="ignore cached evaluations")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hrmr_nodes.experiments.specs import EXPERIMENTS, METHODS
+
+    if args.list:
+        for method in METHODS.values():
+            state = "" if method.path is None or method.path.is_file() else "  (not shipped)"
+            print(f"{method.key:14s} {method.label:34s} {method.policy}{state}")
+        return 0
+    names = list(EXPERIMENTS) if args.names == ["all"] else args.names
+    if not names:
+        raise CommandError("name an experiment (or `all`); `hrmr experiments --help` lists them")
+    unknown = [n for n in names if n not in EXPERIMENTS]
+    if unknown:
+        raise CommandError(f"unknown experiment(s) {unknown}; choose from {EXPERIMENTS} or all")
+    if args.episodes is not None and args.episodes < 1:
+        raise CommandError("--episodes must be >= 1")
+    import torch
+
+    torch.set_num_threads(max(1, args.threads))
+    for name in names:
+        start = time.perf_counter()
+        if name.startswith("table"):
+            _table(name, args)
+        elif name == "fig4":
+            _fig4()
+        else:
+            _trajectories(name)
+        print(f"{name}: done in {time.perf_counter() - start:.0f} s", flush=True)
+    return 0
+
+
+def _table(name: str, args: argparse.Namespace) -> None:
+    from tqdm import tqdm
+
+    from hrmr_nodes.commands.bench import write_json_atomic
+    from hrmr_nodes.experiments import report
+    from hrmr_nodes.experiments.runner import MissingCheckpointError, evaluate_cell, file_sha256
+    from hrmr_nodes.experiments.specs import EVAL_SEED, METHODS, REPO, TABLES
+
+    table = TABLES[name]
+    episodes = args.episodes or table.episodes
+    to_docs = episodes == table.episodes
+    results, missing, checkpoints = {}, {}, {}
+    cells = [(k, i) for k in table.methods for i in range(len(table.columns))]
+    bar = tqdm(cells, desc=name, unit="cell")
+    for key, i in bar:
+        if key in missing:
+            continue
+        method = METHODS[key]
+        bar.set_postfix_str(f"{key} {table.columns[i].header}")
+        try:
+            metrics = evaluate_cell(key, table.columns[i].scenario, episodes, EVAL_SEED,
+                                    fresh=args.fresh)
+        except MissingCheckpointError as exc:
+            missing[key] = str(exc)
+            bar.write(f"{name}: skipping {method.label}: {exc}")
+            continue
+        results.setdefault(key, []).append(metrics)
+        if method.path is not None:
+            checkpoints[method.policy] = file_sha256(method.path)
+    bar.close()
+    markdown = report.table_markdown(table.__class__(**{**table.__dict__, "episodes": episodes}),
+                                     results, missing, checkpoints)
+    print(markdown)
+    raw = {"table": name, "title": table.title, "seed": EVAL_SEED, "episodes": episodes,
+           "columns": [c.__dict__ for c in table.columns], "checkpoints": checkpoints,
+           "missing": missing, "results": results,
+           "command": f"hrmr experiments {name}"}
+    if not to_docs:
+        out = REPO / "runs" / "experiments" / f"{name}_{episodes}ep.json"
+        write_json_atomic(out, raw)
+        print(f"--episodes {episodes} differs from the table's {table.episodes}: wrote {out}, "
+              "docs/ unchanged")
+        return
+    write_json_atomic(report.RAW / f"{name}.json", raw)
+    report.replace_section(name, markdown)
+    if table.figure:
+        png = report.FIGURES / f"{table.figure}.png"
+        print(f"wrote {report.plot_against_n(table, results, png, table.figure == 'fig5_6')}")
+    print(f"wrote docs/results/{name}.json and the {name} section of {report.RESULTS_MD}")
+
+
+def _fig4() -> None:
+    from hrmr_nodes.experiments import report
+    from hrmr_nodes.experiments.specs import CHECKPOINTS, CURVE_BUDGET, CURVES, METHODS
+    from policies.curves import plot_curves
+
+    paths, labels, absent = [], [], []
+    for key, csv in CURVES.items():
+        path = CHECKPOINTS / csv
+        if path.is_file():
+            paths.append(path)
+            labels.append(METHODS[key].label)
+        else:
+            absent.append(f"{METHODS[key].label} ({path} not shipped)")
+    if not paths:
+        raise CommandError("fig4: no training log is shipped under policies/checkpoints/")
+    out = plot_curves(paths, report.FIGURES / "fig4.png", labels=labels, max_steps=CURVE_BUDGET)
+    body = [
+        "### Fig. 4: mean episode reward during training", "",
+        "![training curves](figures/fig4.png)", "",
+        f"Each line is a `hrmr train` log (`policies/checkpoints/*.csv`, one row per update of "
+        f"24 x 640 steps, the mean reward of the episodes that ended in it), cut at the "
+        f"common budget of {CURVE_BUDGET:,} steps; smoothed (EMA 0.6), raw values faint. "
+        "Same seed (0) and curriculum (1/0 -> 2/1 at 80k -> 3/3 at 250k steps) for all.",
+        "Regenerate: `hrmr experiments fig4`.",
+    ]
+    if absent:
+        body += ["", "Not shipped, so not drawn: " + "; ".join(absent) + "."]
+    report.replace_section("fig4", "\n".join(body))
+    print(f"wrote {out}")
+
+
+def _trajectories(name: str) -> None:
+    from hrmr_nodes.experiments import report
+    from hrmr_nodes.experiments.specs import METHODS, REPO, TRAJECTORIES
+    from hrmr_nodes.experiments.trajectories import in_process_episode, ros_episode
+    from sim_node.plotting import plot_episode
+
+    lines, pictures = [], []
+    for key, robots in TRAJECTORIES[name]:
+        method = METHODS[key]
+        if method.path is not None and not method.path.is_file():
+            lines.append(f"- {method.label}, {robots} robots: not drawn ({method.path} missing)")
+            continue
+        stem = f"{name}_{key}_n{robots}"
+        if name == "fig8":
+            bag = REPO / "runs" / "experiments" / f"{stem}.mcap"
+            episode = ros_episode(key, robots, bag)
+            source = (f"recorded ROS 2 run `{bag.relative_to(REPO)}` (simulator + {robots} "
+                      "robot nodes)")
+        else:
+            episode = in_process_episode(key, robots)
+            source = "in-process evaluation"
+        png = report.FIGURES / f"{stem}.png"
+        plot_episode(episode, png, title=f"{method.label}: {robots} robots, episode 0, seed 123")
+        pictures.append(f"![{method.label}, {robots} robots](figures/{png.name})")
+        lines.append(f"- {method.label} (`{method.policy}`), {robots} robots, {robots} obstacles: "
+                     f"outcome {episode.get('outcome', '?')}; from the {source}")
+        print(f"wrote {png}")
+    title = {"fig8": "Fig. 8: HRMR-Navi trajectories with 3, 4 and 5 robots",
+             "fig9": "Fig. 9: trajectories with L = 0 and L = 2 GCN layers (3 robots)"}[name]
+    body = [f"### {title}", "", " ".join(pictures), "", *lines, "",
+            "Episode 0 of the evaluation seed 123 for every picture (not chosen by looking). "
+            f"Regenerate: `hrmr experiments {name}`."]
+    report.replace_section(name, "\n".join(body))
+
+

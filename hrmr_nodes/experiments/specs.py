@@ -1,0 +1,134 @@
+"""What each experiment evaluates: the methods (shipped checkpoints), the scenarios, the seeds.
+
+Evaluation seed 123 (episodes `default_rng([123, k])`) is disjoint from every training seed
+(0 for the 3-robot runs, 1 for the 5-robot fine-tunes) and from the validation seed 777 used
+to pick the 5-robot checkpoint.  Nothing is tuned on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hrmr_nodes.experiments import paper
+
+REPO = Path(__file__).resolve().parents[2]
+CHECKPOINTS = REPO / "policies" / "checkpoints"
+EVAL_SEED = 123
+HALF_SIZE = {  # "the size of the robots and obstacles are reduced to half" (above 5 robots)
+    "robot_radius": 0.05,
+    "obstacle_radius": {"mean": 0.05, "std": 0.01, "low": 0.025, "high": 0.1},
+    "min_separation": 0.2,
+}
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the tables: a shipped checkpoint (or `orca`) and how it was trained."""
+
+    key: str
+    label: str
+    policy: str
+    trained: str
+
+    @property
+    def path(self) -> Path | None:
+        return None if self.policy == "orca" else CHECKPOINTS / self.policy
+
+
+METHODS = {m.key: m for m in [
+    Method("hrmr", "HRMR-Navi", "hrmr-navi-r3.pt", "3 robots, 3.0M steps"),
+    Method("hrmr-1m", "HRMR-Navi, 1M steps", "hrmr-navi-1m-r3.pt", "3 robots, 1.0M steps"),
+    Method("hrmr-r5", "HRMR-Navi (5-robot)", "hrmr-navi-r5.pt",
+           "3-robot run at 2.35M steps + 215k steps on 5 robots"),
+    Method("ppo2", "HRMR-Navi (ppo2)", "hrmr-navi-ppo2-r3.pt", "3 robots, 1.0M steps"),
+    Method("non-hierar", "HRMR-Navi (non-hierar)", "hrmr-navi-nonhier-r3.pt",
+           "3 robots, 1.0M steps"),
+    Method("non-hierar-r5", "HRMR-Navi (non-hierar, 5-robot)", "hrmr-navi-nonhier-r5.pt",
+           "1.0M-step 3-robot run + 215k steps on 5 robots"),
+    Method("l0", "HRMR-Navi (L = 0)", "hrmr-navi-l0-r3.pt", "3 robots, 1.0M steps"),
+    Method("ta", "TA-Policy (ours)", "ta-policy-r3.pt", "3 robots, 1.0M steps"),
+    Method("lstm", "GA3C-CADRL (ours)", "ga3c-cadrl-r3.pt", "3 robots, 1.0M steps"),
+    Method("orca", "ORCA", "orca", "not learned (RVO2 + optimal assignment)"),
+]}
+
+
+@dataclass(frozen=True)
+class Column:
+    """One evaluation setting: a header and the scenario parameters (ScenarioConfig.from_dict)."""
+
+    header: str
+    scenario: dict
+
+
+@dataclass(frozen=True)
+class Table:
+    """A results table: methods x columns, with the paper's values per method where it has one."""
+
+    name: str
+    title: str
+    columns: list[Column]
+    methods: list[str]
+    episodes: int = 500
+    paper_success: dict = field(default_factory=dict)
+    paper_extra: dict = field(default_factory=dict)
+    figure: str | None = None
+    """the figure drawn from this table (`curves` of success and extra time against N)."""
+
+
+def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
+    params = {"scenario": scenario, "num_robots": n, "num_obstacles": n, **extra}
+    if n > 5:
+        params.update(HALF_SIZE)
+    return params
+
+
+ALL_METHODS = ["hrmr", "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca"]
+
+TABLES = {t.name: t for t in [
+    Table(
+        "table2", "Table II / Figs. 5-6: square_crossing, M = N moving obstacles",
+        [Column(str(n), _square(n)) for n in range(1, 6)], ALL_METHODS,
+        paper_success=paper.TABLE2_SUCCESS, paper_extra=paper.TABLE2_EXTRA, figure="fig5_6",
+    ),
+    Table(
+        "table5", "Table V: hybrid scenario, M = N moving + 2 static obstacles",
+        [Column(str(n), _square(n, "hybrid")) for n in range(1, 6)], ALL_METHODS,
+        paper_success=paper.TABLE5_SUCCESS, paper_extra=paper.TABLE5_EXTRA,
+    ),
+    Table(
+        "table3", "Table III / Fig. 7a: the 3-robot policies on other robot counts (M = N)",
+        [Column(f"{lab} = {n}", _square(n)) for lab, n in
+         [("N-1", 2), ("N", 3), ("N+1", 4), ("N+2", 5), ("N+3", 6), ("N+4", 7)]],
+        ["hrmr", "hrmr-1m", "non-hierar"],
+        paper_success=paper.TABLE3_SUCCESS, figure="fig7a",
+    ),
+    Table(
+        "table4", "Table IV / Fig. 7b: the 5-robot policies on other robot counts (M = N)",
+        [Column(f"{lab} = {n}", _square(n)) for lab, n in
+         [("N-4", 1), ("N-2", 3), ("N-1", 4), ("N", 5), ("N+1", 6), ("N+2", 7), ("N+3", 8)]],
+        ["hrmr-r5", "non-hierar-r5"],
+        paper_success=paper.TABLE4_SUCCESS, figure="fig7b",
+    ),
+    Table(
+        "table6", "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, 400 steps",
+        [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
+        ["hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca"],
+        episodes=100, paper_success=paper.TABLE6_SUCCESS, paper_extra=paper.TABLE6_EXTRA,
+    ),
+]}
+
+CURVES = {  # Fig. 4: training logs next to the checkpoints, compared over the common budget
+    "hrmr": "hrmr-navi-r3.csv",
+    "ppo2": "hrmr-navi-ppo2-r3.csv",
+    "non-hierar": "hrmr-navi-nonhier-r3.csv",
+    "l0": "hrmr-navi-l0-r3.csv",
+    "ta": "ta-policy-r3.csv",
+    "lstm": "ga3c-cadrl-r3.csv",
+}
+CURVE_BUDGET = 1_013_760  # the baselines' budget (66 updates of 24 x 640 steps)
+TRAJECTORIES = {  # Figs. 8-9: (method, robots) drawn from episode 0 of the evaluation seed
+    "fig8": [("hrmr", 3), ("hrmr-r5", 4), ("hrmr-r5", 5)],
+    "fig9": [("l0", 3), ("hrmr-1m", 3)],
+}
+EXPERIMENTS = [*TABLES, "fig4", "fig8", "fig9"]
