@@ -1,7 +1,11 @@
 """Ship a trained policy: a slim copy of a `hrmr train` checkpoint plus its card.
 
     .venv/bin/python tools/ship_policy.py runs/r3o3/policy.pt hrmr-navi-r3 \
-        --command "hrmr train ..." --eval runs/r3o3/eval.json [--eval more.json ...]
+        --command "hrmr train ..." --eval runs/r3o3/eval.json [--eval more.json ...] \
+        [--log runs/r3o3/policy.csv] [--table docs/results/table2.json:hrmr]
+
+--card-only rewrites only the card (e.g. to add the tables' results after `hrmr experiments`),
+leaving the shipped weights, and so their sha256, as they are.
 
 The slim copy keeps the weights and every configuration and counter (so it still loads with
 `hrmr eval`, `hrmr launch` and `--resume`-free inspection) but not the optimizer state.  The
@@ -33,18 +37,40 @@ def main() -> int:
                         help="`hrmr eval --json` outputs of this checkpoint")
     parser.add_argument("--eval-command", action="append", default=[],
                         help="the command of each --eval, in the same order")
+    parser.add_argument("--log", type=Path, default=None,
+                        help="the run's training CSV, shipped as NAME.csv (Fig. 4)")
+    parser.add_argument("--table", action="append", default=[], metavar="JSON:METHOD",
+                        help="add this method's cells of a `hrmr experiments` raw table")
+    parser.add_argument("--note", action="append", default=[], help="a line for the card")
+    parser.add_argument("--card-only", action="store_true",
+                        help="keep the shipped .pt, rewrite the card only")
     args = parser.parse_args()
     data = load_checkpoint(args.checkpoint)
-    slim = {k: v for k, v in data.items() if k not in ("optimizer", "rng", "format", "version")}
     out_dir = ROOT / "policies" / "checkpoints"
     out = out_dir / f"{args.name}.pt"
-    save_checkpoint(out, slim)
+    if not args.card_only:
+        slim = {k: v for k, v in data.items()
+                if k not in ("optimizer", "rng", "format", "version")}
+        save_checkpoint(out, slim)
+    if args.log is not None:
+        csv_out = out_dir / f"{args.name}.csv"
+        tmp = csv_out.with_name(csv_out.name + ".tmp")
+        tmp.write_bytes(args.log.read_bytes())
+        tmp.replace(csv_out)
     evaluations = []
     for i, path in enumerate(args.eval):
         result = json.loads(path.read_text())
         result.pop("records", None)
         command = args.eval_command[i] if i < len(args.eval_command) else None
         evaluations.append({"command": command, "result": result})
+    for spec in args.table:
+        path, _, method = spec.rpartition(":")
+        table = json.loads(Path(path).read_text())
+        if method not in table["results"]:
+            parser.error(f"--table {spec}: no method {method!r} in {path}")
+        for column, metrics in zip(table["columns"], table["results"][method], strict=True):
+            evaluations.append({"command": f"{table['command']} ({column['header']})",
+                                "scenario": column["scenario"], "result": metrics})
     card = {
         "policy": out.name,
         "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
@@ -59,7 +85,8 @@ def main() -> int:
         "run_config": data["run_config"],
         "scenario": data["scenario"],
         "evaluations": evaluations,
-        "note": "evaluation seeds differ from the training seed; nothing was tuned on them",
+        "note": ["evaluation seeds differ from the training seed; nothing was tuned on them",
+                 *args.note],
     }
     card_path = out_dir / f"{args.name}.json"
     tmp = card_path.with_name(card_path.name + ".tmp")
