@@ -1,0 +1,97 @@
+"""`hrmr experiments`: sections of docs/results.md, tables beside the paper, the CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from hrmr_nodes.experiments import report, runner, specs
+
+
+def _metrics(success: float, extra: float | None = 1.0) -> dict:
+    return {"success_rate": success, "collision_rate": 1 - success, "timeout_rate": 0.0,
+            "extra_time_mean": extra, "extra_time_std": None if extra is None else 0.5}
+
+
+def test_replace_section_keeps_the_text_around_it(tmp_path):
+    md = tmp_path / "results.md"
+    md.write_text("# Results\n\nintro\n")
+    report.replace_section("table2", "first", md)
+    report.replace_section("fig4", "curves", md)
+    md.write_text(md.read_text() + "\nhand-written discussion\n")
+    report.replace_section("table2", "second", md)
+    text = md.read_text()
+    assert "first" not in text and text.count("second") == 1
+    assert text.index("intro") < text.index("second") < text.index("curves")
+    assert text.rstrip().endswith("hand-written discussion")
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_table_markdown_puts_the_paper_beside_ours_and_says_what_is_missing():
+    table = specs.TABLES["table2"]
+    results = {"hrmr": [_metrics(s) for s in (1.0, 0.9, 0.95, 0.8, 0.7)],
+               "orca": [_metrics(s) for s in (0.9, 0.95, 0.9, 0.8, 0.8)]}
+    results["hrmr"][4]["extra_time_mean"] = None  # no successful episode: no extra time
+    md = report.table_markdown(table, results, {"lstm": "ga3c-cadrl-r3.pt is not there"}, {})
+    hrmr_row = next(line for line in md.splitlines() if line.startswith("| HRMR-Navi |"))
+    assert "1.000 (1)" in hrmr_row and "0.800 (0.97)" in hrmr_row
+    assert "not shipped: ga3c-cadrl-r3.pt is not there" in md
+    assert "ahead at 1, 3; behind at 2, 5." in md
+    assert "short at 2 (0.900 < 1), 3 (0.950 < 1), 4 (0.800 < 0.97), 5 (0.700 < 0.93)" in md
+    assert "| - (5.46 ± 2.13) |" in md
+
+
+def test_every_table_column_builds_a_valid_scenario():
+    from sim_node.config import ScenarioConfig
+
+    for table in specs.TABLES.values():
+        for column in table.columns:
+            config = ScenarioConfig.from_dict(column.scenario)
+            if config.num_robots > 5:
+                assert config.robot_radius == pytest.approx(0.05)
+        for key in table.methods:
+            assert key in specs.METHODS
+        for key, values in table.paper_success.items():
+            assert len(values) == len(table.columns), (table.name, key)
+
+
+def test_cache_key_changes_with_the_checkpoint(tmp_path, monkeypatch):
+    ckpt = tmp_path / "a.pt"
+    ckpt.write_bytes(b"one")
+    method = specs.Method("x", "X", "a.pt", "-")
+    monkeypatch.setattr(specs, "CHECKPOINTS", tmp_path)
+    first = runner._cache_path(method, {"num_robots": 2}, 10, 123)
+    ckpt.write_bytes(b"two")
+    assert runner._cache_path(method, {"num_robots": 2}, 10, 123) != first
+    assert runner._cache_path(method, {"num_robots": 3}, 10, 123) != runner._cache_path(
+        method, {"num_robots": 2}, 10, 123)
+    ckpt.unlink()
+    with pytest.raises(runner.MissingCheckpointError):
+        runner._cache_path(method, {"num_robots": 2}, 10, 123)
+
+
+def _hrmr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "experiments", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_cli_quick_look_leaves_docs_alone():
+    before = report.RESULTS_MD.read_text()
+    out = _hrmr("table4", "--episodes", "2")
+    assert out.returncode == 0, out.stderr
+    assert "| HRMR-Navi (5-robot) |" in out.stdout
+    assert report.RESULTS_MD.read_text() == before
+    raw = json.loads((specs.REPO / "runs/experiments/table4_2ep.json").read_text())
+    assert len(raw["results"]["hrmr-r5"]) == 7
+    assert all(m["episodes"] == 2 for m in raw["results"]["hrmr-r5"])
+
+
+def test_cli_errors_are_one_line():
+    out = _hrmr("table9")
+    assert out.returncode == 2
+    assert "unknown experiment" in out.stderr and "Traceback" not in out.stderr
+    out = _hrmr("table2", "--episodes", "0")
+    assert out.returncode == 2 and "--episodes must be >= 1" in out.stderr
