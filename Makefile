@@ -8,7 +8,8 @@ MSG_SOURCES := $(shell find ros_ws/src -type f -not -name '*~')
 # A fresh ROS domain per make invocation keeps parallel runs apart.
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: setup run test test-fast lint bench train eval lock clean
+.PHONY: setup run test test-fast lint bench train eval experiments lock clean
+.PHONY: table2 table3 table4 table5 table6 fig4 fig8 fig9
 
 setup: $(STAMPS)/project
 
@@ -58,6 +59,14 @@ train: setup
 
 eval: setup
 	$(VENV)/bin/hrmr eval --policy orca
+
+# The paper's tables and figures from the shipped checkpoints into docs/results.md and
+# docs/figures/ (`make experiments` = all of them; `make table2` etc. one at a time).
+experiments: setup
+	$(VENV)/bin/hrmr experiments all
+
+table2 table3 table4 table5 table6 fig4 fig8 fig9: setup
+	$(VENV)/bin/hrmr experiments $@
 
 # Re-pin after editing requirements.in (needs the package registries).
 lock:

@@ -177,7 +177,7 @@ def _trajectories(name: str) -> None:
             episode = in_process_episode(key, robots)
             source = "in-process evaluation"
         png = report.FIGURES / f"{stem}.png"
-        plot_episode(episode, png, title=f"{method.label}: {robots} robots, episode 0, seed 123")
+        plot_episode(episode, png, title=f"{method.label}: {robots} robots, seed 123")
         pictures.append(f"![{method.label}, {robots} robots](figures/{png.name})")
         lines.append(f"- {method.label} (`{method.policy}`), {robots} robots, {robots} obstacles: "
                      f"outcome {episode.get('outcome', '?')}; from the {source}")
