@@ -62,6 +62,9 @@ class StepResult:
     (NaN unless the episode succeeded)"""
     robot_return: np.ndarray = field(repr=False, default=None)
     """(B, N) float64: each robot's undiscounted episode return"""
+    collision_kinds: np.ndarray = field(repr=False, default=None)
+    """(B, 3) bool: this episode's collisions so far involved [a moving robot, a robot parked
+    at its target, an obstacle] (why episodes fail, for the results' discussion)"""
 
     def records(self) -> list[dict]:
         """One plain dict per episode that finished this step (JSON-ready)."""
@@ -80,9 +83,14 @@ class StepResult:
                                      self.arrival_time[b]],
                     "extra_time": None if np.isnan(self.extra_time[b]) else float(
                         self.extra_time[b]),
+                    "collision_with": [name for name, hit in zip(
+                        COLLISION_KINDS, self.collision_kinds[b], strict=True) if hit],
                 }
             )
         return out
+
+
+COLLISION_KINDS = ("robot", "parked robot", "obstacle")
 
 
 class BatchedNavEnv:
@@ -123,6 +131,7 @@ class BatchedNavEnv:
         self.arrival_step = np.full((B, N), -1, dtype=np.int64)
         self.robot_return = np.zeros((B, N))
         self.ep_collision = np.zeros(B, dtype=bool)
+        self.ep_collision_kinds = np.zeros((B, len(COLLISION_KINDS)), dtype=bool)
         self.t = np.zeros(B, dtype=np.int64)
         self.running = np.zeros(B, dtype=bool)
         self.episode_id = np.full(B, -1, dtype=np.int64)
@@ -181,6 +190,7 @@ class BatchedNavEnv:
         self.arrival_step[envs] = -1
         self.robot_return[envs] = 0.0
         self.ep_collision[envs] = False
+        self.ep_collision_kinds[envs] = False
         self.t[envs] = 0
         self.running[envs] = True
         self.episode_id[envs] = ids
@@ -329,6 +339,10 @@ class BatchedNavEnv:
         self.active = self.active & ~new_arr & ~coll
         self.robot_return += reward
         self.ep_collision |= coll.any(axis=1)
+        parked = self.arrived[:, None, :] & ~new_arr[:, None, :]
+        self.ep_collision_kinds |= np.stack([
+            (hit_rr & ~parked).any(axis=(1, 2)), (hit_rr & parked).any(axis=(1, 2)),
+            hit_ro.any(axis=(1, 2))], axis=1)
         ended_by_collision = self.ep_collision if cfg.collision_ends_episode else np.zeros(B, bool)
         all_done = ~self.active.any(axis=1)
         at_limit = self.t >= cfg.max_steps
@@ -370,6 +384,7 @@ class BatchedNavEnv:
             arrival_time=arrival_time,
             extra_time=extra_time,
             robot_return=self.robot_return.copy(),
+            collision_kinds=self.ep_collision_kinds.copy(),
         )
         if self.auto_reset and episode_done.any():
             envs = np.flatnonzero(episode_done)

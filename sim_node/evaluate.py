@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from sim_node.config import ScenarioConfig
-from sim_node.env import BatchedNavEnv
+from sim_node.env import COLLISION_KINDS, BatchedNavEnv
 from sim_node.observation import LocalObservation
 
 
@@ -54,6 +54,9 @@ def compute_metrics(records: list[dict]) -> dict:
         "extra_time_std": float(np.std(extra)) if extra else None,
         "mean_episode_reward": float(np.mean(rewards)) if n else None,
         "mean_episode_steps": float(np.mean([r["steps"] for r in records])) if n else None,
+        # share of episodes whose collisions involved each kind (one episode may count twice)
+        "collision_with": {kind: sum(kind in r.get("collision_with", ()) for r in records) / n
+                           for kind in COLLISION_KINDS} if n else None,
     }
 
 

@@ -65,11 +65,23 @@ def test_collision_thresholds_are_strict():
     assert res.collided.tolist() == [[True, False]]
     assert res.episode_done[0] and res.collision[0] and not res.success[0]
     assert res.reward[0, 0] == pytest.approx(env.config.reward.collision + 0.0, abs=0.1)
+    assert res.records()[0]["collision_with"] == ["obstacle"]
 
     env = hand_env(2)
     place(env, [[0.0, 0.0], [2 * r - 1e-6, 0.0]], targets=[[-1, -1], [1, 1]])
     res = env.step(np.zeros((1, 2)), np.zeros((1, 2)), np.array([[0, 1]]))
     assert res.collided.tolist() == [[True, True]]
+    assert res.records()[0]["collision_with"] == ["robot"]
+
+    # a robot driving into one parked on its target: "parked robot", not "robot"
+    env = hand_env(2)
+    place(env, [[0.0, 0.0], [2 * r + 0.04, 0.0]], theta=[0.0, 0.0],
+          targets=[[2 * r + 0.04, 0.0], [1.0, 1.0]])
+    res = env.step(np.zeros((1, 2)), np.zeros((1, 2)), np.array([[1, 0]]))
+    assert res.arrived.tolist() == [[False, True]] and not res.episode_done[0]
+    res = env.step(np.array([[env.config.v_pref, 0.0]]), np.zeros((1, 2)), np.array([[1, 0]]))
+    assert res.collided.tolist() == [[True, False]]
+    assert res.records()[0]["collision_with"] == ["parked robot"]
 
 
 def test_goal_threshold_and_claims_cannot_repeat():

@@ -44,6 +44,14 @@ def extra_cell(metrics: dict | None, paper_value) -> str:
     return f"{ours} ({paper_value[0]:.2f} ± {paper_value[1]:.2f})"
 
 
+def _collision_cell(metrics: dict) -> str:
+    kinds = metrics.get("collision_with")
+    if not kinds:
+        return _num(metrics["collision_rate"])
+    parts = "/".join(_num(kinds[k], 2) for k in ("robot", "parked robot", "obstacle"))
+    return f"{_num(metrics['collision_rate'])} ({parts})"
+
+
 def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict) -> str:
     """results: method -> [metrics per column]; missing: method -> reason."""
     heads = [c.header for c in table.columns]
@@ -69,10 +77,12 @@ def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict
     for key in table.methods:
         row = results.get(key)
         if row is not None:
-            coll = ", ".join(_num(m["collision_rate"]) for m in row)
+            coll = ", ".join(_collision_cell(m) for m in row)
             tout = ", ".join(_num(m["timeout_rate"]) for m in row)
             rates.append(f"- {METHODS[key].label}: collision {coll}; timeout {tout}")
-    out += ["Collision and timeout rates per column:", "", *rates, ""]
+    out += ["Collision rate per column, with the shares of episodes whose collisions involved "
+            "a moving robot / a robot parked on its target / an obstacle; timeout rate:", "",
+            *rates, ""]
     verdict = compare_lines(table, results)
     if verdict:
         out += ["Compared on the same episodes (computed, not written by hand):", "", *verdict, ""]
