@@ -51,8 +51,9 @@ class AgentRowsLSTM(nn.Module):
 
     def forward(self, ego, rows, mask):
         lead, m = rows.shape[:-2], rows.shape[-2]
-        x = rows.reshape(-1, m, rows.shape[-1])
-        present = mask.reshape(-1, m)
+        batch = math.prod(lead)  # explicit: a robot that observes nobody has m = 0 rows
+        x = rows.reshape(batch, m, rows.shape[-1])
+        present = mask.reshape(batch, m)
         # Farthest first; padding sorts before every real row and never updates the state.
         key = torch.where(present, x[..., _DISTANCE_COL], torch.full_like(x[..., 0], math.inf))
         order = torch.argsort(key, dim=-1, descending=True)

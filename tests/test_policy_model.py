@@ -213,3 +213,19 @@ def test_baseline_configs_are_checked():
         ModelConfig(architecture="gnn")
     with pytest.raises(ValueError, match="hrmr architecture only"):
         ModelConfig(architecture="ta", gcn_layers=0)
+
+
+@pytest.mark.parametrize("kw", [{}, {"hierarchical": False}, *BASELINES])
+def test_a_robot_that_observes_nobody_still_acts(kw):
+    """The robot node passes only the rows it observed: zero robots and zero obstacles."""
+    model = _model(hidden=16, **kw)
+    obs = random_observation(np.random.default_rng(8), 1, 2, 1)
+    one = TorchObs.from_numpy(obs).robot(0, 0)
+    one.robots, one.robots_mask = one.robots[:0], one.robots_mask[:0]
+    one.obstacles, one.obstacles_mask = one.obstacles[:0], one.obstacles_mask[:0]
+    state = local_encoding(model, one)
+    for _ in range(model.config.hops):
+        empty = torch.zeros(0, model.config.hidden)
+        state = communication_hop(model, state, (empty, empty, empty))
+    out = act(model, state, deterministic=True)
+    assert out.raw.shape == (2,) and torch.isfinite(out.value)
