@@ -17,6 +17,7 @@ import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,7 +182,10 @@ class _ResultListener:
         self.executor.spin_once(timeout_sec=seconds)
 
     def close(self) -> None:
+        """Shut the executor down first: an EventsExecutor keeps its nodes' handles (and so the
+        DDS participant) alive after destroy_node() otherwise."""
         self.bar.close()
+        self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
 
 
@@ -236,16 +240,25 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     listener = _ResultListener(context, cfg.episodes, cfg.quiet)
+    handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
+    go = Path(handshake.name) / "start"
     try:
         if cfg.record is not None:
             start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record)])
         if cfg.train:
             _start_trainer_process(cfg, n, start, children, listener, result)
         for i in range(n):
-            start(f"robot_{i}", ["hrmr_nodes.node_main", "robot"] + _ros_args(
+            ready = ["--ready-file", str(Path(handshake.name) / f"robot_{i}"),
+                     "--comm-readers", str(n)] + (
+                ["--transition-readers", "1"] if cfg.train else [])
+            start(f"robot_{i}", ["hrmr_nodes.node_main", "robot", *ready] + _ros_args(
                 cfg.robot_parameters(i, comm_range), f"/robot_{i}", cfg.params_file))
-        start("simulator", ["hrmr_nodes.node_main", "simulator"] + _ros_args(
-            cfg.simulator_parameters(), None, cfg.params_file))
+        # The simulator process starts (imports) alongside the robots; it creates its node once
+        # every robot's writers are matched (see node_main), so step 0 loses no message.
+        start("simulator", ["hrmr_nodes.node_main", "simulator", "--start-file", str(go)]
+              + _ros_args(cfg.simulator_parameters(), None, cfg.params_file))
+        _wait_for_robots(Path(handshake.name), n, children, listener)
+        go.touch()
         while True:
             listener.spin(0.05)
             for name, child in children.items():
@@ -271,11 +284,27 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
         result.records = sorted(listener.records, key=lambda r: r["episode_id"])
         listener.close()
         rclpy.try_shutdown(context=context)
+        handshake.cleanup()
         result.wall_s = time.monotonic() - started
     if len(result.records) < cfg.episodes and not result.interrupted:
         result.failures.append(
             f"only {len(result.records)} of {cfg.episodes} episode results arrived")
     return result
+
+
+def _wait_for_robots(folder: Path, n: int, children: dict[str, subprocess.Popen],
+                     listener: _ResultListener, timeout_s: float = 120.0) -> None:
+    """Until every robot process reports its writers matched (its ready file), one exits, or
+    `timeout_s` passes (then the run goes on, as the simulator's own start-up timeout does)."""
+    deadline = time.monotonic() + timeout_s
+    while not all((folder / f"robot_{i}").exists() for i in range(n)):
+        if any(child.poll() is not None for child in children.values()):
+            return  # the main loop reports it
+        if time.monotonic() > deadline:
+            listener.bar.write(f"launcher: robots not connected after {timeout_s:.0f} s; "
+                               "starting anyway")
+            return
+        listener.spin(0.05)
 
 
 def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult) -> list[str]:
@@ -388,6 +417,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         result.node_reports = [line for node in nodes if (line := report_line(node))]
         result.node_reports += [node.summary_line() for node in nodes
                                 if hasattr(node, "summary_line")]
+        listener.executor.shutdown(timeout_sec=1.0)  # it holds the nodes' handles
         for node in nodes:
             if hasattr(node, "close"):
                 node.close()

@@ -4,6 +4,16 @@ Parameters come as ROS parameters (`--ros-args -p name:=value`, `--params-file f
 The simulator process exits 0 when its episodes are done; a robot process runs until it is
 interrupted (SIGINT/SIGTERM from the launcher).  A bad parameter ends the process with status
 2 and a one-line message naming it.
+
+Start-up handshake with the launcher (options before `--ros-args`), so that no step begins
+before every DDS endpoint a step needs is matched:
+- `robot --ready-file F --comm-readers N [--transition-readers M]`: the robot writes F once its
+  own /comm writer is matched by N readers (every robot, itself included) and, when training,
+  its Transition writer by M readers (the trainer).  Matching is what each writer itself sees,
+  so a message sent after F exists reaches every reader; what the rest of the graph shows
+  (`count_subscribers`) does not mean that.
+- `simulator --start-file F`: the simulator imports everything, then waits for F before it
+  creates its node (the launcher creates F once every robot is ready).
 """
 
 from __future__ import annotations
@@ -20,6 +30,11 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     kind = argv.pop(1)
+    try:
+        argv, handshake = _handshake_options(argv)
+    except ValueError as err:
+        print(f"{kind}: error: {err}", file=sys.stderr)
+        return 2
     import torch
 
     torch.set_num_threads(1)  # many node processes share few cores: no intra-op threads
@@ -31,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
     try:
+        _import_node_class(kind)
+        if "start_file" in handshake:
+            _wait_for_file(handshake["start_file"], stop)
         node = _make_node(kind)
     except (ValueError, OSError) as err:  # ConfigError, CheckpointError are ValueErrors
         print(f"{kind}: error: {err}", file=sys.stderr)
@@ -38,9 +56,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     executor = _executor(SingleThreadedExecutor)
     executor.add_node(node)
+    ready = _readiness(node, handshake)
     try:
         while rclpy.ok() and not stop and not getattr(node, "finished", False):
             executor.spin_once(timeout_sec=0.05)
+            if ready is not None:
+                ready = ready()
         if getattr(node, "finished", False):  # let the last EpisodeResult reach its readers
             node.pub_result.wait_for_all_acked(Duration(seconds=5))
             end = time.monotonic() + 0.5
@@ -55,6 +76,64 @@ def main(argv: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+_HANDSHAKE = {"--ready-file": ("ready_file", str), "--start-file": ("start_file", str),
+              "--comm-readers": ("comm_readers", int),
+              "--transition-readers": ("transition_readers", int)}
+
+
+def _handshake_options(argv: list[str]) -> tuple[list[str], dict]:
+    """The launcher's handshake options (before `--ros-args`) and the rest of argv."""
+    end = argv.index("--ros-args") if "--ros-args" in argv else len(argv)
+    options, rest, i = {}, argv[:1], 1
+    while i < end:
+        if argv[i] not in _HANDSHAKE or i + 1 >= end:
+            raise ValueError(f"unknown option {argv[i]!r}")
+        name, kind = _HANDSHAKE[argv[i]]
+        options[name] = kind(argv[i + 1])
+        i += 2
+    return rest + argv[end:], options
+
+
+def _wait_for_file(path: str, stop: list, timeout_s: float = 300.0) -> None:
+    """Until the launcher creates `path` (bounded: a launcher that died is not waited for)."""
+    import os
+
+    end = time.monotonic() + timeout_s
+    while not stop and not os.path.exists(path) and time.monotonic() < end:
+        time.sleep(0.02)
+
+
+def _readiness(node, handshake: dict):
+    """A check to call while spinning: writes the ready file once the robot's writers are
+    matched; returns the check to call next time (None when done or not asked for)."""
+    path = handshake.get("ready_file")
+    if path is None:
+        return None
+    comm = int(handshake.get("comm_readers", 0))
+    transitions = int(handshake.get("transition_readers", 0))
+
+    def check():
+        if node.pub_comm.get_subscription_count() < comm:
+            return check
+        if transitions and (getattr(node, "pub_transition", None) is None
+                            or node.pub_transition.get_subscription_count() < transitions):
+            return check
+        from pathlib import Path
+
+        Path(path).touch()
+        return None
+
+    return check()
+
+
+def _import_node_class(kind: str) -> None:
+    """The node's module imported before any waiting (its import is most of a start-up)."""
+    if kind == "simulator":
+        import sim_node.ros_node  # noqa: F401
+    else:
+        import hrmr_nodes.robot_node  # noqa: F401
 
 
 def _executor(fallback):
