@@ -6,19 +6,23 @@ import os
 import random
 import socket
 
-# RTPS well-known ports (DDS spec 9.6.1.1): PB=7400, DG=250, d1=10 (unicast metatraffic of
-# participant 0).  A domain whose first participant port is bound is in use on this machine.
-_PORT_BASE, _DOMAIN_GAIN, _UNICAST_OFFSET = 7400, 250, 10
+# RTPS well-known ports (DDS spec 9.6.1.1): PB=7400, DG=250, PG=2, d1=10 (unicast metatraffic
+# of participant i: PB + DG*domain + d1 + PG*i).  A domain where one of the first participants'
+# ports is bound is in use on this machine (participant 0 may have left while others stay).
+_PORT_BASE, _DOMAIN_GAIN, _PARTICIPANT_GAIN, _UNICAST_OFFSET = 7400, 250, 2, 10
+_PARTICIPANTS_CHECKED = 12
 MAX_DOMAIN_ID = 101  # the highest domain whose ports stay below the Linux ephemeral range
 
 
 def domain_in_use(domain_id: int) -> bool:
-    port = _PORT_BASE + _DOMAIN_GAIN * domain_id + _UNICAST_OFFSET
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-        try:
-            probe.bind(("0.0.0.0", port))
-        except OSError:
-            return True
+    for participant in range(_PARTICIPANTS_CHECKED):
+        port = (_PORT_BASE + _DOMAIN_GAIN * domain_id + _UNICAST_OFFSET
+                + _PARTICIPANT_GAIN * participant)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("0.0.0.0", port))
+            except OSError:
+                return True
     return False
 
 

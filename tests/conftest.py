@@ -12,8 +12,16 @@ _domains = itertools.count()
 
 
 def _domain_for_this_run() -> int:
-    # Spread pytest sessions (pid) and tests within one session (counter) over 1..100.
-    return 1 + (os.getpid() * 13 + next(_domains) * 7) % 100
+    """Spread pytest sessions (pid) and tests within one session (counter) over 1..100, and
+    skip a domain that a participant on this machine uses now (another session's test or run,
+    `hrmr run`): a shared domain mixes their topics and slows both sides' discovery."""
+    from hrmr_nodes.domains import domain_in_use
+
+    for _ in range(100):
+        domain = 1 + (os.getpid() * 13 + next(_domains) * 7) % 100
+        if not domain_in_use(domain):
+            return domain
+    raise RuntimeError("every ROS domain 1..100 is in use on this machine")
 
 
 @pytest.fixture
