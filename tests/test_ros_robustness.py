@@ -306,9 +306,6 @@ def _end(process: subprocess.Popen) -> None:
             process.wait(timeout=5)
 
 
-# Known issue: late in a long pytest session, DDS discovery between fresh processes sometimes
-# takes tens of seconds (root cause not found yet); these end-to-end runs retry twice.
-@pytest.mark.flaky(reruns=2, reruns_delay=2)
 @pytest.mark.slow
 def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", hops=1)
@@ -399,9 +396,8 @@ def test_node_process_rejects_bad_parameter_in_one_line(ros_domain, kind, param,
     assert len(lines) == 1 and lines[0].startswith(f"{kind}: error: {name}"), done.stderr
 
 
-# /comm is best effort (as the robots' radio is): under load a message can be lost, which
-# changes an action; like the other end-to-end runs this one retries.
-@pytest.mark.flaky(reruns=2, reruns_delay=2)
+# /comm is best effort (as the robots' radio is); the launcher starts the simulator only once
+# every robot's /comm writer is matched by every robot, so no step-0 message goes to nobody.
 @pytest.mark.slow
 def test_single_process_gives_the_outcomes_of_process_mode(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", seed=1, hops=2)

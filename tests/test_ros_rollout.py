@@ -51,9 +51,6 @@ def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int):
             return np.stack(positions), result.records()[0]
 
 
-# Known issue: late in a long pytest session, DDS discovery between fresh processes sometimes
-# takes tens of seconds (root cause not found yet); these end-to-end runs retry twice.
-@pytest.mark.flaky(reruns=2, reruns_delay=2)
 @pytest.mark.parametrize("single_process", [False, True], ids=["processes", "one-process"])
 def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_process: bool):
     policy = write_policy(tmp_path / "policy.pt", hidden=32)

@@ -38,9 +38,6 @@ def short_episodes(tmp_path: Path) -> Path:
     return path
 
 
-# Known issue: late in a long pytest session, DDS discovery between fresh processes sometimes
-# takes tens of seconds (root cause not found yet); these end-to-end runs retry twice.
-@pytest.mark.flaky(reruns=2, reruns_delay=2)
 def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes, tmp_path):
     """1 simulator, 2 robot processes, trainer process: updates happen, robots switch to the
     new version (their transitions carry it), and received = used + dropped + pending."""
