@@ -181,8 +181,9 @@ def plot_against_n(table: Table, results: dict, path: Path, extra_time: bool) ->
     axes[0][0].set_ylabel("success rate")
     axes[0][0].legend(fontsize=7)
     if extra_time:
-        axes[0][1].set_ylabel("extra time [s] (SPEC formula; not the paper's reference)")
+        axes[0][1].set_ylabel("extra time [s], SPEC formula")
     for ax in axes[0]:
+        ax.set_xticks(counts)
         ax.set_xlabel("robots N")
         ax.grid(alpha=0.3)
     fig.suptitle(table.title, fontsize=9)
