@@ -57,10 +57,8 @@ def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict
     heads = [c.header for c in table.columns]
     head = "| method | trained | " + " | ".join(heads) + " |\n|" + "---|" * (len(heads) + 2)
     out = [f"### {table.title}", ""]
-    blocks = [("Success rate", success_cell, table.paper_success)]
-    if table.paper_extra or table.name != "table3":
-        blocks.append(("Extra time mean ± std [s], successful episodes", extra_cell,
-                       table.paper_extra))
+    blocks = [("Success rate", success_cell, table.paper_success),
+              ("Extra time mean ± std [s], successful episodes", extra_cell, table.paper_extra)]
     for title, cell, paper_values in blocks:
         out += [f"{title}; the paper's value in brackets where it gives one:", "", head]
         for key in table.methods:
