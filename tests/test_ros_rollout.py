@@ -53,7 +53,18 @@ def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int):
 
 @pytest.mark.parametrize("single_process", [False, True], ids=["processes", "one-process"])
 def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_process: bool):
-    policy = write_policy(tmp_path / "policy.pt", hidden=32)
+    check_rollout(tmp_path, ros_domain, single_process, hidden=32)
+
+
+@pytest.mark.parametrize("model", [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}],
+                         ids=["lstm", "ta"])
+def test_baselines_run_on_the_same_nodes(tmp_path: Path, ros_domain: int, model: dict):
+    """The learned baselines (docs/baselines.md) are the same nodes with another checkpoint."""
+    check_rollout(tmp_path, ros_domain, True, hidden=32, **model)
+
+
+def check_rollout(tmp_path: Path, ros_domain: int, single_process: bool, **model) -> None:
+    policy = write_policy(tmp_path / "policy.pt", **model)
     bag = tmp_path / "run.mcap"
     result = launch(LaunchConfig(
         policy=policy, robots=ROBOTS, episodes=EPISODES, seed=SEED, record=bag,
@@ -75,10 +86,10 @@ def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_p
         assert record["outcome"] == expected["outcome"]
         assert record["steps"] == expected["steps"]
         assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)
-    check_bag_decodes(bag, result.records)
+    check_bag_decodes(model.get("hops", 2) > 0, bag, result.records)
 
 
-def check_bag_decodes(bag: Path, records: list[dict]) -> None:
+def check_bag_decodes(communicates: bool, bag: Path, records: list[dict]) -> None:
     """Both independent readers decode every message of the bag, with the expected topics
     and counts; rosbags registers our types from the schemas stored in the file."""
     from mcap.reader import make_reader
@@ -91,9 +102,10 @@ def check_bag_decodes(bag: Path, records: list[dict]) -> None:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         for _, channel, _, _ in reader.iter_decoded_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-    expected_topics = {"/clock", "/world_state", "/episode_result", "/comm"} | {
+    expected_topics = {"/clock", "/world_state", "/episode_result"} | {
         f"/robot_{i}/{name}" for i in range(ROBOTS) for name in ("observation", "command")}
     assert expected_topics <= set(counts), sorted(counts)
+    assert ("/comm" in counts) == communicates, sorted(counts)  # K = 0: nothing on the radio
     assert counts["/episode_result"] == len(records)
     for i in range(ROBOTS):  # reliable topics: one observation and one command per step
         assert counts[f"/robot_{i}/observation"] == steps
