@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 from hrmr_nodes.commands import CommandError
@@ -103,7 +104,7 @@ def _table(name: str, args: argparse.Namespace) -> None:
         if method.path is not None:
             checkpoints[method.policy] = file_sha256(method.path)
     bar.close()
-    markdown = report.table_markdown(table.__class__(**{**table.__dict__, "episodes": episodes}),
+    markdown = report.table_markdown(dataclasses.replace(table, episodes=episodes),
                                      results, missing, checkpoints)
     print(markdown)
     raw = {"table": name, "title": table.title, "seed": EVAL_SEED, "episodes": episodes,
