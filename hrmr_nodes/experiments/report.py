@@ -20,7 +20,12 @@ RAW = REPO / "docs" / "results"
 def _num(v, digits: int = 3) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "-"
-    return f"{v:.{digits}f}".rstrip("0").rstrip(".") if digits == 2 else f"{v:.{digits}f}"
+    return f"{v:.{digits}f}"
+
+
+def _paper_num(v) -> str:
+    """The paper's value as printed there (1, 0.97)."""
+    return f"{v:g}"
 
 
 def _paper(values, i):
@@ -29,7 +34,7 @@ def _paper(values, i):
 
 def success_cell(metrics: dict | None, paper_value) -> str:
     ours = "n/a" if metrics is None else _num(metrics["success_rate"])
-    return ours if paper_value is None else f"{ours} ({_num(float(paper_value), 2)})"
+    return ours if paper_value is None else f"{ours} ({_paper_num(paper_value)})"
 
 
 def extra_cell(metrics: dict | None, paper_value) -> str:
