@@ -56,6 +56,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
     "wait_for_recorder": (False, "start only once a recorder subscribes to every topic"),
     "result_readers": (0, "start only once this many nodes read the episode results"),
+    "clock_readers": (0, "start only once this many nodes read /clock (a viewer or a probe "
+                         "started before the launch, so that it sees every step)"),
     "train": (False, "training: after a robot's last step of an episode, send it a terminal "
                      "observation that carries that step's reward (closes its transition)"),
 }
@@ -90,6 +92,9 @@ class SimulatorNode(Node):
         for name in ("episodes", "step_deadline", "rate", "startup_timeout"):
             if not p[name] > 0:
                 raise ConfigError(f"{name}: must be > 0, got {p[name]}")
+        for name in ("result_readers", "clock_readers"):
+            if p[name] < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {p[name]}")
         self.params = p
         group = None if p["group"] < 0 else p["group"]
         self._group = group
@@ -170,6 +175,7 @@ class SimulatorNode(Node):
                                                      self.pub_clock))
         results_read = self.pub_result.get_subscription_count() >= int(
             self.params["result_readers"])
+        clock_read = self.pub_clock.get_subscription_count() >= int(self.params["clock_readers"])
         observed = all(p.get_subscription_count() >= readers for p in self.pub_obs)
         commanded = all(self.count_publishers(s.topic_name) > 0 for s in self.subs)
         if self.params["wait_for_recorder"]:  # the recorder also reads what robots publish
@@ -177,7 +183,7 @@ class SimulatorNode(Node):
                 self.count_subscribers(s.topic_name) >= 2 for s in self.subs)
             comm = topics.group_topic(topics.COMM, self._group)
             recorded = recorded and self.count_subscribers(comm) >= len(self.subs) + 1
-        return recorded and results_read and observed and commanded
+        return recorded and results_read and clock_read and observed and commanded
 
     def _start_episode(self) -> None:
         episode_id = int(self.params["first_episode"]) + self._episode_index

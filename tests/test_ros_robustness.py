@@ -311,7 +311,10 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", hops=1)
     results = tmp_path / "results.json"
     steps = 80
-    # The clock watcher runs before the launcher, so it is matched while the robots start up.
+    # The clock watcher runs before the launcher, and the simulator starts only once it reads
+    # /clock: discovery may take longer than the whole episode on a loaded machine.
+    params = tmp_path / "params.yaml"
+    params.write_text("/simulator:\n  ros__parameters:\n    clock_readers: 1\n")
     watcher = subprocess.Popen([sys.executable, str(Path(__file__).with_name("clock_watcher.py"))],
                                stdout=subprocess.PIPE, text=True)
     lines: list[str] = []
@@ -326,7 +329,8 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
             HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
                     "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
                     "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
-                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results)],
+                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results),
+                    "--params", str(params)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             start_new_session=True,
         )
@@ -385,6 +389,7 @@ def test_launch_rejects_bad_parameters_in_one_line(tmp_path, ros_domain, args, n
 @pytest.mark.parametrize("kind, param, name", [
     ("simulator", "scenario:=no_such_scenario", "scenario"),
     ("simulator", "episodes:=-1", "episodes"),
+    ("simulator", "clock_readers:=-1", "clock_readers"),
     ("robot", "policy:=''", "policy"),
 ])
 def test_node_process_rejects_bad_parameter_in_one_line(ros_domain, kind, param, name):
