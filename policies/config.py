@@ -108,6 +108,9 @@ class RunConfig:
     """wall seconds between checkpoints (one is always written at the end)."""
     curriculum: list = field(default_factory=list)
     """optional [[from_step, robots, obstacles], ...]: counts switch at those steps."""
+    snapshot_every: int = 0
+    """every this many updates also keep OUT_u<update>.pt, so that a checkpoint can be picked
+    afterwards on a validation seed (a run's last one is not always its best); 0 = none."""
 
     @property
     def batch_steps(self) -> int:

@@ -327,6 +327,9 @@ class Trainer:
                     sps=f"{row['steps_per_s']:.0f}",
                     refresh=False,
                 )
+                if (out is not None and run.snapshot_every > 0
+                        and self.update_index % run.snapshot_every == 0):
+                    self.save(snapshot_path(out, self.update_index))
                 if out is not None and time.monotonic() - last_save >= run.checkpoint_every_s:
                     self.save(out)
                     last_save = time.monotonic()
@@ -337,6 +340,12 @@ class Trainer:
             if out is not None:
                 self.save(out)
         return rows
+
+
+def snapshot_path(out: str | Path, update: int) -> Path:
+    """Where `--snapshot-every` keeps the checkpoint of an update: beside OUT, `_u<update>`."""
+    out = Path(out)
+    return out.with_name(f"{out.stem}_u{update}{out.suffix}")
 
 
 def _truncate_csv(path: Path, updates: int) -> None:

@@ -68,6 +68,15 @@ def test_run_writes_csv_and_checkpoint(tmp_path):
         assert [int(r["update"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
 
 
+def test_snapshots_keep_the_checkpoint_of_every_kth_update(tmp_path):
+    trainer = _tiny(total_steps=72, snapshot_every=2)
+    trainer.run(out=tmp_path / "p.pt", progress=False)
+    kept = sorted(path.name for path in tmp_path.glob("p_u*.pt"))
+    assert kept == ["p_u2.pt"]
+    assert load_checkpoint(tmp_path / "p_u2.pt")["counters"]["update"] == 2
+    assert load_checkpoint(tmp_path / "p.pt")["counters"]["update"] == 3
+
+
 def test_controller_acts_on_the_real_env(tmp_path):
     trainer = _tiny(robots=3, obstacles=2)
     trainer.save(tmp_path / "c.pt")

@@ -61,6 +61,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "robots); its model config must match the flags",
     )
     g.add_argument("--checkpoint-every", type=float, default=180.0, help="seconds")
+    g.add_argument(
+        "--snapshot-every", type=int, default=0, metavar="UPDATES",
+        help="also keep OUT_u<update>.pt every this many updates, to pick one afterwards on a "
+        "validation seed (0 = none)",
+    )
     g.add_argument("--threads", type=int, default=0, help="torch threads (0 = machine cores)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_handler)
@@ -119,6 +124,7 @@ def _handler(args: argparse.Namespace) -> int:
                     threads=threads,
                     checkpoint_every_s=args.checkpoint_every,
                     curriculum=curriculum,
+                    snapshot_every=args.snapshot_every,
                 ),
             )
         if args.init_from is not None:
