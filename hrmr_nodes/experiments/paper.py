@@ -65,3 +65,7 @@ TABLE6_EXTRA = {
     "lstm": [(9.57, 2.84), (11.68, 3.93), (13.42, 3.89), (15.18, 3.97)],
     "orca": [(11.72, 3.42), (14.18, 4.36), (16.58, 4.91), (18.24, 4.28)],
 }
+
+# The paper has one HRMR-Navi row in Table VI; our scalability fine-tune is compared with it too.
+TABLE6_SUCCESS["hrmr-scal"] = TABLE6_SUCCESS["hrmr-r5"]
+TABLE6_EXTRA["hrmr-scal"] = TABLE6_EXTRA["hrmr-r5"]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from hrmr_nodes.experiments.specs import EVAL_SEED, METHODS, REPO, Table
+from hrmr_nodes.experiments.specs import EVAL_SEED, METHODS, OURS, REPO, Table
 
 RESULTS_MD = REPO / "docs" / "results.md"
 FIGURES = REPO / "docs" / "figures"
@@ -102,32 +102,30 @@ def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict
 
 
 def compare_lines(table: Table, results: dict) -> list[str]:
-    """Plain statements: HRMR-Navi against ORCA and against the paper's HRMR-Navi row."""
+    """Plain statements: each HRMR-Navi row against ORCA and against the paper's HRMR-Navi row."""
     lines = []
-    ours_key = next((k for k in ("hrmr", "hrmr-r5") if k in results), None)
-    if ours_key is None:
-        return lines
-    ours = [m["success_rate"] for m in results[ours_key]]
     heads = [c.header for c in table.columns]
-    label = METHODS[ours_key].label
-    if "orca" in results:
-        orca = [m["success_rate"] for m in results["orca"]]
-        ahead = [h for h, a, b in zip(heads, ours, orca, strict=True) if a > b]
-        behind = [h for h, a, b in zip(heads, ours, orca, strict=True) if a < b]
-        lines.append(
-            f"- {label} vs our ORCA (success): ahead at {', '.join(ahead) or 'no column'}; "
-            f"behind at {', '.join(behind) or 'no column'}."
-        )
-    paper_row = table.paper_success.get(ours_key)
-    if paper_row:
-        triples = [(h, a, p) for h, a, p in zip(heads, ours, paper_row, strict=True)
-                   if p is not None]
-        met = [h for h, a, p in triples if a >= p]
-        short = [f"{h} ({a:.3f} < {p})" for h, a, p in triples if a < p]
-        lines.append(
-            f"- {label} vs the paper's {label} (success): matched or beaten at "
-            f"{', '.join(met) or 'no column'}; short at {', '.join(short) or 'no column'}."
-        )
+    for ours_key in (k for k in OURS if k in results):
+        ours = [m["success_rate"] for m in results[ours_key]]
+        label = METHODS[ours_key].label
+        if "orca" in results:
+            orca = [m["success_rate"] for m in results["orca"]]
+            ahead = [h for h, a, b in zip(heads, ours, orca, strict=True) if a > b]
+            behind = [h for h, a, b in zip(heads, ours, orca, strict=True) if a < b]
+            lines.append(
+                f"- {label} vs our ORCA (success): ahead at {', '.join(ahead) or 'no column'}; "
+                f"behind at {', '.join(behind) or 'no column'}."
+            )
+        paper_row = table.paper_success.get(ours_key)
+        if paper_row:
+            triples = [(h, a, p) for h, a, p in zip(heads, ours, paper_row, strict=True)
+                       if p is not None]
+            met = [h for h, a, p in triples if a >= p]
+            short = [f"{h} ({a:.3f} < {p})" for h, a, p in triples if a < p]
+            lines.append(
+                f"- {label} vs the paper's HRMR-Navi (success): matched or beaten at "
+                f"{', '.join(met) or 'no column'}; short at {', '.join(short) or 'no column'}."
+            )
     return lines
 
 

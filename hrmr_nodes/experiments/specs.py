@@ -41,6 +41,8 @@ METHODS = {m.key: m for m in [
     Method("hrmr-1m", "HRMR-Navi, 1M steps", "hrmr-navi-1m-r3.pt", "3 robots, 1.0M steps"),
     Method("hrmr-r5", "HRMR-Navi (5-robot)", "hrmr-navi-r5.pt",
            "3-robot run at 2.35M steps + 215k steps on 5 robots"),
+    Method("hrmr-scal", "HRMR-Navi (scalability fine-tune)", "hrmr-navi-scal.pt",
+           "hrmr-navi-r5 + 138k steps on the scalability scenario (12 robots)"),
     Method("ppo2", "HRMR-Navi (ppo2)", "hrmr-navi-ppo2-r3.pt", "3 robots, 1.0M steps"),
     Method("non-hierar", "HRMR-Navi (non-hierar)", "hrmr-navi-nonhier-r3.pt",
            "3 robots, 1.0M steps"),
@@ -83,6 +85,8 @@ def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
     return params
 
 
+OURS = ["hrmr", "hrmr-r5", "hrmr-scal"]
+"""our HRMR-Navi rows: the text under each table compares each with ORCA and with the paper."""
 ALL_METHODS = ["hrmr", "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca"]
 
 TABLES = {t.name: t for t in [
@@ -113,7 +117,7 @@ TABLES = {t.name: t for t in [
     Table(
         "table6", "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, 400 steps",
         [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
-        ["hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca"],
+        ["hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca"],
         episodes=100, paper_success=paper.TABLE6_SUCCESS, paper_extra=paper.TABLE6_EXTRA,
     ),
 ]}
