@@ -1,8 +1,9 @@
 """What each experiment evaluates: the methods (shipped checkpoints), the scenarios, the seeds.
 
 Evaluation seed 123 (episodes `default_rng([123, k])`) is disjoint from every training seed
-(0 for the 3-robot runs, 1 for the 5-robot fine-tunes) and from the validation seed 777 used
-to pick the 5-robot checkpoint.  Nothing is tuned on it.
+(0 for the 3-robot runs, 1 for the 5-robot fine-tunes, 4 for the scalability fine-tune) and
+from the validation seed 777 used to pick the 5-robot and the scalability checkpoints.
+Nothing is tuned on it.
 """
 
 from __future__ import annotations
