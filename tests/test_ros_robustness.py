@@ -261,6 +261,41 @@ def test_simulator_drops_bad_commands_and_holds_a_silent_robot(ros_context):
         robots.destroy_node()
 
 
+def test_simulator_waits_for_its_clock_readers(ros_context):
+    import rclpy
+    from hrmr_msgs.msg import Observation, RobotCommand
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS
+    from sim_node.ros_node import SimulatorNode
+
+    sim = SimulatorNode([Parameter("robots", value=1), Parameter("obstacles", value=0),
+                         Parameter("clock_readers", value=1)], context=ros_context)
+    robot = rclpy.create_node("scripted_robot", context=ros_context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(sim)
+    executor.add_node(robot)
+    seen: list[Observation] = []
+    robot.create_publisher(RobotCommand, topics.robot_topic(0, topics.COMMAND), CONTROL_QOS)
+    robot.create_subscription(Observation, topics.robot_topic(0, topics.OBSERVATION),
+                              seen.append, CONTROL_QOS)
+    try:
+        spin_until(executor, lambda: sim.pub_obs[0].get_subscription_count() > 0
+                   and sim.count_publishers(sim.subs[0].topic_name) > 0, 10, "the robot matched")
+        end = time.monotonic() + 1.5  # the robot is there, but nobody reads /clock yet
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        assert not seen and sim.stats.run_started is None
+        robot.create_subscription(Clock, topics.CLOCK, lambda _: None, CLOCK_QOS)
+        spin_until(executor, lambda: bool(seen), 10, "step 0 once /clock has a reader")
+    finally:
+        executor.shutdown(timeout_sec=1)
+        sim.destroy_node()
+        robot.destroy_node()
+
+
 # ---- processes ------------------------------------------------------------------------------
 def _scenario_file(path: Path, max_steps: int) -> Path:
     """Small bodies in a roomy arena: random policies rarely collide, episodes last."""
