@@ -333,8 +333,10 @@ def act(
 ) -> PolicyOutput:
     """Heads on the final embedding h: sample (or score `action` = (raw, target)) and value.
 
-    log_prob is that of the squashed action (tanh correction included) plus the target's;
-    entropy is the Gaussian's (pre-squash) plus the categorical's, per robot.
+    log_prob is that of the squashed action (tanh correction included) plus the target's.
+    entropy is that of the action the robot executes (`squashed_entropy`) plus the
+    categorical's: MEPPO must pay for randomness that changes the command, and a saturated
+    speed component (tanh flat) changes nothing however wide the Gaussian.
     """
     cfg = model.config
     state = finish_hops(model, state)
@@ -363,8 +365,24 @@ def act(
     log_prob = log_prob + t_logp_all.gather(-1, target.unsqueeze(-1)).squeeze(-1)
     p = t_logp_all.exp()
     cat_entropy = -(p * t_logp_all).sum(-1)
-    gauss_entropy = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
-    return PolicyOutput(raw, target, log_prob, gauss_entropy + cat_entropy, value)
+    entropy = squashed_entropy(mean, log_std, z.detach()) + cat_entropy
+    return PolicyOutput(raw, target, log_prob, entropy, value)
+
+
+def squashed_entropy(mean: torch.Tensor, log_std: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """Entropy of a = tanh(u), u ~ N(mean, std^2), estimated at the sample u = mean + std z.
+
+    H(a) = H(u) + E[log |da/du|] = sum(log std + log sqrt(2 pi e)) + E[sum log(1 - tanh(u)^2)]
+    (the estimator SAC uses, with the Gaussian part exact).  `z` is the sample's standard
+    normal noise, detached: the gradient reaches mean and std through the reparameterised
+    u, so maximising it moves the mean out of saturation as well as widening the Gaussian.
+    In the update z is recovered from the stored action, so the value equals the rollout's.
+    Measured in the normalised action box [-1, 1]^2 (unit-free; the physical command's
+    entropy differs by the constant log(v_pref / 2 * max_turn)).
+    """
+    u = mean + log_std.exp() * z
+    gauss = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
+    return gauss + _log1m_tanh_sq(u).sum(-1)
 
 
 def batched_forward(

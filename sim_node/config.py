@@ -60,6 +60,22 @@ class ObstacleOrcaConfig:
 
 
 @dataclass
+class RobotOrcaConfig:
+    """ORCA (RVO2) parameters of the robots when the `orca` baseline drives them (scalars)."""
+
+    neighbor_dist: float = 1.0
+    """how far a robot looks for neighbours [m]"""
+    max_neighbors: int = 10
+    """neighbours ORCA considers per robot"""
+    time_horizon: float = 2.0
+    """ORCA time horizon against other agents [s]"""
+    time_horizon_obst: float = 1.0
+    """ORCA time horizon against static obstacles [s]"""
+    safety_margin: float = 0.02
+    """added to the robot radius inside ORCA [m]"""
+
+
+@dataclass
 class RewardConfig:
     """Coefficients of Eq. 11-12 (per robot, per step)."""
 
@@ -77,6 +93,9 @@ class RewardConfig:
     """d_disc: surface gap to the nearest robot/obstacle below which discomfort applies [m]"""
     discomfort_coef: float = 0.5
     """eta in eta * (gap - d_disc) [1/m]"""
+    progress: str = "team"
+    """`team`: beta times the decrease of the team-mean goal distance (Eq. 11 as printed, a
+    robot's own progress is worth beta / N); `own`: of the robot's own goal distance"""
 
 
 @dataclass
@@ -133,6 +152,11 @@ class ScenarioConfig:
     """True: any collision ends the episode (evaluation always); False: the robot is done"""
     reward: RewardConfig = field(default_factory=RewardConfig)
     """reward coefficients (Eq. 11-12)"""
+    parked_robots: str = "obstacle"
+    """a robot that reached its target stays there: `obstacle` (seen and collidable, the
+    realistic reading; the paper is silent) or `removed` (leaves the arena: an ablation)"""
+    robot_orca: RobotOrcaConfig = field(default_factory=RobotOrcaConfig)
+    """the robots' own ORCA parameters, used only by the `orca` baseline"""
 
     # ---- derived values ------------------------------------------------------------------
     @property
@@ -267,6 +291,25 @@ class ScenarioConfig:
         if self.layout == "circle" and self.circle_radius + self.perturbation > self.arena_size / 2:
             raise ConfigError(
                 f"circle_radius + perturbation must be <= arena_size / 2, got {self.circle_radius}"
+            )
+        if self.reward.progress not in ("team", "own"):
+            raise ConfigError(
+                f"reward.progress must be 'team' or 'own', got {self.reward.progress!r}"
+            )
+        if self.parked_robots not in ("obstacle", "removed"):
+            raise ConfigError(
+                f"parked_robots must be 'obstacle' or 'removed', got {self.parked_robots!r}"
+            )
+        ro = self.robot_orca
+        for name in ("neighbor_dist", "time_horizon", "time_horizon_obst"):
+            value = getattr(ro, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ConfigError(f"robot_orca.{name} must be a positive number, got {value!r}")
+        if ro.max_neighbors < 1:
+            raise ConfigError(f"robot_orca.max_neighbors must be >= 1, got {ro.max_neighbors}")
+        if not (ro.safety_margin >= 0 and math.isfinite(ro.safety_margin)):
+            raise ConfigError(
+                f"robot_orca.safety_margin must be >= 0, got {ro.safety_margin!r}"
             )
         if self.reward.discomfort_dist < 0:
             raise ConfigError(

@@ -142,6 +142,7 @@ class BatchedNavEnv:
         self.static_pos = np.zeros((B, S, 2))
         self.static_radius = np.zeros((B, S))
         self.specs: list = [None] * B
+        self.parked_visible = config.parked_robots == "obstacle"
         self._env_index = np.arange(B)
 
     # ---- episodes --------------------------------------------------------------------------
@@ -245,7 +246,7 @@ class BatchedNavEnv:
         obstacle_states = np.concatenate([opos, ovel, orad[..., None]], axis=-1)
         return build_local_observation(
             robot_states,
-            self.arrived,
+            self.arrived & self.parked_visible,
             self.active,
             obstacle_states,
             np.ones(orad.shape, dtype=bool),
@@ -304,7 +305,7 @@ class BatchedNavEnv:
 
         # collisions (strict: d < 2 r_r, d < r_r + r_o) of robots active this step with robots
         # still in the arena (active or parked at a target) and with obstacles
-        present = act | self.arrived
+        present = act | (self.arrived & self.parked_visible)
         not_self = ~np.eye(N, dtype=bool)[None]
         d_rr = np.linalg.norm(self.pos[:, :, None, :] - self.pos[:, None, :, :], axis=-1)
         other = not_self & present[:, None, :]
@@ -323,10 +324,13 @@ class BatchedNavEnv:
         goal_pos = np.take_along_axis(self.targets, goal[..., None], axis=1)
         d_now = np.linalg.norm(self.pos - goal_pos, axis=-1)
         d_prev = np.linalg.norm(prev_pos - goal_pos, axis=-1)
-        shaping = -rw.distance_coef * d_now.sum(axis=1) + rw.progress_coef * (
-            d_prev.mean(axis=1) - d_now.mean(axis=1))
+        if rw.progress == "own":
+            progress = d_prev - d_now
+        else:
+            progress = (d_prev.mean(axis=1) - d_now.mean(axis=1))[:, None]
+        shaping = (-rw.distance_coef * d_now.sum(axis=1))[:, None] + rw.progress_coef * progress
         t_frac = self.t / cfg.max_steps
-        r_env = np.where(new_arr, rw.arrival - rw.alpha * t_frac[:, None], shaping[:, None])
+        r_env = np.where(new_arr, rw.arrival - rw.alpha * t_frac[:, None], shaping)
         discomfort = np.where(gap < rw.discomfort_dist,
                               rw.discomfort_coef * (gap - rw.discomfort_dist), 0.0)
         r_col = np.where(coll, rw.collision, discomfort)
@@ -352,6 +356,10 @@ class BatchedNavEnv:
         collision = episode_done & self.ep_collision
         timeout = episode_done & ~success & ~collision
         robot_done = act & (~self.active | episode_done[:, None])
+        # What the robots see at the end of the step, before the episode's end deactivates
+        # them: a robot cut off by the step limit is bootstrapped on this (V(s_T) must see
+        # the neighbours and links it really has, not an emptied scene).
+        final_obs = self.observe()
         self.active &= ~episode_done[:, None]
         self.running &= ~episode_done
         self.outcome = np.where(success, 1, np.where(collision, 2, np.where(timeout, 3,
@@ -363,9 +371,9 @@ class BatchedNavEnv:
         straight = np.linalg.norm(claim_pos - self.start, axis=-1) / cfg.v_pref
         extra_time = np.where(success, np.mean(arrival_time - straight, axis=1), np.nan)
 
-        final_obs = self.observe()
+        obs = self.observe() if episode_done.any() else final_obs
         result = StepResult(
-            obs=final_obs,
+            obs=obs,
             reward=reward.astype(np.float32),
             robot_done=robot_done,
             episode_done=episode_done,

@@ -1,53 +1,57 @@
-"""The `orca` baseline: robots driven by RVO2 too, targets by optimal assignment.
+"""The `orca` baseline: robots driven by RVO2 too, each towards a target picked by a rule.
 
 Each env gets its own RVO2 simulator of the robots (agents 0..N-1) and the obstacles
 (agents N..N+M-1, static ones as polygons).  Every step the robots' and obstacles' true states
 are written into it, RVO2 computes the robots' new velocities, and those become unicycle
 actions (speed, heading change within the bound).  The obstacles' own motion is the
-environment's (they never see the robots).  Targets: `linear_sum_assignment` on the distances
-at the start; re-run over the free targets if a robot's target gets taken by another robot.
+environment's (they never see the robots).  The robots' ORCA parameters come from the
+scenario's `robot_orca` section.
+
+Target assignment (`assignment`), from most to least informed:
+- `optimal`: `linear_sum_assignment` over every robot's true position at the start, re-run
+  over the free targets when a robot's target is taken.  Centralised, global knowledge: an
+  oracle no decentralised robot has (the paper's ORCA row does not say how it assigns).
+- `nearest`: every step each robot heads for its nearest free target (decentralised: only
+  its own position and the claimed flags every robot observes).
+- `paired`: each robot keeps the target generated for it (index i), and only when that one is
+  claimed takes its nearest free target.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from sim_node.config import RobotOrcaConfig
 from sim_node.env import BatchedNavEnv
 from sim_node.episodes import static_polygon
 from sim_node.observation import LocalObservation
 
-
-@dataclass
-class OrcaRobotParams:
-    """The robots' own ORCA parameters."""
-
-    neighbor_dist: float = 1.0
-    """[m]"""
-    max_neighbors: int = 10
-    time_horizon: float = 2.0
-    """[s]"""
-    time_horizon_obst: float = 1.0
-    """[s]"""
-    safety_margin: float = 0.02
-    """added to the robot radius inside ORCA [m]"""
+ASSIGNMENTS = ("optimal", "nearest", "paired")
 
 
 class OrcaController:
-    """Controller protocol implementation of the ORCA baseline (loops over envs: a baseline)."""
+    """Controller protocol implementation of the ORCA baseline (loops over envs: a baseline).
 
-    def __init__(self, params: OrcaRobotParams | None = None):
-        self.params = params or OrcaRobotParams()
+    `params` overrides the scenario's `robot_orca` section (None: use the scenario's).
+    """
+
+    def __init__(self, params: RobotOrcaConfig | None = None, assignment: str = "optimal"):
+        if assignment not in ASSIGNMENTS:
+            raise ValueError(
+                f"assignment must be one of {', '.join(ASSIGNMENTS)}, not {assignment!r}")
+        self.params = params
+        self.assignment = assignment
         self.sims: list = []
         self.assigned: np.ndarray | None = None
 
     def reset(self, env: BatchedNavEnv) -> None:
         import pyrvo
 
-        cfg, p = env.config, self.params
+        cfg = env.config
+        p = self.params or cfg.robot_orca
         self.sims = []
         for b in range(env.num_envs):
             sim = pyrvo.RVOSimulator()
@@ -70,20 +74,29 @@ class OrcaController:
             if env.num_static:
                 sim.process_obstacles()
             self.sims.append(sim)
-        self.assigned = np.zeros((env.num_envs, env.num_robots), dtype=np.int64)
+        self.assigned = np.tile(np.arange(env.num_robots, dtype=np.int64), (env.num_envs, 1))
         for b in range(env.num_envs):
-            self._assign(env, b)
+            self._reassign(env, b, start=True)
 
-    def _assign(self, env: BatchedNavEnv, b: int) -> None:
-        """Optimal assignment of the free targets to the active robots of env b."""
-        robots = np.flatnonzero(env.active[b])
+    def _reassign(self, env: BatchedNavEnv, b: int, start: bool = False) -> None:
+        """Update the targets of env b's active robots by the assignment rule."""
         free = np.flatnonzero(env.claimed_by[b] < 0)
+        robots = np.flatnonzero(env.active[b])
         if len(robots) == 0 or len(free) == 0:
             return
-        pos, targets = env.pos[b][robots], env.targets[b][free]
-        cost = np.linalg.norm(pos[:, None, :] - targets[None, :, :], axis=-1)
-        rows, cols = linear_sum_assignment(cost)
-        self.assigned[b, robots[rows]] = free[cols]
+        if self.assignment == "optimal":
+            taken = env.claimed_by[b][self.assigned[b, robots]] >= 0
+            if not (start or taken.any()):
+                return
+            cost = np.linalg.norm(env.pos[b][robots][:, None, :] - env.targets[b][free][None],
+                                  axis=-1)
+            rows, cols = linear_sum_assignment(cost)
+            self.assigned[b, robots[rows]] = free[cols]
+            return
+        if self.assignment == "paired":
+            robots = robots[env.claimed_by[b][self.assigned[b, robots]] >= 0]
+        d = np.linalg.norm(env.pos[b][robots][:, None, :] - env.targets[b][free][None], axis=-1)
+        self.assigned[b, robots] = free[np.argmin(d, axis=1)]
 
     def act(
         self, env: BatchedNavEnv, obs: LocalObservation
@@ -94,9 +107,7 @@ class OrcaController:
         ovel = env.obstacle_traj_vel[np.arange(B), env.t]
         want = np.zeros((B, N, 2))
         for b in np.flatnonzero(env.running):
-            taken = env.claimed_by[b][self.assigned[b]] >= 0
-            if np.any(taken & env.active[b]):
-                self._assign(env, b)
+            self._reassign(env, b)
             sim = self.sims[b]
             goal = env.targets[b, self.assigned[b]]
             for i in range(N):

@@ -24,6 +24,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         required=True,
         help="`orca` (RVO2 baseline) or a checkpoint PATH (loaded by policies.controller)",
     )
+    parser.add_argument(
+        "--orca-assignment", choices=("optimal", "nearest", "paired"), default="optimal",
+        help="with --policy orca: how robots pick targets: optimal = centralised assignment "
+        "over all true positions (an oracle), nearest = each robot its nearest free target "
+        "every step, paired = each robot its own generated target (default: %(default)s)",
+    )
     parser.add_argument("--episodes", type=int, default=100, help="number of episodes")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
     parser.add_argument("--batch-size", type=int, default=64, help="episodes stepped at once")
@@ -46,12 +52,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(handler=run)
 
 
-def load_controller(policy: str, deterministic: bool):
+def load_controller(policy: str, deterministic: bool, orca_assignment: str = "optimal"):
     """The Controller for `--policy`: the ORCA baseline or a checkpoint via policies."""
     if policy == "orca":
         from sim_node.orca_baseline import OrcaController
 
-        return OrcaController()
+        return OrcaController(assignment=orca_assignment)
     if not Path(policy).exists():
         raise CommandError(f"--policy: no such checkpoint {policy!r} (or use `orca`)")
     try:
@@ -81,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     torch.set_num_threads(args.threads)
-    controller = load_controller(args.policy, deterministic=not args.stochastic)
+    controller = load_controller(args.policy, deterministic=not args.stochastic,
+                                 orca_assignment=args.orca_assignment)
     n_plot = args.plot_episodes if args.plot is not None else 0
     start = time.perf_counter()
     try:

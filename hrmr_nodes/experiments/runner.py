@@ -27,7 +27,7 @@ def file_sha256(path: Path) -> str:
 
 def policy_id(method: Method) -> str:
     if method.path is None:
-        return "orca"
+        return method.policy
     if not method.path.is_file():
         raise MissingCheckpointError(f"{method.path} is not there")
     return file_sha256(method.path)
@@ -57,7 +57,8 @@ def evaluate_cell(
     if cache.is_file() and not fresh and not trajectories:
         return json.loads(cache.read_text())
     config = ScenarioConfig.from_dict(scenario)
-    controller = load_controller(str(method.path or "orca"), deterministic=True)
+    controller = load_controller(str(method.path or "orca"), deterministic=True,
+                                 orca_assignment=method.orca_assignment)
     start = time.perf_counter()
     result = evaluate(controller, config, episodes, seed, batch_size=100,
                       record_trajectories=trajectories)

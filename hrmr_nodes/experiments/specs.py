@@ -34,7 +34,16 @@ class Method:
 
     @property
     def path(self) -> Path | None:
-        return None if self.policy == "orca" else CHECKPOINTS / self.policy
+        return None if self.is_orca else CHECKPOINTS / self.policy
+
+    @property
+    def is_orca(self) -> bool:
+        """`orca` (oracle assignment) or `orca:RULE` (another target-assignment rule)."""
+        return self.policy.split(":")[0] == "orca"
+
+    @property
+    def orca_assignment(self) -> str:
+        return self.policy.partition(":")[2] or "optimal"
 
 
 METHODS = {m.key: m for m in [
@@ -52,7 +61,10 @@ METHODS = {m.key: m for m in [
     Method("l0", "HRMR-Navi (L = 0)", "hrmr-navi-l0-r3.pt", "3 robots, 1.0M steps"),
     Method("ta", "TA-Policy (ours)", "ta-policy-r3.pt", "3 robots, 1.0M steps"),
     Method("lstm", "GA3C-CADRL (ours)", "ga3c-cadrl-r3.pt", "3 robots, 1.0M steps"),
-    Method("orca", "ORCA", "orca", "not learned (RVO2 + optimal assignment)"),
+    Method("orca", "ORCA (oracle assignment)", "orca",
+           "not learned (RVO2 + centralised optimal assignment over true positions)"),
+    Method("orca-nearest", "ORCA (nearest free target)", "orca:nearest",
+           "not learned (RVO2, each robot heads for its nearest free target)"),
 ]}
 
 
@@ -88,7 +100,8 @@ def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
 
 OURS = ["hrmr", "hrmr-r5", "hrmr-scal"]
 """our HRMR-Navi rows: the text under each table compares each with ORCA and with the paper."""
-ALL_METHODS = ["hrmr", "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca"]
+ALL_METHODS = ["hrmr", "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca",
+               "orca-nearest"]
 
 TABLES = {t.name: t for t in [
     Table(
@@ -118,7 +131,8 @@ TABLES = {t.name: t for t in [
     Table(
         "table6", "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, 400 steps",
         [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
-        ["hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca"],
+        ["hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca",
+         "orca-nearest"],
         episodes=100, paper_success=paper.TABLE6_SUCCESS, paper_extra=paper.TABLE6_EXTRA,
     ),
 ]}

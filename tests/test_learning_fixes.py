@@ -1,0 +1,128 @@
+"""Issue 10's causes, each pinned: the entropy MEPPO uses is the executed action's, the
+timeout bootstrap sees the real final scene, per-robot progress credit, parked robots
+removed, and the ORCA baseline's target-assignment rules and parameters."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from policies.model import squashed_entropy
+from sim_node import BatchedNavEnv, ScenarioConfig
+from sim_node.config import ConfigError
+from sim_node.evaluate import evaluate
+from sim_node.orca_baseline import OrcaController
+from tests.test_sim_core import hand_env, place
+
+
+def test_saturating_the_mean_lowers_the_entropy_used():
+    log_std = torch.zeros(2)
+    z = torch.zeros(2)
+    centred = squashed_entropy(torch.zeros(2), log_std, z)
+    saturated = squashed_entropy(torch.tensor([3.5, 0.0]), log_std, z)
+    gauss = float(log_std.sum() + math.log(2 * math.pi * math.e))
+    # the pre-squash Gaussian's entropy is the same in both; the executed action's is not
+    assert float(saturated) < float(centred) - 5.0
+    assert float(centred) == pytest.approx(gauss)  # tanh'(0) = 1
+    # and its gradient pulls a saturated mean back towards the middle
+    mean = torch.tensor([3.5, 0.0], requires_grad=True)
+    squashed_entropy(mean, log_std, z).backward()
+    assert float(mean.grad[0]) < -1.0
+
+
+def test_policy_entropy_is_that_of_the_squashed_action():
+    from policies.config import ModelConfig
+    from policies.model import HRMRNavi, TorchObs, batched_forward
+    from policies.synthetic import random_observation
+
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig()).eval()
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(0), 2, 3, 3))
+    with torch.no_grad():
+        base = batched_forward(model, obs, deterministic=True).entropy
+        model.actor[-1].bias[0] += 4.0  # push the speed mean into tanh's flat part
+        shifted = batched_forward(model, obs, deterministic=True).entropy
+    assert bool((shifted < base - 2.0).all())
+
+
+def test_timeout_bootstrap_observation_sees_the_neighbours():
+    env = hand_env(2, max_steps=2)
+    place(env, [[0.0, 0.0], [0.5, 0.0]], targets=[[-1.0, -1.0], [1.0, 1.0]])
+    for _ in range(2):
+        res = env.step(np.zeros((1, 2)), np.zeros((1, 2)), np.array([[0, 1]]))
+    assert res.truncated[0]
+    final = res.final_obs
+    # both robots were still in the scene when the step limit cut them off
+    assert final.active[0].tolist() == [True, True]
+    assert final.robots_mask[0, 0, 0] and final.robots_mask[0, 1, 0]
+    assert final.comm_mask[0, 0, 1] and final.comm_mask[0, 1, 0]
+    # the observation to act on next (no auto-reset: a frozen, finished env) has nobody
+    assert not res.obs.active[0].any()
+
+
+def test_own_progress_credits_the_robot_that_moved():
+    rewards = {}
+    for progress in ("team", "own"):
+        env = hand_env(2, **{"reward": {"progress": progress, "distance_coef": 0.0,
+                                         "discomfort_coef": 0.0}})
+        place(env, [[0.0, 0.0], [1.0, 1.0]], theta=[0.0, 0.0],
+              targets=[[1.0, 0.0], [-1.0, 1.0]])
+        res = env.step(np.array([[0.2, 0.0]]), np.zeros((1, 2)), np.array([[0, 1]]))
+        rewards[progress] = res.reward[0]
+    step = 0.2 * 0.25
+    assert rewards["own"].tolist() == pytest.approx([step, 0.0], abs=1e-6)
+    assert rewards["team"].tolist() == pytest.approx([step / 2, step / 2], abs=1e-6)
+
+
+def test_parked_robots_removed_are_neither_seen_nor_hit():
+    for mode, hit in (("obstacle", True), ("removed", False)):
+        env = hand_env(2, parked_robots=mode)
+        place(env, [[0.0, 0.0], [1.0, 0.0]], theta=[0.0, math.pi],
+              targets=[[0.0, 0.0], [-1.0, 0.5]])
+        res = env.step(np.zeros((1, 2)), np.zeros((1, 2)), np.array([[0, 1]]))
+        assert res.arrived[0].tolist() == [True, False]
+        assert bool(env.observe().robots_mask[0, 1].any()) == hit
+        env.pos[0, 1] = [0.15, 0.0]  # robot 1 drives into the parked robot 0
+        res = env.step(np.array([[0.0, 0.0]]), np.zeros((1, 2)), np.array([[0, 1]]))
+        assert bool(res.collided[0, 1]) == hit
+
+
+def test_bad_new_options_name_the_parameter():
+    with pytest.raises(ConfigError, match="reward.progress"):
+        ScenarioConfig.from_dict({"reward": {"progress": "mine"}})
+    with pytest.raises(ConfigError, match="parked_robots"):
+        ScenarioConfig.from_dict({"parked_robots": "gone"})
+    with pytest.raises(ConfigError, match="robot_orca.time_horizon"):
+        ScenarioConfig.from_dict({"robot_orca": {"time_horizon": 0}})
+    with pytest.raises(ValueError, match="assignment"):
+        OrcaController(assignment="telepathy")
+
+
+def test_orca_assignment_rules():
+    cfg = ScenarioConfig.from_dict({"num_robots": 2, "num_obstacles": 0})
+    env = BatchedNavEnv(cfg, 1, seed=0, auto_reset=False)
+    env.reset(0)
+    # robot 0 is near both targets, robot 1 near neither: the optimal assignment sends robot 0
+    # to the target that leaves robot 1 the shorter trip; nearest sends both to target 0
+    env.pos[0] = [[0.0, 0.0], [1.0, 0.0]]
+    env.targets[0] = [[0.1, 0.0], [-0.2, 0.0]]
+    rules = {}
+    for rule in ("optimal", "nearest", "paired"):
+        orca = OrcaController(assignment=rule)
+        orca.reset(env)
+        rules[rule] = orca.assigned[0].tolist()
+    assert rules == {"optimal": [1, 0], "nearest": [0, 0], "paired": [0, 1]}
+
+
+def test_orca_parameters_come_from_the_scenario():
+    base = {"num_robots": 3, "num_obstacles": 3}
+    blind = {**base, "robot_orca": {"neighbor_dist": 0.05, "max_neighbors": 1,
+                                    "time_horizon": 0.1, "time_horizon_obst": 0.1}}
+    a = evaluate(OrcaController(), ScenarioConfig.from_dict(base), episodes=16, seed=3,
+                 batch_size=16)
+    b = evaluate(OrcaController(), ScenarioConfig.from_dict(blind), episodes=16, seed=3,
+                 batch_size=16)
+    assert a.metrics["collision_rate"] < b.metrics["collision_rate"]
