@@ -23,7 +23,8 @@ import math
 import torch
 from torch import nn
 
-from sim_node.observation import OBST_DIM, ROBOT_DIM
+from sim_node.observation import OBST_DIM
+from sim_node.observation import ROBOT_DIM_BASE as ROBOT_DIM
 
 AGENT_DIM = ROBOT_DIM + 1
 """LSTM input row: [dx, dy, vx, vy, radius, distance, arrived (0 for obstacles), is_robot]."""

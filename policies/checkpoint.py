@@ -64,3 +64,23 @@ def load_model_state(path: str | Path, model: torch.nn.Module, state: dict) -> N
         first = str(exc).splitlines()
         detail = "; ".join(line.strip() for line in first[:3])
         raise CheckpointError(f"{path}: weights do not match the model config: {detail}") from exc
+
+
+def widen_input_columns(state: dict, model: torch.nn.Module) -> dict:
+    """`state` with first-layer weights that read fewer input columns than `model`'s (a
+    checkpoint trained before the intent columns existed) padded with zero columns.
+
+    Why: the widened model then computes exactly what the old one did, so a fine-tune with
+    intents starts from the old policy and learns to use the new columns from there.
+    """
+    own = model.state_dict()
+    out = dict(state)
+    for key, value in state.items():
+        target = own.get(key)
+        if (target is None or value.ndim != 2 or target.ndim != 2
+                or value.shape[0] != target.shape[0] or value.shape[1] >= target.shape[1]):
+            continue
+        wide = torch.zeros_like(target)
+        wide[:, : value.shape[1]] = value
+        out[key] = wide
+    return out

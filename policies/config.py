@@ -33,6 +33,9 @@ class ModelConfig:
     """upper clamp of the Gaussian's log standard deviation (pre-squash)."""
     mask_claimed_targets: bool = True
     """the target choice never picks a target flagged as claimed (unless all are)."""
+    intents: bool = False
+    """read the neighbours' intents (the target each observed robot heads for) on the robot
+    and target rows; False: the columns of models trained before intents existed."""
 
     def __post_init__(self) -> None:
         if self.architecture not in ARCHITECTURES:
@@ -41,6 +44,8 @@ class ModelConfig:
             )
         if self.architecture == "lstm" and self.hops != 0:
             raise ValueError("the lstm (GA3C-CADRL) baseline has no communication: hops must be 0")
+        if self.architecture != "hrmr" and self.intents:
+            raise ValueError("intents apply to the hrmr architecture only")
         if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):
             raise ValueError("hierarchical and gcn_layers apply to the hrmr architecture only")
 

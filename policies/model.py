@@ -29,7 +29,15 @@ from torch import nn
 
 from policies.baseline_encoders import AgentRowsLSTM, AttentionPoolEncoder, agent_rows
 from policies.config import ModelConfig
-from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM, LocalObservation
+from sim_node.observation import (
+    EGO_DIM,
+    OBST_DIM,
+    ROBOT_DIM,
+    ROBOT_DIM_BASE,
+    TARGET_DIM,
+    TARGET_DIM_BASE,
+    LocalObservation,
+)
 
 _NEG = -1e9  # logit of a masked entry: exp underflows to exactly 0, never NaN
 
@@ -183,7 +191,7 @@ class HRMRNavi(nn.Module):
             self.lstm = AgentRowsLSTM(EGO_DIM, d)
         else:
             self.f_ego = _mlp([EGO_DIM, d])
-            self.f_r = _mlp([ROBOT_DIM, d])
+            self.f_r = _mlp([ROBOT_DIM if config.intents else ROBOT_DIM_BASE, d])
             self.f_o = _mlp([OBST_DIM, d])
             if config.architecture == "ta":
                 self.pool = AttentionPoolEncoder(d)
@@ -194,7 +202,8 @@ class HRMRNavi(nn.Module):
                 self.group_key = nn.Linear(d, d, bias=False)  # W_k (Eq. 10)
             else:
                 self.gcn_all = RelationalGCN(d, config.gcn_layers)
-        self.target_row = _mlp([TARGET_DIM, d, d])  # first target MLP: per-target embedding
+        # first target MLP: per-target embedding
+        self.target_row = _mlp([TARGET_DIM if config.intents else TARGET_DIM_BASE, d, d])
         self.target_pool = _mlp([d, d])  # second target MLP: over the pooled embeddings
         hops = config.hops
         self.w_q = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(hops))
@@ -214,12 +223,23 @@ def _messages(model: HRMRNavi, h: torch.Tensor, hop: int):
     return model.w_q[hop](h), model.w_k[hop](h), model.w_v[hop](h)
 
 
+def model_columns(model: HRMRNavi, obs: TorchObs) -> TorchObs:
+    """The observation columns this model reads: without `intents`, the robot and target rows
+    of the observation as it was before intents existed (older checkpoints keep working)."""
+    if model.config.intents:
+        return obs
+    return TorchObs(obs.ego, obs.robots[..., :ROBOT_DIM_BASE], obs.robots_mask, obs.obstacles,
+                    obs.obstacles_mask, obs.targets[..., :TARGET_DIM_BASE], obs.targets_mask,
+                    obs.active, obs.comm_mask)
+
+
 def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
     """Steps 1-5 of Algorithm 1 for one robot (or all, leading dims `...`): obs -> h_hat, Q/K/V.
 
     Only the robot's own observation is used (its frame, its sensing range).
     """
     cfg = model.config
+    obs = model_columns(model, obs)
     if cfg.architecture == "lstm":
         rows, rows_mask = agent_rows(obs.robots, obs.robots_mask, obs.obstacles,
                                      obs.obstacles_mask)

@@ -128,6 +128,9 @@ class BatchedNavEnv:
         self.claimed_by = np.full((B, T), -1, dtype=np.int64)
         self.robot_claim = np.full((B, N), -1, dtype=np.int64)
         self.selected = np.zeros((B, N), dtype=np.int64)
+        self.intent = np.full((B, N), -1, dtype=np.int64)
+        """(B, N) the target each robot last commanded, -1 before its first command: what it
+        announces to the robots that observe it"""
         self.arrival_step = np.full((B, N), -1, dtype=np.int64)
         self.robot_return = np.zeros((B, N))
         self.ep_collision = np.zeros(B, dtype=bool)
@@ -188,6 +191,7 @@ class BatchedNavEnv:
         self.claimed_by[envs] = -1
         self.robot_claim[envs] = -1
         self.selected[envs] = 0
+        self.intent[envs] = -1
         self.arrival_step[envs] = -1
         self.robot_return[envs] = 0.0
         self.ep_collision[envs] = False
@@ -222,6 +226,7 @@ class BatchedNavEnv:
             "robot_collided": self.collided.copy(),
             "robot_claim": self.robot_claim.copy(),
             "selected_target": self.selected.copy(),
+            "robot_intent": self.intent.copy(),
             "targets": self.targets.copy(),
             "target_claimed_by": self.claimed_by.copy(),
             "obstacle_pos": opos,
@@ -256,6 +261,7 @@ class BatchedNavEnv:
             self.t / cfg.max_steps,
             cfg.detection_range,
             cfg.comm_range,
+            robot_intent=self.intent,
         )
 
     # ---- step ------------------------------------------------------------------------------
@@ -276,6 +282,7 @@ class BatchedNavEnv:
         turn = turn * act
         tidx = np.clip(np.asarray(target_index, dtype=np.int64), 0, T - 1)
         self.selected = np.where(act, tidx, self.selected)
+        self.intent = np.where(act, tidx, self.intent)
 
         # kinematics (unicycle; holonomic = unbounded turn)
         prev_pos = self.pos.copy()

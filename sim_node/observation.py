@@ -7,10 +7,20 @@ end; masks say which rows are real.  Padded rows are zero.
 
 Feature layouts (columns):
   ego        EGO_DIM    [vx, vy, radius, v_pref, t / t_limit, arrived]
-  robots     ROBOT_DIM  [dx, dy, vx, vy, radius, distance, arrived]
+  robots     ROBOT_DIM  [dx, dy, vx, vy, radius, distance, arrived,
+                         intent_dx, intent_dy, intent_distance, has_intent]
   obstacles  OBST_DIM   [dx, dy, vx, vy, radius, distance]
-  targets    TARGET_DIM [dx, dy, distance, claimed]
+  targets    TARGET_DIM [dx, dy, distance, claimed, rival, rival_distance]
 Units: m, m/s; distance is centre to centre; flags are 0/1.
+
+Intents (for target deconfliction): an observed active robot's intent is the target it is
+heading for (its last command).  `intent_dx, intent_dy` locate that target from the
+observer (its frame), `intent_distance` is the observed robot's own distance to it.  On the
+target rows, `rival` says that some observed active robot heads for this target and
+`rival_distance` is the smallest such robot's distance to it (0 without a rival), to compare
+with the observer's own `distance`.  Only robots within detection range contribute: what a
+neighbour announces, never global knowledge.  Models trained before intents existed read the
+first ROBOT_DIM_BASE / TARGET_DIM_BASE columns only.
 
 The same function builds it in the batched core and, from one `hrmr_msgs/Observation`, in the
 robot node, so that a ROS rollout and an in-process rollout see identical numbers.
@@ -23,9 +33,11 @@ from dataclasses import dataclass
 import numpy as np
 
 EGO_DIM = 6
-ROBOT_DIM = 7
+ROBOT_DIM_BASE = 7
+ROBOT_DIM = 11
 OBST_DIM = 6
-TARGET_DIM = 4
+TARGET_DIM_BASE = 4
+TARGET_DIM = 6
 
 
 @dataclass
@@ -72,6 +84,7 @@ def build_local_observation(
     t_fraction: np.ndarray,
     detection_range: float,
     comm_range: float,
+    robot_intent: np.ndarray | None = None,
 ) -> LocalObservation:
     """Build every robot's LocalObservation from world-frame arrays (pure numpy, batched).
 
@@ -86,6 +99,8 @@ def build_local_observation(
       v_pref: robots' max speed [m/s]; t_fraction (B,): t / t_limit.
       detection_range: robots/obstacles at centre distance <= this are observed [m].
       comm_range: robots at centre distance <= this are communication neighbours [m].
+      robot_intent (B, N) int: the target index each robot heads for, -1 if none (None: no
+        robot has an intent).  Only active robots' intents are used.
 
     Only what a robot can see enters its row, so the robot node can call this on one robot's
     `hrmr_msgs/Observation` (B = 1, N = the robot plus the robots it detected).
@@ -141,6 +156,25 @@ def build_local_observation(
         ],
         axis=-1,
     )
+    targets = np.asarray(targets, dtype=np.float64)
+    T = targets.shape[1]
+    if robot_intent is None:
+        robot_intent = np.full((B, N), -1, dtype=np.int64)
+    intent = np.asarray(robot_intent, dtype=np.int64)
+    has_intent = active & (intent >= 0) & (intent < T)
+    intent_pos = np.take_along_axis(targets, np.clip(intent, 0, max(T - 1, 0))[..., None],
+                                    axis=1) if T else np.zeros((B, N, 2))
+    irel = intent_pos[:, None, :, :] - pos[:, :, None, :]  # (B, i, j, 2): j's target from i
+    idx_, idy_ = to_frame(irel)
+    own_dist = np.linalg.norm(intent_pos - pos, axis=-1)  # (B, j)
+    hmask = np.broadcast_to(has_intent[:, None, :], dist.shape)
+    intent_feats = np.stack(
+        [np.where(hmask, idx_, 0.0), np.where(hmask, idy_, 0.0),
+         np.where(hmask, np.broadcast_to(own_dist[:, None, :], dist.shape), 0.0),
+         hmask.astype(np.float64)],
+        axis=-1,
+    )
+    feats = np.concatenate([feats, intent_feats], axis=-1)
     robots = np.take_along_axis(feats, order[..., None], axis=2)
     robots = np.where(robots_mask[..., None], robots, 0.0).astype(np.float32)
     robot_ids = np.where(robots_mask, order, -1).astype(np.int64)
@@ -162,12 +196,21 @@ def build_local_observation(
     obstacles = np.where(obstacles_mask[..., None], obstacles, 0.0).astype(np.float32)
 
     # ---- targets (all known, index order: target_index refers to these rows) ----------------
-    targets = np.asarray(targets, dtype=np.float64)
     trel = targets[:, None, :, :] - pos[:, :, None, :]
     tdx, tdy = to_frame(trel)
     tdist = np.linalg.norm(trel, axis=-1)
     claimed = np.broadcast_to(np.asarray(target_claimed, dtype=bool)[:, None, :], tdist.shape)
-    tfeats = np.stack([tdx, tdy, tdist, claimed.astype(np.float64)], axis=-1).astype(np.float32)
+    # rivals: observed robots j (seen by i) heading for target t, and their distance to it
+    heads_for = has_intent[:, :, None] & (intent[:, :, None] == np.arange(T)[None, None, :])
+    d_jt = np.linalg.norm(pos[:, :, None, :] - targets[:, None, :, :], axis=-1)  # (B, j, T)
+    rival_d = np.where(seen[..., None] & heads_for[:, None, :, :], d_jt[:, None, :, :], np.inf)
+    rival_dist = rival_d.min(axis=2, initial=np.inf)  # (B, i, T)
+    rival = np.isfinite(rival_dist)
+    tfeats = np.stack(
+        [tdx, tdy, tdist, claimed.astype(np.float64), rival.astype(np.float64),
+         np.where(rival, rival_dist, 0.0)],
+        axis=-1,
+    ).astype(np.float32)
     targets_mask = np.ones(tdist.shape, dtype=bool)
 
     return LocalObservation(

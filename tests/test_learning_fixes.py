@@ -126,3 +126,30 @@ def test_orca_parameters_come_from_the_scenario():
     b = evaluate(OrcaController(), ScenarioConfig.from_dict(blind), episodes=16, seed=3,
                  batch_size=16)
     assert a.metrics["collision_rate"] < b.metrics["collision_rate"]
+
+
+def test_an_old_policy_widened_for_intents_acts_exactly_as_before():
+    from policies.checkpoint import load_checkpoint, widen_input_columns
+    from policies.config import ModelConfig, from_dict
+    from policies.model import HRMRNavi, TorchObs, batched_forward
+
+    path = "policies/checkpoints/hrmr-navi-r3.pt"
+    data = load_checkpoint(path)
+    old_cfg = from_dict(ModelConfig, data["model_config"])
+    old = HRMRNavi(old_cfg).eval()
+    old.load_state_dict(data["model"])
+    new = HRMRNavi(ModelConfig(**{**data["model_config"], "intents": True})).eval()
+    new.load_state_dict(widen_input_columns(data["model"], new))
+    env = BatchedNavEnv(ScenarioConfig.from_dict({"num_robots": 4}), 3, seed=2)
+    env.reset()
+    res = env.step(*env.random_actions(np.random.default_rng(0)))  # intents now announced
+    obs = TorchObs.from_numpy(res.obs)
+    assert bool(obs.targets[..., 4].any())
+    with torch.no_grad():
+        a = batched_forward(old, obs, deterministic=True)
+        b = batched_forward(new, obs, deterministic=True)
+    torch.testing.assert_close(a.raw, b.raw)
+    torch.testing.assert_close(a.value, b.value)
+    assert torch.equal(a.target, b.target)
+    with pytest.raises(ValueError, match="intents"):
+        ModelConfig(architecture="ta", intents=True)

@@ -17,7 +17,7 @@ from sim_node.observation import (
 )
 
 
-def scene(active=(True, True, True, True), arrived=(False, False, False, False)):
+def scene(active=(True, True, True, True), arrived=(False, False, False, False), intent=None):
     # robot 0 at the origin facing +y; robot 3 at 0.3 m, robot 1 at 0.5 m, robot 2 at 1.2 m
     robots = np.array([[
         [0.0, 0.0, 0.0, 0.2, math.pi / 2, 0.1],
@@ -36,6 +36,7 @@ def scene(active=(True, True, True, True), arrived=(False, False, False, False))
     return build_local_observation(
         robots, np.array([arrived]), np.array([active]), obstacles, present, targets, claimed,
         v_pref=0.2, t_fraction=np.array([0.25]), detection_range=1.0, comm_range=1.5,
+        robot_intent=None if intent is None else np.array([intent]),
     )
 
 
@@ -54,9 +55,11 @@ def test_robots_sorted_in_own_frame_with_padding():
     # robot 0 sees robot 3 (0.3 m, world -x -> its +y... left) then robot 1 (0.5 m, right)
     assert o.robot_ids[0, 0].tolist() == [3, 1, -1]
     assert o.robots_mask[0, 0].tolist() == [True, True, False]
-    np.testing.assert_allclose(o.robots[0, 0, 0], [0.0, 0.3, 0.0, 0.0, 0.1, 0.3, 0.0], atol=1e-7)
+    np.testing.assert_allclose(o.robots[0, 0, 0, :7], [0.0, 0.3, 0.0, 0.0, 0.1, 0.3, 0.0],
+                               atol=1e-7)
+    assert not o.robots[0, 0, 0, 7:].any()  # no intents given: none announced
     # robot 1 moves with world (0.1, 0): in robot 0's frame (0, -0.1)
-    np.testing.assert_allclose(o.robots[0, 0, 1], [0.0, -0.5, 0.0, -0.1, 0.1, 0.5, 0.0],
+    np.testing.assert_allclose(o.robots[0, 0, 1, :7], [0.0, -0.5, 0.0, -0.1, 0.1, 0.5, 0.0],
                                atol=1e-7)
     assert not o.robots[0, 0, 2].any()  # padding is zero
     # robot 2 is 1.2 m away: outside detection range for robot 0, but a comm neighbour
@@ -83,7 +86,7 @@ def test_obstacles_range_and_padding_rows():
 
 def test_targets_index_order_and_claimed_flag():
     o = scene()
-    np.testing.assert_allclose(o.targets[0, 0, 0], [0.0, -1.0, 1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(o.targets[0, 0, 0], [0.0, -1.0, 1.0, 0.0, 0.0, 0.0], atol=1e-6)
     assert o.targets[0, 0, :, 3].tolist() == [0.0, 1.0, 0.0, 0.0]
     assert o.targets_mask.all()
 
@@ -95,3 +98,23 @@ def test_finished_robots_visibility():
     assert o.robots[0, 0, 0, 6] == 1.0
     assert not o.comm_mask[0, :, 1].any() and not o.comm_mask[0, 1].any()
     assert o.active[0].tolist() == [True, False, True, False]
+
+
+def test_intents_on_robot_and_target_rows():
+    # robot 1 (at (0.5, 0)) heads for target 0 at (1, 0); robot 3 (at (-0.3, 0)) for target 3
+    # at (-1, 1); robot 2 (1.2 m away, not seen by robot 0) for target 0 as well
+    o = scene(intent=[0, 0, 0, 3])
+    row1 = o.robots[0, 0, 1]  # robot 0 sees robot 1 second (0.5 m); robot 0 faces +y
+    # target 0 seen from robot 0: world (1, 0) -> its frame (0, -1); robot 1 is 0.5 m from it
+    np.testing.assert_allclose(row1[7:], [0.0, -1.0, 0.5, 1.0], atol=1e-6)
+    # target rows of robot 0: target 0 has rival robot 1 at 0.5 m (robot 2 is not seen);
+    # target 3 has rival robot 3 at |(-1, 1) - (-0.3, 0)|
+    t = o.targets[0, 0]
+    assert t[0, 4:].tolist() == pytest.approx([1.0, 0.5])
+    assert t[3, 4:].tolist() == pytest.approx([1.0, math.hypot(0.7, 1.0)])
+    assert t[1, 4:].tolist() == [0.0, 0.0] and t[2, 4:].tolist() == [0.0, 0.0]
+    # a robot that is not active (arrived, collided) announces nothing
+    o = scene(active=(True, False, True, False), arrived=(False, False, False, True),
+              intent=[0, 0, 0, 3])
+    assert not o.targets[0, 0, :, 4].any()
+    assert o.robots[0, 0, 0, 10] == 0.0  # robot 3, parked

@@ -31,6 +31,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--gcn-layers", type=int, default=2, help="relational GCN layers L")
     g.add_argument(
+        "--intents", action="store_true",
+        help="the model reads the neighbours' intents (the target each observed robot heads "
+        "for) for target deconfliction (hrmr only; with --init-from an older checkpoint its "
+        "first layers are widened with zero weights)",
+    )
+    g.add_argument(
         "--hops", type=int, default=None,
         help="communication hops K (0 = none; default 2, and 0 for --model lstm)",
     )
@@ -80,6 +86,7 @@ def _model_config(args: argparse.Namespace):
         gcn_layers=args.gcn_layers,
         hops=hops,
         hierarchical=args.model != "non-hierar",
+        intents=args.intents,
     )
 
 
@@ -130,10 +137,16 @@ def _handler(args: argparse.Namespace) -> int:
         if args.init_from is not None:
             if args.resume is not None:
                 raise CommandError("--init-from and --resume exclude each other")
-            from policies.checkpoint import load_checkpoint, load_model_state
+            from policies.checkpoint import (
+                load_checkpoint,
+                load_model_state,
+                widen_input_columns,
+            )
 
-            load_model_state(args.init_from, trainer.model,
-                             load_checkpoint(args.init_from)["model"])
+            state = load_checkpoint(args.init_from)["model"]
+            if trainer.model_config.intents:  # an older policy learns to read intents
+                state = widen_input_columns(state, trainer.model)
+            load_model_state(args.init_from, trainer.model, state)
             print(f"initialised from the weights of {args.init_from}", flush=True)
     except (CheckpointError, ConfigError, ValueError) as exc:
         raise CommandError(str(exc)) from exc
