@@ -38,7 +38,7 @@ MATRIX_COLUMNS: dict[tuple[str, str], int] = {
 # Per message type: groups of fields that must have the same number of rows.
 ROW_GROUPS: dict[str, tuple[tuple[str, ...], ...]] = {
     "Observation": (
-        ("robot_ids", "robot_states", "robot_status"),
+        ("robot_ids", "robot_states", "robot_status", "robot_intents"),
         ("obstacle_ids", "obstacle_states"),
         ("target_positions", "target_claimed_by"),
     ),

@@ -451,7 +451,8 @@ def _warm_up_observation() -> dict:
     ego = {"stamp_ns": 0, "id": 0, "position": np.zeros(2), "velocity": np.zeros(2),
            "heading": 0.0, "radius": 0.1, "claimed_target": -1, "status": 0}
     return {"ego": ego, "robot_states": np.zeros((1, 6)) + [0.5, 0, 0, 0, 0, 0.1],
-            "robot_status": np.zeros(1, np.uint8), "obstacle_states": np.zeros((1, 5)) + 0.1,
+            "robot_status": np.zeros(1, np.uint8), "robot_intents": np.zeros(1, np.int32),
+            "obstacle_states": np.zeros((1, 5)) + 0.1,
             "target_positions": np.ones((2, 2)), "target_claimed_by": np.full(2, -1),
             "v_pref": 0.2, "step": 0, "step_limit": 1}
 
@@ -476,6 +477,7 @@ def local_observation(data: dict) -> TorchObs:
         np.array([data["step"] / data["step_limit"]]),
         np.inf,  # the simulator sent only what is within detection range
         0.0,
+        robot_intent=np.concatenate([[-1], data["robot_intents"]])[None],
     )
     return TorchObs.from_numpy(local).robot(0, 0)
 

@@ -47,6 +47,7 @@ from hrmr_nodes.robot_node import local_observation
 from policies.meppo import Rollout
 from policies.model import TorchObs, batched_forward
 from policies.trainer import Trainer
+from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM
 
 PARAMETERS: dict[str, tuple[object, str]] = {
     "policy": ("", "checkpoint to start from (`hrmr train` format: weights, optimiser, counters)"),
@@ -345,10 +346,11 @@ def scene_tensors(scenes: list[Scene], n: int, r: int, o: int, t: int) -> TorchO
     robot's own Observation by `local_observation` (the robot node's model input, through
     `build_local_observation`), padded; comm_mask from the radio neighbour tables."""
     s = len(scenes)
-    ego = torch.zeros((s, n, 6))
-    robots, robots_mask = torch.zeros((s, n, r, 7)), torch.zeros((s, n, r), dtype=torch.bool)
-    obst, obst_mask = torch.zeros((s, n, o, 6)), torch.zeros((s, n, o), dtype=torch.bool)
-    targ, targ_mask = torch.zeros((s, n, t, 4)), torch.ones((s, n, t), dtype=torch.bool)
+    ego = torch.zeros((s, n, EGO_DIM))
+    robots = torch.zeros((s, n, r, ROBOT_DIM))
+    robots_mask = torch.zeros((s, n, r), dtype=torch.bool)
+    obst, obst_mask = torch.zeros((s, n, o, OBST_DIM)), torch.zeros((s, n, o), dtype=torch.bool)
+    targ, targ_mask = torch.zeros((s, n, t, TARGET_DIM)), torch.ones((s, n, t), dtype=torch.bool)
     active = torch.zeros((s, n), dtype=torch.bool)
     comm = torch.zeros((s, n, n), dtype=torch.bool)
     for k, scene in enumerate(scenes):

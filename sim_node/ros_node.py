@@ -408,7 +408,12 @@ def observation_data(
     states = _robot_state_matrix(frame)
     status = _status(frame)
     pos = frame["robot_pos"]
-    present = frame["robot_active"] | frame["robot_arrived"]
+    # In the arena: every robot that has not collided (at the episode's end that includes
+    # those the step limit cut off, as the core's final observation has them), less parked
+    # robots when `parked_robots: removed` takes them out.
+    present = ~np.asarray(frame["robot_collided"], dtype=bool)
+    if config.parked_robots == "removed":
+        present &= ~np.asarray(frame["robot_arrived"], dtype=bool)
     d_rr = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
     d_ro = np.linalg.norm(pos[:, None, :] - frame["obstacle_pos"][None, :, :], axis=-1)
     obstacle_states = np.column_stack(
@@ -441,6 +446,7 @@ def observation_data(
             "robot_ids": ids[seen],
             "robot_states": states[seen],
             "robot_status": status[seen],
+            "robot_intents": frame["robot_intent"][seen],
             "obstacle_ids": np.flatnonzero(seen_obstacles),
             "obstacle_states": obstacle_states[seen_obstacles],
             "target_positions": frame["targets"],

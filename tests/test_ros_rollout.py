@@ -51,9 +51,13 @@ def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int):
             return np.stack(positions), result.records()[0]
 
 
-@pytest.mark.parametrize("single_process", [False, True], ids=["processes", "one-process"])
-def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_process: bool):
-    check_rollout(tmp_path, ros_domain, single_process, hidden=32)
+@pytest.mark.parametrize("single_process,intents", [(False, True), (True, False)],
+                         ids=["processes-intents", "one-process"])
+def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_process: bool,
+                                       intents: bool):
+    """Intents travel on the Observation's `robot_intents` and must reach the model as the
+    core computes them; a model without intents reads the older columns only."""
+    check_rollout(tmp_path, ros_domain, single_process, hidden=32, intents=intents)
 
 
 @pytest.mark.parametrize("model", [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}],

@@ -14,6 +14,8 @@ RobotState ego                  # the observing robot
 uint32[] robot_ids              # ids of the observed robots, length n_r
 float64[] robot_states          # n_r x 6, rows [px, py, vx, vy, heading, radius] [m, m/s, rad]
 uint8[] robot_status            # length n_r, RobotState.STATUS_* of each observed robot
+int32[] robot_intents           # length n_r: the target index each observed robot heads for
+                                # (its last command), -1 before its first; what it announces
 
 uint32[] obstacle_ids           # ids of the observed obstacles, length n_o
 float64[] obstacle_states       # n_o x 5, rows [px, py, vx, vy, radius] [m, m/s]
