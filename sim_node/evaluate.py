@@ -78,6 +78,7 @@ def evaluate(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     config = config.replace(collision_ends_episode=True)
     records: list[dict] = []
+    near_steps = slow_steps = 0
     bar = None
     if progress:
         from tqdm import tqdm
@@ -93,6 +94,9 @@ def evaluate(
         batch_records: list[dict] = []
         while env.running.any():
             speed, turn, target = controller.act(env, obs)
+            near, slow = _slow_near_obstacle(env, speed)
+            near_steps += near
+            slow_steps += slow
             result = env.step(speed, turn, target)
             obs = result.obs
             batch_records.extend(result.records())
@@ -116,8 +120,30 @@ def evaluate(
         obstacles=config.n_obstacles,
         static_obstacles=config.num_static_obstacles,
         seed=int(seed),
+        near_obstacle_steps=int(near_steps),
+        slow_near_obstacle_share=slow_steps / near_steps if near_steps else None,
     )
     return EvalResult(metrics=metrics, records=records)
+
+
+NEAR_OBSTACLE = 0.3
+"""[m] centre distance to a moving or static obstacle below which a robot 'should slow down'"""
+
+
+def _slow_near_obstacle(env: BatchedNavEnv, speed: np.ndarray) -> tuple[int, int]:
+    """(robot-steps with an obstacle within NEAR_OBSTACLE, of those below 0.5 v_pref).
+
+    Why: a policy that cannot slow down (a saturated speed) hits obstacles at full speed;
+    this share says whether it brakes when something is close."""
+    acting = env.active & env.running[:, None]
+    if not acting.any() or env.num_moving + env.num_static == 0:
+        return 0, 0
+    opos, _, _ = env.obstacle_state()
+    d = np.linalg.norm(env.pos[:, :, None, :] - opos[:, None, :, :], axis=-1).min(axis=2)
+    near = acting & (d < NEAR_OBSTACLE)
+    commanded = np.clip(np.asarray(speed, dtype=np.float64), 0.0, env.config.v_pref)
+    slow = near & (commanded < 0.5 * env.config.v_pref)
+    return int(near.sum()), int(slow.sum())
 
 
 def trajectory_record(env: BatchedNavEnv, frames: list[dict], b: int, steps: int) -> dict:
@@ -154,7 +180,8 @@ def format_table(metrics: dict, title: str = "") -> str:
 
     keys = ["scenario", "robots", "obstacles", "static_obstacles", "episodes", "seed",
             "success_rate", "collision_rate", "timeout_rate", "extra_time_mean",
-            "extra_time_std", "mean_episode_reward", "mean_episode_steps"]
+            "extra_time_std", "mean_episode_reward", "mean_episode_steps",
+            "slow_near_obstacle_share"]
     lines = [title] if title else []
     width = max(len(k) for k in keys)
     lines += [f"{k:<{width}}  {fmt(metrics.get(k))}" for k in keys if k in metrics]

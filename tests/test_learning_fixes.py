@@ -153,3 +153,24 @@ def test_an_old_policy_widened_for_intents_acts_exactly_as_before():
     assert torch.equal(a.target, b.target)
     with pytest.raises(ValueError, match="intents"):
         ModelConfig(architecture="ta", intents=True)
+
+
+def test_slow_near_obstacle_share_counts_braking_near_obstacles():
+    class Crawl:
+        """Full speed, except below half v_pref with an obstacle within 0.3 m."""
+
+        def reset(self, env):
+            pass
+
+        def act(self, env, obs):
+            opos, _, _ = env.obstacle_state()
+            d = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1).min(axis=2)
+            speed = np.where(d < 0.3, 0.0, env.config.v_pref)
+            return speed, np.zeros_like(speed), np.tile(np.arange(env.num_robots),
+                                                       (env.num_envs, 1))
+
+    cfg = ScenarioConfig.from_dict({"num_robots": 3, "num_obstacles": 5})
+    m = evaluate(Crawl(), cfg, episodes=8, seed=0).metrics
+    assert m["near_obstacle_steps"] > 0 and m["slow_near_obstacle_share"] == 1.0
+    full = evaluate(OrcaController(), cfg, episodes=8, seed=0).metrics
+    assert full["slow_near_obstacle_share"] < 1.0
