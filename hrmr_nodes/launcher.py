@@ -7,12 +7,17 @@ process (for many robots on a small machine).  Either way the simulator's episod
 seeded episodes of `hrmr eval`, and the launcher reads every `EpisodeResult` over DDS.
 
 A robot process that dies does not stop the run (the simulator holds that robot still after
-its step deadline); the launcher reports it and exits non-zero after the run.  Ctrl-C is
-forwarded to every child, which shuts down cleanly (the recorder closes its file).
+its step deadline); the launcher reports it and exits non-zero after the run.  Ctrl-C,
+SIGTERM and SIGHUP all stop the run the same way: SIGINT to every child, which shuts down
+cleanly (the recorder closes its file).  Children run in their own process group (a
+terminal's Ctrl-C reaches only the launcher, which stops them in order), and every child's
+output goes to its own log file in the run's log folder, so a chatty node can never block
+on a full pipe; a failed node's last log lines are shown.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -57,6 +62,15 @@ class LaunchConfig:
     steps_per_update: int = 64
     train_output: Path = Path("runs/ros_train.pt")
     policy_version: int = -1  # training: version of `policy` (-1: its update counter)
+    log_dir: Path | None = None
+    """per-node log files (None: beside the recording as STEM_logs/, else runs/logs/TIME)"""
+
+    def resolved_log_dir(self) -> Path:
+        if self.log_dir is not None:
+            return Path(self.log_dir)
+        if self.record is not None:
+            return Path(self.record).with_name(Path(self.record).stem + "_logs")
+        return Path("runs") / "logs" / time.strftime("%Y%m%d-%H%M%S")
 
     def simulator_parameters(self) -> dict:
         return {
@@ -104,6 +118,7 @@ class LaunchResult:
     wall_s: float = 0.0
     interrupted: bool = False
     node_reports: list[str] = field(default_factory=list)
+    log_dir: Path | None = None
 
     @property
     def exit_code(self) -> int:
@@ -227,16 +242,22 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
 
     domain_id = cfg.domain_id if cfg.domain_id is not None else pick_domain_id()
     env = ros_environment(domain_id)
-    result = LaunchResult(domain_id=domain_id)
+    env = {**env, "PYTHONUNBUFFERED": "1"}  # log lines reach the file as they are written
+    log_dir = cfg.resolved_log_dir()
+    log_dir.mkdir(parents=True, exist_ok=True)
+    result = LaunchResult(domain_id=domain_id, log_dir=log_dir)
     python = [sys.executable, "-m"]
     children: dict[str, subprocess.Popen] = {}
     started = time.monotonic()
 
     def start(name: str, argv: list[str]) -> None:
-        children[name] = subprocess.Popen(
-            python + argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        )
+        with open(log_dir / f"{name}.log", "wb") as log:  # the child keeps its own descriptor
+            children[name] = subprocess.Popen(
+                python + argv, env=env, stdin=subprocess.DEVNULL, stdout=log,
+                stderr=subprocess.STDOUT, start_new_session=True,
+            )
 
+    previous = _stop_on_termination_signals()
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     listener = _ResultListener(context, cfg.episodes, cfg.quiet)
@@ -266,8 +287,11 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
                 if code is not None and code != 0 and not any(name in f for f in
                                                                 result.failures):
                     result.failures.append(f"{name} exited with status {code}")
-                    listener.bar.write(f"launcher: {name} failed (exit {code}); "
-                                       "the run goes on without it")
+                    goes_on = ("the run goes on without it" if name != "simulator"
+                               else "the run ends")
+                    tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / f"{name}.log"))
+                    listener.bar.write(f"launcher: {name} failed (exit {code}); {goes_on}; "
+                                       f"last lines of {log_dir / (name + '.log')}:{tail}")
             sim_code = children["simulator"].poll()
             if sim_code is not None:
                 end = time.monotonic() + 2.0  # results still in flight
@@ -280,11 +304,12 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: rclpy may see it first
         result.interrupted = True
     finally:
-        result.node_reports = _stop_all(children, result)
+        result.node_reports = _stop_all(children, result, log_dir)
         result.records = sorted(listener.records, key=lambda r: r["episode_id"])
         listener.close()
         rclpy.try_shutdown(context=context)
         handshake.cleanup()
+        _restore_signals(previous)
         result.wall_s = time.monotonic() - started
     if len(result.records) < cfg.episodes and not result.interrupted:
         result.failures.append(
@@ -307,9 +332,48 @@ def _wait_for_robots(folder: Path, n: int, children: dict[str, subprocess.Popen]
         listener.spin(0.05)
 
 
-def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult) -> list[str]:
+_TERMINATION_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _stop_on_termination_signals() -> dict:
+    """SIGTERM and SIGHUP stop the run as Ctrl-C does (children must not be orphaned).
+    Only the main thread can install handlers; elsewhere (a test's thread) nothing changes."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    return {sig: signal.signal(sig, _raise_interrupt) for sig in _TERMINATION_SIGNALS}
+
+
+def _restore_signals(previous: dict) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+
+def log_tail(path: Path, lines: int = 8, max_bytes: int = 64 * 1024) -> list[str]:
+    """The last `lines` lines of a log file (bounded read; [] if it cannot be read)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - max_bytes))
+            text = f.read().decode("utf-8", errors="replace")
+    except OSError:
+        return []
+    return text.splitlines()[-lines:]
+
+
+def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
+              log_dir: Path) -> list[str]:
     """SIGINT to every child still running (the simulator last, the recorder after the robots),
-    then wait; SIGKILL after 10 s.  Returns the children's closing report lines."""
+    then wait; SIGKILL (of the child's whole process group) after 10 s.  Returns the
+    children's closing report lines, read from their log files."""
+    import os
+
     order = [n for n in children if n.startswith("robot_")] + [
         n for n in ("trainer", "simulator", "recorder") if n in children]
     for name in order:
@@ -319,12 +383,13 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult) -> li
     for name in order:
         child = children[name]
         try:
-            out, _ = child.communicate(timeout=10)
+            child.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            child.kill()
-            out, _ = child.communicate()
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(child.pid, signal.SIGKILL)
+            child.wait()
             result.failures.append(f"{name} did not stop within 10 s and was killed")
-        lines = (out or "").splitlines()
+        lines = log_tail(log_dir / f"{name}.log", lines=200)
         reports += [line for line in lines if line.startswith((f"{name}:", "recorder:"))]
         errors = [line for line in lines if "error" in line.lower() or "Traceback" in line]
         if child.returncode not in (0, -signal.SIGINT) and errors:

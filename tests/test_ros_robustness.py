@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import array
+import contextlib
 import json
 import os
 import signal
@@ -331,7 +332,9 @@ def _cmdline(pid: int) -> list[str]:
 
 
 def _end(process: subprocess.Popen) -> None:
-    """Stop a launcher we started and everything it started (its own session)."""
+    """Stop a launcher we started and everything it started (the nodes have sessions of
+    their own, so they are found as descendants)."""
+    nodes = _descendants(process.pid)
     if process.poll() is None:
         os.killpg(process.pid, signal.SIGINT)
         try:
@@ -339,6 +342,46 @@ def _end(process: subprocess.Popen) -> None:
         except subprocess.TimeoutExpired:
             os.killpg(process.pid, signal.SIGKILL)
             process.wait(timeout=5)
+    for pid in nodes:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_termination_signal_stops_every_node_and_closes_the_bag(tmp_path, ros_domain, sig):
+    """SIGTERM / SIGHUP to the launcher: the same orderly stop as Ctrl-C, nothing orphaned."""
+    from mcap.reader import make_reader
+
+    policy = write_policy(tmp_path / "p.pt", hops=1)
+    bag = tmp_path / "run.mcap"
+    launcher = subprocess.Popen(
+        HRMR + ["launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
+                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 2000)),
+                "--episodes", "5", "--domain-id", str(ros_domain), "--quiet",
+                "--record", str(bag)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+    )
+    logs = tmp_path / "run_logs"
+    try:
+        end = time.monotonic() + 90  # until steps are being recorded (the recorder flushes)
+        while not bag.exists() or bag.stat().st_size < 20_000:
+            assert time.monotonic() < end and launcher.poll() is None, "the run did not start"
+            time.sleep(0.1)
+        nodes = _descendants(launcher.pid)
+        launcher.send_signal(sig)
+        out, _ = launcher.communicate(timeout=40)
+    finally:
+        _end(launcher)
+    assert launcher.returncode == 130, out
+    alive = [pid for pid in nodes if Path(f"/proc/{pid}").exists()
+             and "hrmr_nodes" in " ".join(_cmdline(pid))]
+    assert not alive, [_cmdline(pid) for pid in alive]
+    with open(bag, "rb") as f:  # closed properly: summary and footer are there
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 0
+    for name in ("simulator", "robot_0", "robot_1", "recorder"):
+        assert (logs / f"{name}.log").is_file(), name
 
 
 @pytest.mark.slow

@@ -130,6 +130,8 @@ def launch_and_report(cfg, results_path: Path | None):
                                       f"{result.wall_s:.1f} s)"))
     if cfg.record is not None:
         print(f"recorded {cfg.record}")
+    if result.log_dir is not None:
+        print(f"node logs in {result.log_dir}/")
     if results_path is not None:
         write_results(results_path, cfg, result)
         print(f"wrote {results_path}")
