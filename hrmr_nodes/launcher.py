@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -99,6 +100,7 @@ class LaunchConfig:
             "seed": self.seed,
             "train": self.train,
             "policy_version": self.policy_version,
+            "update_dir": str(Path(self.train_output).resolve().parent) if self.train else "",
         }
 
     def trainer_parameters(self, robots: int) -> dict:
@@ -161,7 +163,8 @@ def _episode_record(msg) -> dict:
 class _ResultListener:
     """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
 
-    def __init__(self, context, episodes: int, quiet: bool, events: bool = False):
+    def __init__(self, context, episodes: int, quiet: bool, events: bool = False,
+                 first_episode: int | None = None):
         import rclpy
         from hrmr_msgs.msg import EpisodeResult
 
@@ -173,6 +176,9 @@ class _ResultListener:
             rclpy.executors.SingleThreadedExecutor(context=context))
         self.executor.add_node(self.node)
         self.records: list[dict] = []
+        self.dropped: Counter = Counter()
+        self.expected: set[int] | None = (
+            None if first_episode is None else set(range(first_episode, first_episode + episodes)))
         self.node.create_subscription(
             EpisodeResult, topics.group_topic(topics.EPISODE_RESULT), self._on_result,
             RESULT_QOS,
@@ -183,8 +189,20 @@ class _ResultListener:
                         dynamic_ncols=True)
 
     def _on_result(self, msg) -> None:
-        record = _episode_record(msg)
+        from hrmr_msgs_py.convert import MessageError
+
+        try:
+            record = _episode_record(msg)
+        except MessageError as err:  # e.g. a NaN reward: dropped and counted, never fatal
+            self.dropped["malformed result"] += 1
+            if self.dropped["malformed result"] in (1, 10, 100):
+                self.bar.write(f"launcher: dropped a malformed EpisodeResult: {err}")
+            return
+        if self.expected is not None and record["episode_id"] not in self.expected:
+            self.dropped["result for an episode not in this run"] += 1
+            return
         if any(r["episode_id"] == record["episode_id"] for r in self.records):
+            self.dropped["duplicate result"] += 1
             return
         self.records.append(record)
         successes = sum(r["outcome"] == "success" for r in self.records)
@@ -260,7 +278,8 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     previous = _stop_on_termination_signals()
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
-    listener = _ResultListener(context, cfg.episodes, cfg.quiet)
+    listener = _ResultListener(context, cfg.episodes, cfg.quiet,
+                               first_episode=_expected_first(cfg))
     handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
     go = Path(handshake.name) / "start"
     try:
@@ -367,6 +386,12 @@ def log_tail(path: Path, lines: int = 8, max_bytes: int = 64 * 1024) -> list[str
     return text.splitlines()[-lines:]
 
 
+def _expected_first(cfg: LaunchConfig) -> int | None:
+    """The first episode id the simulator runs, when the launcher knows it for sure (a
+    parameters file may set the simulator's `first_episode` itself)."""
+    return None if cfg.params_file is not None else cfg.first_episode
+
+
 def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
               log_dir: Path) -> list[str]:
     """SIGINT to every child still running (the simulator last, the recorder after the robots),
@@ -436,7 +461,8 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
 
         cfg = replace(cfg, policy_version=int(checkpoint["counters"]["update"]))
     nodes = []
-    listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True)
+    listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True,
+                               first_episode=_expected_first(cfg))
     try:
         recorder = None
         if cfg.record is not None:

@@ -53,7 +53,14 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "future_steps_kept": (2, "how many steps ahead early messages are kept for"),
     "train": (False, "training mode: sample actions, publish Transitions, load PolicyUpdates"),
     "policy_version": (-1, "version of the initial policy (-1: the checkpoint's update count)"),
+    "update_dir": ("", "training: file:// policy updates are read only from under this folder "
+                       "(the trainer's output folder; empty: any folder)"),
 }
+MAX_UPDATE_BYTES = 256 * 1024 * 1024
+"""a file:// policy update larger than this is refused (a checkpoint is a few MB)"""
+EPISODES_AHEAD = 1
+"""an observation more than this many episodes ahead of the current one is dropped: one
+message with a far-future episode must not make the robot ignore every real one after it"""
 _RANGE_SLACK = 1e-9  # m: the simulator's own `<= comm_range` test, with float rounding
 
 
@@ -147,6 +154,12 @@ class RobotNode(Node):
         key = (int(data["episode"]), int(data["step"]))
         if self._key is not None and key <= self._key:
             self._drop("stale observation")
+            return
+        if self._key is not None and key[0] > self._key[0] + EPISODES_AHEAD:
+            self._drop("observation too far ahead")
+            return
+        if key[1] > int(data["step_limit"]):
+            self._drop("observation step beyond its limit")
             return
         if (self.train or data["terminal"]) and not self._training_observation(data, key):
             return
@@ -356,7 +369,8 @@ class RobotNode(Node):
         if version <= self.training.version:
             return  # the one we run (transient local replays it to late joiners)
         try:
-            model = verified_policy(msg, self.dim, self.hops)
+            model = verified_policy(msg, self.dim, self.hops,
+                                    str(self.get_parameter("update_dir").value) or None)
         except PolicyUpdateError as err:
             self.training.updates_rejected += 1
             self.get_logger().error(f"rejected policy update v{version}: {err}; "
@@ -400,24 +414,51 @@ class PolicyUpdateError(ValueError):
     """A PolicyUpdate that must not be loaded (says why)."""
 
 
-def policy_update_bytes(msg) -> bytes:
-    """The checkpoint bytes of a PolicyUpdate: inline, or read from its file:// URI."""
+def policy_update_bytes(msg, update_dir: str | None = None) -> bytes:
+    """The checkpoint bytes of a PolicyUpdate: inline, or read from its file:// URI.
+
+    A URI must name a regular file (a FIFO or device would block the robot's executor
+    forever), under `update_dir` when given, of at most MAX_UPDATE_BYTES; it is opened
+    non-blocking and read with a bound, so no message can freeze or exhaust the robot."""
+    import os
+    import stat
     from urllib.parse import unquote, urlparse
 
     if msg.uri:
         url = urlparse(msg.uri)
         if url.scheme != "file":
             raise PolicyUpdateError(f"unsupported URI {msg.uri!r} (only file://)")
+        path = Path(unquote(url.path))
+        if update_dir is not None:
+            root = Path(update_dir).resolve()
+            if not path.resolve().is_relative_to(root):
+                raise PolicyUpdateError(f"{msg.uri}: not under the run's folder {root}")
         try:
-            return Path(unquote(url.path)).read_bytes()
+            fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
         except OSError as err:
             raise PolicyUpdateError(f"cannot read {msg.uri}: {err}") from None
+        try:
+            info = os.fstat(fd)
+            if not stat.S_ISREG(info.st_mode):
+                raise PolicyUpdateError(f"{msg.uri}: not a regular file")
+            if info.st_size > MAX_UPDATE_BYTES:
+                raise PolicyUpdateError(
+                    f"{msg.uri}: {info.st_size} bytes, more than {MAX_UPDATE_BYTES}")
+            with os.fdopen(fd, "rb", closefd=False) as f:
+                blob = f.read(MAX_UPDATE_BYTES + 1)
+        except OSError as err:
+            raise PolicyUpdateError(f"cannot read {msg.uri}: {err}") from None
+        finally:
+            os.close(fd)
+        if len(blob) > MAX_UPDATE_BYTES:
+            raise PolicyUpdateError(f"{msg.uri}: more than {MAX_UPDATE_BYTES} bytes")
+        return blob
     if not len(msg.checkpoint):
         raise PolicyUpdateError("neither checkpoint bytes nor a URI")
     return bytes(msg.checkpoint)
 
 
-def verified_policy(msg, hidden: int, hops: int):
+def verified_policy(msg, hidden: int, hops: int, update_dir: str | None = None):
     """The model of a PolicyUpdate after its sha256 matched, loaded with weights_only=True
     (`policies.checkpoint`) from a private copy of exactly the bytes that were hashed."""
     import hashlib
@@ -426,7 +467,7 @@ def verified_policy(msg, hidden: int, hops: int):
 
     from policies.checkpoint import CheckpointError
 
-    blob = policy_update_bytes(msg)
+    blob = policy_update_bytes(msg, update_dir)
     digest = hashlib.sha256(blob).hexdigest()
     if digest != str(msg.sha256).strip().lower():
         raise PolicyUpdateError(f"sha256 mismatch (announced {str(msg.sha256)[:16]}..., "

@@ -503,3 +503,90 @@ def test_single_process_gives_the_outcomes_of_process_mode(tmp_path, ros_domain)
             many["episode_id"], many["outcome"], many["steps"])
         assert one["episode_reward"] == pytest.approx(many["episode_reward"], abs=1e-9)
         assert one["arrival_time"] == many["arrival_time"]
+
+
+# ---- single messages that must not disable a robot or the launcher ---------------------------
+def test_policy_update_uri_must_be_a_bounded_regular_file_under_the_run(tmp_path):
+    from types import SimpleNamespace
+
+    from hrmr_nodes.robot_node import PolicyUpdateError, policy_update_bytes
+
+    run = tmp_path / "run"
+    run.mkdir()
+    good = run / "v2.pt"
+    good.write_bytes(b"weights")
+    fifo = run / "fifo"
+    os.mkfifo(fifo)
+    outside = tmp_path / "elsewhere.pt"
+    outside.write_bytes(b"weights")
+
+    def read(path, update_dir=str(run)):
+        return policy_update_bytes(SimpleNamespace(uri=f"file://{path}", checkpoint=b""),
+                                   update_dir)
+
+    assert read(good) == b"weights"
+    start = time.monotonic()
+    with pytest.raises(PolicyUpdateError, match="not a regular file"):
+        read(fifo)  # today's code blocked here forever
+    assert time.monotonic() - start < 5
+    with pytest.raises(PolicyUpdateError, match="not under the run's folder"):
+        read(outside)
+    with pytest.raises(PolicyUpdateError, match="not under the run's folder"):
+        read(run / ".." / "elsewhere.pt")
+    assert read(outside, update_dir=None) == b"weights"
+
+
+def test_launcher_drops_malformed_foreign_and_duplicate_results(ros_context):
+    from hrmr_msgs.msg import EpisodeResult
+
+    from hrmr_nodes.launcher import _ResultListener
+
+    listener = _ResultListener(ros_context, episodes=2, quiet=True, first_episode=10)
+    try:
+        def result(episode, reward):
+            msg = EpisodeResult()
+            msg.episode, msg.outcome, msg.steps, msg.mean_reward = episode, 0, 40, reward
+            msg.robot_ids = array.array("I", [0])
+            msg.arrival_times = array.array("d", [10.0])
+            msg.extra_time = 0.5
+            return msg
+
+        listener._on_result(result(10, float("nan")))  # aborted the launcher before
+        listener._on_result(result(99, 50.0))  # an episode this run does not have
+        listener._on_result(result(10, 1.25))
+        listener._on_result(result(10, 50.0))  # the first result for an episode wins
+        assert [(r["episode_id"], r["episode_reward"]) for r in listener.records] == [(10, 1.25)]
+        assert listener.dropped == {"malformed result": 1, "duplicate result": 1,
+                                    "result for an episode not in this run": 1}
+    finally:
+        listener.close()
+
+
+def test_far_future_observation_does_not_blind_the_robot(tmp_path, ros_context):
+    """One Observation for episode 2^32 - 1 made the robot drop every real one after it."""
+    from hrmr_msgs.msg import Observation
+    from rclpy.parameter import Parameter
+
+    from hrmr_msgs_py.convert import to_msg
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+
+    model, _ = load_model(write_policy(tmp_path / "p.pt", hops=0))
+    robot = RobotNode(robot_id=0, model=model, context=ros_context,
+                      parameter_overrides=[Parameter("hop_deadline", value=0.1)])
+    try:
+        decided = []
+        robot._finish = lambda: decided.append(robot._key)  # the decision, without publishing
+        robot._on_observation(to_msg(Observation, _robot0_observation(0)))
+        rogue = _robot0_observation(3)
+        rogue["episode"] = 2**32 - 1
+        robot._on_observation(to_msg(Observation, rogue))
+        beyond = _robot0_observation(3)
+        beyond["step"] = beyond["step_limit"] + 5
+        robot._on_observation(to_msg(Observation, beyond))
+        robot._on_observation(to_msg(Observation, _robot0_observation(1)))
+        assert decided == [(0, 0), (0, 1)]
+        assert robot.stats.dropped == {"observation too far ahead": 1,
+                                       "observation step beyond its limit": 1}
+    finally:
+        robot.destroy_node()
