@@ -58,6 +58,12 @@ PARAMETERS: dict[str, tuple[object, str]] = {
 }
 MAX_UPDATE_BYTES = 256 * 1024 * 1024
 """a file:// policy update larger than this is refused (a checkpoint is a few MB)"""
+MAX_INBOX_KEYS = 64
+"""(episode, step, hop) slots of early messages kept at least this many, and as many as the
+look-ahead window needs (about (future_steps_kept + 2) x hops x 2 episodes); this also bounds
+the inbox before the robot's first observation"""
+MAX_SENDERS_PER_KEY = 256
+"""senders kept per slot: a flood of invented sender ids cannot grow memory without bound"""
 EPISODES_AHEAD = 1
 """an observation more than this many episodes ahead of the current one is dropped: one
 message with a far-future episode must not make the robot ignore every real one after it"""
@@ -103,6 +109,7 @@ class RobotNode(Node):
             model, checkpoint = load_model(policy)
         self.model = model.eval()
         self.hops = int(self.model.config.hops)
+        self.max_inbox_keys = max(MAX_INBOX_KEYS, 2 * (self.future_steps + 2) * max(self.hops, 1))
         self._warm_up()
         self.dim = int(self.model.config.hidden)
         self.generator = torch.Generator().manual_seed(
@@ -216,10 +223,20 @@ class RobotNode(Node):
             if key[:2] < self._key or (key[:2] == self._key and key[2] < self._hop):
                 self._drop("stale message")
                 return
-            if key[0] == self._key[0] and key[1] > self._key[1] + self.future_steps:
+            ahead = (key[1] > self._key[1] + self.future_steps if key[0] == self._key[0]
+                     else key[0] > self._key[0] + EPISODES_AHEAD or key[1] > self.future_steps)
+            if ahead:
                 self._drop("message too far ahead")
                 return
-        self._inbox[key][int(data["sender_id"])] = data
+        box = self._inbox.get(key)
+        if box is None and len(self._inbox) >= self.max_inbox_keys:
+            self._drop("inbox full")
+            return
+        sender = int(data["sender_id"])
+        if box is not None and sender not in box and len(box) >= MAX_SENDERS_PER_KEY:
+            self._drop("inbox full")
+            return
+        self._inbox[key][sender] = data
         if self._waiting and key == (*self._key, self._hop):
             self._check_hop()
 

@@ -590,3 +590,37 @@ def test_far_future_observation_does_not_blind_the_robot(tmp_path, ros_context):
                                        "observation step beyond its limit": 1}
     finally:
         robot.destroy_node()
+
+
+def test_early_message_flood_keeps_the_inbox_bounded(tmp_path, ros_context):
+    """Messages for future episodes and invented senders were kept without limit (200k
+    messages: +758 MB).  Now the inbox holds a bounded window and the rest is counted."""
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.robot_node import MAX_SENDERS_PER_KEY, RobotNode
+    from policies.controller import load_model
+
+    model, _ = load_model(write_policy(tmp_path / "p.pt", hops=2))
+    robot = RobotNode(robot_id=0, model=model, context=ros_context,
+                      parameter_overrides=[Parameter("hop_deadline", value=0.1)])
+    try:
+        values = np.ones((3, HIDDEN), dtype=np.float32)
+        for k in range(2000):  # before the first observation: far-future episodes
+            msg = _comm(1, 0, 0, [0.0, 0.0], values)
+            msg.episode = 5 + k
+            robot._on_comm(msg)
+        assert len(robot._inbox) <= robot.max_inbox_keys
+        robot._inbox.clear()
+        robot._key, robot._hop = (0, STEP), 0
+        for sender in range(1, 3000):  # invented senders for the next step (its neighbour
+            robot._on_comm(_comm(sender, STEP + 1, 0, [0.0, 0.0], values))  # table is unknown)
+        for episode in (1, 2, 9, 2**31):  # later episodes
+            msg = _comm(1, 0, 0, [0.0, 0.0], values)
+            msg.episode = episode
+            robot._on_comm(msg)
+        assert len(robot._inbox[(0, STEP + 1, 0)]) == MAX_SENDERS_PER_KEY
+        assert set(robot._inbox) == {(0, STEP + 1, 0), (1, 0, 0)}
+        assert robot.stats.dropped["message too far ahead"] == 3
+        assert robot.stats.dropped["inbox full"] >= 2000 - robot.max_inbox_keys
+    finally:
+        robot.destroy_node()
