@@ -29,6 +29,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from hrmr_msgs_py import topics
 from hrmr_msgs_py.convert import MessageError, from_msg, stamp_ns_from_seconds, to_msg
 from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, RESULT_QOS, STATE_QOS
+from hrmr_msgs_py.throttle import ThrottledWarnings
 from sim_node.config import ConfigError, ScenarioConfig
 from sim_node.env import BatchedNavEnv
 from sim_node.markers import world_markers
@@ -123,6 +124,7 @@ class SimulatorNode(Node):
             for i in range(n)
         ]
         self.stats = SimulatorStats()
+        self._warn = ThrottledWarnings(self.get_logger().warning)
         self.results: list[dict] = []
         self.frames: list[dict] = []  # world states of the current episode (for plots)
         self.episode_frames: list[list[dict]] = []
@@ -201,7 +203,8 @@ class SimulatorNode(Node):
             data = from_msg(msg)
         except MessageError as err:
             self.stats.drop("malformed")
-            self.get_logger().warning(f"dropped a command on robot_{robot}'s topic: {err}")
+            self._warn.warn("malformed command", f"dropped a command on robot_{robot}'s topic: "
+                            f"{err}")
             return
         if data["robot_id"] != robot:
             self.stats.drop("wrong robot")
@@ -227,10 +230,9 @@ class SimulatorNode(Node):
         missing = sorted(self._expected - set(self._commands))
         if missing:
             self.stats.robots_held += len(missing)
-            self.get_logger().warning(
-                f"episode {self._current_key()[0]} step {self._current_key()[1]}: no command "
-                f"from robot(s) {missing} in time; holding them still"
-            )
+            self._warn.warn(
+                "held", f"episode {self._current_key()[0]} step {self._current_key()[1]}: no "
+                f"command from robot(s) {missing} in time; holding them still")
         for robot, (v, w, k) in self._commands.items():
             if not 0 <= k < self.config.n_targets:
                 self.stats.drop("bad target")

@@ -105,3 +105,19 @@ def test_from_msg_rejects_malformed_wire_messages() -> None:
     msg.value = msg.value[:100]
     with pytest.raises(MessageError, match="query=128, key=128, value=100"):
         from_msg(msg)
+
+
+def test_throttled_warnings_fold_repeats_into_a_count():
+    from hrmr_msgs_py.throttle import ThrottledWarnings
+
+    now = [0.0]
+    lines: list[str] = []
+    warn = ThrottledWarnings(lines.append, interval_s=1.0, clock=lambda: now[0])
+    for _ in range(500):
+        warn.warn("held", "robot 1 held")
+        now[0] += 0.01  # 100 a second, for 5 s
+    warn.warn("other", "another reason gets its own line")
+    assert len(lines) == 6
+    assert lines[0] == "robot 1 held"
+    assert lines[1].startswith("robot 1 held (and 99 more like it")
+    assert lines[-1] == "another reason gets its own line"
