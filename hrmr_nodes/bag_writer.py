@@ -22,7 +22,7 @@ LIBRARY = "hrmr-navi recorder"
 class BagWriter:
     """Write CDR messages of named ROS types to one MCAP file."""
 
-    def __init__(self, path: Path, flush_every_s: float = 1.0, chunk_size: int = 256 * 1024):
+    def __init__(self, path: Path, flush_every_s: float = 0.25, chunk_size: int = 256 * 1024):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream: BinaryIO = self.path.open("wb")

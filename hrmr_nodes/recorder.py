@@ -32,7 +32,7 @@ class RecorderNode(Node):
         self.bag = BagWriter(output)
         self._recorded: dict[str, object] = {}
         self.create_timer(discovery_period_s, self.discover)
-        self.create_timer(0.5, self.bag.flush_if_due)  # idle topics still reach the disk
+        self.create_timer(0.1, self.bag.flush_if_due)  # idle topics still reach the disk
         self.discover()
 
     def discover(self) -> None:

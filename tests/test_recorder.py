@@ -104,3 +104,42 @@ def test_killed_recorder_leaves_readable_file(tmp_path: Path, ros_domain: int) -
         recorder.wait(timeout=10)
     steps = [m.step for topic, _, m in iter_messages(path) if topic == "/robot_0/observation"]
     assert steps == list(range(20)), "the killed recorder's flushed chunks lost messages"
+
+
+def test_hrmr_bag_recover_completes_a_killed_recorders_file(tmp_path: Path,
+                                                            ros_domain: int) -> None:
+    """The killed recorder's file has no summary/footer; `hrmr bag recover` writes one that
+    the seeking readers (mcap's make_reader, rosbags) accept, with every flushed message."""
+    import subprocess
+    import sys
+
+    import rclpy
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    path = tmp_path / "killed.mcap"
+    recorder = _start_recorder(path)
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        _publish_until_recorded(context, recorder, 20)
+    finally:
+        rclpy.shutdown(context=context)
+        recorder.kill()
+        recorder.wait(timeout=10)
+    fixed = tmp_path / "fixed.mcap"
+    out = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bag", "recover", str(path),
+                          str(fixed)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "wrote" in out.stdout
+    with open(fixed, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count >= 20
+    with AnyReader([fixed]) as bag:
+        steps = [bag.deserialize(raw, c.msgtype).step for c, _, raw in bag.messages()
+                 if c.topic == "/robot_0/observation"]
+    assert steps == list(range(20))
+    bad = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bag", "recover",
+                          str(tmp_path / "none.mcap"), str(fixed)], capture_output=True,
+                         text=True, timeout=60)
+    assert bad.returncode == 2 and "no such file" in bad.stderr

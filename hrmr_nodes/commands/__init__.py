@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 
 # Order as listed by `hrmr --help`.
-COMMAND_MODULES = ("run", "launch", "train", "eval", "plot", "bench", "experiments")
+COMMAND_MODULES = ("run", "launch", "train", "eval", "plot", "bag", "bench", "experiments")
 
 
 class CommandError(Exception):

@@ -129,7 +129,11 @@ def launch_and_report(cfg, results_path: Path | None):
     print(format_table(metrics, title=f"ROS 2 run ({mode}, domain {result.domain_id}, "
                                       f"{result.wall_s:.1f} s)"))
     if cfg.record is not None:
-        print(f"recorded {cfg.record}")
+        if any(f.startswith("recorder") for f in result.failures):
+            print(f"the recorder died: {cfg.record} is incomplete; `hrmr bag recover "
+                  f"{cfg.record} FIXED.mcap` writes a complete file of what it had flushed")
+        else:
+            print(f"recorded {cfg.record}")
     if result.log_dir is not None:
         print(f"node logs in {result.log_dir}/")
     if results_path is not None:
