@@ -52,6 +52,8 @@ class LaunchConfig:
     record: Path | None = None
     single_process: bool = False
     domain_id: int | None = None
+    force_domain: bool = False
+    """run on `domain_id` even if another participant on this machine uses it"""
     params_file: Path | None = None
     mode: str = "lockstep"
     step_deadline: float = 2.0
@@ -240,6 +242,17 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
     """Run the whole system once; returns what happened (never raises for a failed node)."""
     if not Path(cfg.policy).is_file():
         raise FileNotFoundError(f"policy checkpoint {cfg.policy} does not exist")
+    if cfg.domain_id is not None and not cfg.force_domain:
+        from hrmr_nodes.domains import domain_in_use
+
+        if domain_in_use(cfg.domain_id):  # two runs on one domain read each other's results
+            raise ValueError(f"--domain-id {cfg.domain_id}: another ROS participant on this "
+                             "machine uses that domain (another run?); pick another, leave it "
+                             "out for a free one, or add --force-domain")
+    if cfg.params_file is not None:  # before anything starts: one line, not a node's traceback
+        from hrmr_nodes.params_file import validate_params_file
+
+        validate_params_file(cfg.params_file)
     from policies.checkpoint import CheckpointError
     from policies.controller import load_model
 

@@ -408,7 +408,7 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
                     "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
                     "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
                     "--domain-id", str(ros_domain), "--quiet", "--results", str(results),
-                    "--params", str(params)],
+                    "--params", str(params), "--force-domain"],  # the watcher is there
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             start_new_session=True,
         )
@@ -624,3 +624,55 @@ def test_early_message_flood_keeps_the_inbox_bounded(tmp_path, ros_context):
         assert robot.stats.dropped["inbox full"] >= 2000 - robot.max_inbox_keys
     finally:
         robot.destroy_node()
+
+
+@pytest.mark.parametrize("text, message", [
+    (None, "cannot read it"),
+    ("/simulator: [unclosed\n", "not valid YAML"),
+    ("/simulator:\n  ros__parameters:\n    step_dedline: 0.3\n",
+     "unknown parameter 'step_dedline'"),
+    ("/simulator:\n  ros__parameters:\n    episodes: many\n",
+     "parameter 'episodes' of simulator expects integer, got 'many'"),
+    ("/**:\n  ros__parameters:\n    hop_deadline: true\n",
+     "parameter 'hop_deadline' of robot_0/robot expects double, got True"),
+    ("/planner:\n  ros__parameters:\n    x: 1\n", "matches none of the run's nodes"),
+])
+def test_params_file_checked_before_anything_starts(tmp_path, text, message):
+    params = tmp_path / "params.yaml"
+    if text is not None:
+        params.write_text(text)
+    policy = write_policy(tmp_path / "p.pt")
+    start = time.monotonic()
+    out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
+                                 "--params", str(params), "--quiet"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2, out.stdout + out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and str(params) in lines[0], out.stderr
+    assert "Traceback" not in out.stderr
+    assert time.monotonic() - start < 30  # refused before any node was started
+
+
+def test_sound_params_file_passes_the_check(tmp_path):
+    from hrmr_nodes.params_file import validate_params_file
+
+    params = tmp_path / "params.yaml"
+    params.write_text("/simulator:\n  ros__parameters:\n    clock_readers: 1\n    use_sim_time: "
+                      "false\n/**/robot:\n  ros__parameters:\n    hop_deadline: 1\n")
+    validate_params_file(params)
+
+
+def test_launch_refuses_a_domain_in_use(tmp_path, ros_domain, ros_context):
+    """Two runs on one domain read each other's results; the second is refused up front."""
+    import rclpy
+
+    policy = write_policy(tmp_path / "p.pt")
+    node = rclpy.create_node("another_run", context=ros_context)  # a participant on it
+    try:
+        out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
+                                     "--domain-id", str(ros_domain), "--quiet"],
+                             capture_output=True, text=True, timeout=60)
+    finally:
+        node.destroy_node()
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"--domain-id {ros_domain}: another ROS participant" in out.stderr

@@ -34,7 +34,11 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
     parser.add_argument("--single-process", action="store_true",
                         help="all nodes in this process on one executor")
     parser.add_argument("--domain-id", type=int, default=None,
-                        help="ROS_DOMAIN_ID (default: a free one in 1..101)")
+                        help="ROS_DOMAIN_ID (default: a free one in 1..101); refused when "
+                        "another participant on this machine uses it, unless --force-domain")
+    parser.add_argument("--force-domain", action="store_true",
+                        help="use --domain-id even when it is in use (e.g. to join your own "
+                        "viewer or probe started on it first)")
     parser.add_argument("--params", type=Path, default=None,
                         help="ROS 2 parameters YAML passed to every node (--params-file)")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
@@ -97,6 +101,7 @@ def config_from_args(args: argparse.Namespace):
         scenario_file=args.scenario_file, episodes=args.episodes, seed=args.seed,
         first_episode=args.first_episode, record=args.record,
         single_process=args.single_process, domain_id=args.domain_id,
+        force_domain=args.force_domain,
         params_file=args.params, mode=args.mode, step_deadline=args.step_deadline,
         hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.quiet,
         **_train_options(args),
