@@ -298,8 +298,11 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     try:
         if cfg.record is not None:
             start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record)])
-        if cfg.train:
-            _start_trainer_process(cfg, n, start, children, listener, result)
+        if cfg.train and not _start_trainer_process(cfg, n, start, children, listener, result):
+            tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / "trainer.log"))
+            listener.bar.write(f"launcher: the trainer could not start; stopping. Last lines "
+                               f"of {log_dir / 'trainer.log'}:{tail}")
+            return result
         for i in range(n):
             ready = ["--ready-file", str(Path(handshake.name) / f"robot_{i}"),
                      "--comm-readers", str(n)] + (
@@ -435,7 +438,7 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
     return reports
 
 
-def _start_trainer_process(cfg, n, start, children, listener, result) -> None:
+def _start_trainer_process(cfg, n, start, children, listener, result) -> bool:
     """Training: the trainer process first, and its subscriptions discovered (it announces
     itself with its PolicyUpdate publisher) before any robot can publish a transition."""
     from hrmr_msgs_py import topics
@@ -446,8 +449,9 @@ def _start_trainer_process(cfg, n, start, children, listener, result) -> None:
     while listener.node.count_publishers(topics.POLICY_UPDATE) == 0:
         if children["trainer"].poll() is not None or time.monotonic() > deadline:
             result.failures.append("trainer did not come up")
-            return
+            return False
         listener.spin(0.05)
+    return True
 
 
 def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult:

@@ -60,8 +60,8 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "keep_versions": (3, "announced checkpoint files kept next to `output`"),
     "scene_timeout": (10.0, "wall seconds before a step still missing transitions is dropped"),
 }
-REASONS = ("malformed", "duplicate", "stale version", "incomplete step", "successor lost",
-           "late")
+REASONS = ("malformed", "duplicate", "stale version", "future version", "incomplete step",
+           "successor lost", "late")
 _GAP = 3  # a scene still incomplete when one this many steps later is complete: dropped
 
 
@@ -107,7 +107,15 @@ class TrainerNode(Node):
             raise ValueError("max_version_lag and robots must be >= 0, scene_timeout > 0")
         self.params = p
         self.output = Path(p["output"])
-        self.trainer = Trainer.from_checkpoint(p["policy"])  # CheckpointError is a ValueError
+        # A restarted trainer resumes from its own last checkpoint, so that version numbers
+        # never go back (robots ignore versions <= theirs; announced files must not change).
+        start = self.output if self.output.is_file() else Path(p["policy"])
+        self.trainer = Trainer.from_checkpoint(start, weights_only_ok=True)  # CheckpointError
+        if start == self.output:
+            self.get_logger().info(f"resuming from its own last checkpoint {self.output}")
+        if self.trainer.fresh_optimizer:
+            self.get_logger().info(f"{start} has weights only (a shipped policy): starting a "
+                                   "fresh optimiser")
         self.gamma = float(self.trainer.meppo_config.gamma)
         self.version = int(self.trainer.update_index)
         self.groups = [int(g) for g in p["groups"]]
@@ -146,6 +154,10 @@ class TrainerNode(Node):
             return
         if not obs["terminal"] and not 0 <= data["target_index"] < len(obs["target_positions"]):
             self._drop_one("malformed", f"target index {data['target_index']} out of range")
+            return
+        if int(data["policy_version"]) > self.version:  # no such policy was published
+            self._drop_one("future version", f"version {data['policy_version']} > "
+                           f"{self.version}")
             return
         acc.by_version[int(data["policy_version"])] += 1
         key = (group, int(obs["episode"]), int(obs["step"]), bool(obs["terminal"]))

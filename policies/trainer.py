@@ -162,6 +162,7 @@ class Trainer:
         self.wall_s = 0.0
         self._env = None
         self._env_counts = None
+        self.fresh_optimizer = False
 
     # ---- checkpoints -------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -185,9 +186,12 @@ class Trainer:
         save_checkpoint(path, self.state_dict())
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, env_factory=make_env, **overrides) -> Trainer:
+    def from_checkpoint(cls, path: str | Path, env_factory=make_env, weights_only_ok=False,
+                        **overrides) -> Trainer:
         """Rebuild a trainer exactly as it was saved; `overrides` replace run_config fields
-        (e.g. total_steps, threads)."""
+        (e.g. total_steps, threads).  `weights_only_ok`: a shipped checkpoint (weights and
+        counters, no optimiser or generator state) starts a fresh Adam and generator instead
+        of failing; `trainer.fresh_optimizer` says so."""
         from sim_node.config import ScenarioConfig
 
         data = load_checkpoint(path)
@@ -200,9 +204,11 @@ class Trainer:
             raise CheckpointError(f"{path}: bad configuration in checkpoint: {exc}") from exc
         trainer = cls(scenario, model_cfg, meppo_cfg, run_cfg, env_factory)
         load_model_state(path, trainer.model, data["model"])
+        trainer.fresh_optimizer = weights_only_ok and ("optimizer" not in data or "rng" not in data)
         try:
-            trainer.optimizer.load_state_dict(data["optimizer"])
-            trainer.generator.set_state(data["rng"]["generator"])
+            if not trainer.fresh_optimizer:
+                trainer.optimizer.load_state_dict(data["optimizer"])
+                trainer.generator.set_state(data["rng"]["generator"])
             counters = data["counters"]
             trainer.update_index = int(counters["update"])
             trainer.global_step = int(counters["global_step"])

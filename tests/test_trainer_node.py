@@ -155,3 +155,35 @@ def test_bad_policy_updates_rejected_good_one_loaded(ros_domain, tiny_policy, sh
         for node in nodes:
             node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_trainer_starts_from_a_shipped_policy_and_resumes_its_own_versions(tmp_path,
+                                                                            ros_domain):
+    """A weights-only checkpoint (what ships) starts a fresh optimiser instead of failing;
+    a restarted trainer continues from its own output, so versions never go back."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.trainer_node import TrainerNode
+    from policies.checkpoint import load_checkpoint, save_checkpoint
+
+    shipped = tmp_path / "shipped.pt"
+    full = load_checkpoint("policies/checkpoints/hrmr-navi-r3.pt")
+    save_checkpoint(shipped, {k: v for k, v in full.items()
+                              if k not in ("optimizer", "rng", "format", "version")})
+    out = tmp_path / "out.pt"
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        params = [Parameter("policy", value=str(shipped)), Parameter("output", value=str(out))]
+        node = TrainerNode(params, context=context)
+        assert node.trainer.fresh_optimizer and node.version == full["counters"]["update"]
+        node.trainer.update_index += 2  # two updates later ...
+        node.trainer.save(out)
+        node.destroy_node()
+        again = TrainerNode(params, context=context)  # ... the trainer restarts
+        assert again.version == full["counters"]["update"] + 2
+        assert not again.trainer.fresh_optimizer
+        again.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
