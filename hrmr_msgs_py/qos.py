@@ -30,7 +30,7 @@ def _profile(depth: int, reliable: bool, latched: bool = False) -> QoSProfile:
 
 
 STATE_QOS = _profile(depth=5, reliable=False)
-COMM_QOS = _profile(depth=64, reliable=False)
+COMM_QOS = _profile(depth=1000, reliable=False)  # a burst of junk must not push out real ones
 CONTROL_QOS = _profile(depth=10, reliable=True)
 EXPERIENCE_QOS = _profile(depth=1000, reliable=True)
 RESULT_QOS = _profile(depth=1000, reliable=True, latched=True)

@@ -58,12 +58,13 @@ PARAMETERS: dict[str, tuple[object, str]] = {
 }
 MAX_UPDATE_BYTES = 256 * 1024 * 1024
 """a file:// policy update larger than this is refused (a checkpoint is a few MB)"""
-MAX_INBOX_KEYS = 64
+MAX_INBOX_KEYS = 16
 """(episode, step, hop) slots of early messages kept at least this many, and as many as the
 look-ahead window needs (about (future_steps_kept + 2) x hops x 2 episodes); this also bounds
 the inbox before the robot's first observation"""
-MAX_SENDERS_PER_KEY = 256
-"""senders kept per slot: a flood of invented sender ids cannot grow memory without bound"""
+MAX_SENDERS_PER_KEY = 64
+"""senders kept per slot (a robot hears at most its N - 1 neighbours): a flood of invented
+sender ids cannot grow memory without bound (slots x senders x ~2 KB stays a few MB)"""
 EPISODES_AHEAD = 1
 """an observation more than this many episodes ahead of the current one is dropped: one
 message with a far-future episode must not make the robot ignore every real one after it"""
@@ -207,6 +208,9 @@ class RobotNode(Node):
             # the conversion (with many robots, most of the shared channel's traffic).
             self._drop("stale message" if msg.hop < self._hop else "sender not a neighbour")
             return
+        if self._key is not None and self._too_far_ahead((msg.episode, msg.step, msg.hop)):
+            self._drop("message too far ahead")  # before the conversion: a flood costs little
+            return
         try:
             data = from_msg(msg)
         except MessageError as err:
@@ -223,15 +227,17 @@ class RobotNode(Node):
             if key[:2] < self._key or (key[:2] == self._key and key[2] < self._hop):
                 self._drop("stale message")
                 return
-            ahead = (key[1] > self._key[1] + self.future_steps if key[0] == self._key[0]
-                     else key[0] > self._key[0] + EPISODES_AHEAD or key[1] > self.future_steps)
-            if ahead:
+            if self._too_far_ahead(key):
                 self._drop("message too far ahead")
                 return
         box = self._inbox.get(key)
         if box is None and len(self._inbox) >= self.max_inbox_keys:
-            self._drop("inbox full")
-            return
+            farthest = max(self._inbox)
+            if farthest < key:
+                self._drop("inbox full")
+                return
+            del self._inbox[farthest]  # a nearer slot is worth more than the farthest one
+            self.stats.dropped["inbox full"] += 1
         sender = int(data["sender_id"])
         if box is not None and sender not in box and len(box) >= MAX_SENDERS_PER_KEY:
             self._drop("inbox full")
@@ -396,8 +402,18 @@ class RobotNode(Node):
         self._next_policy = (model, version, str(msg.sha256))
 
     def _forget_before(self, key: tuple[int, int]) -> None:
-        for stale in [k for k in self._inbox if k[:2] < key]:
-            del self._inbox[stale]
+        """Drop slots before `key` and, now that the window is known, those too far ahead of
+        it (kept before the first observation, they would crowd out real messages)."""
+        for slot in [k for k in self._inbox if k[:2] < key or self._too_far_ahead(k)]:
+            del self._inbox[slot]
+
+    def _too_far_ahead(self, slot: tuple[int, int, int]) -> bool:
+        if self._key is None:
+            return False
+        episode, step = self._key
+        if slot[0] == episode:
+            return slot[1] > step + self.future_steps
+        return slot[0] > episode + EPISODES_AHEAD or slot[1] > self.future_steps
 
     def _warm_up(self) -> None:
         """One decision before the first step: torch's first calls are slow (lazy set-up), and a

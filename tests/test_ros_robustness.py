@@ -676,3 +676,84 @@ def test_launch_refuses_a_domain_in_use(tmp_path, ros_domain, ros_context):
         node.destroy_node()
     assert out.returncode == 2, out.stdout + out.stderr
     assert f"--domain-id {ros_domain}: another ROS participant" in out.stderr
+
+
+def _rss_kb(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+@pytest.mark.slow
+def test_comm_flood_changes_neither_memory_nor_the_episode(tmp_path, ros_domain):
+    """5,000 CommMessages/s on /comm (future episodes, invented senders) during a lockstep
+    run: the robots' memory stays bounded and the episode is the clean run's, bit for bit."""
+    import rclpy
+    from hrmr_msgs.msg import CommMessage
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.qos import COMM_QOS
+
+    policy = write_policy(tmp_path / "p.pt", hops=2)
+    scenario = _scenario_file(tmp_path / "s.yaml", 120)
+
+    def run(name: str, flood: bool) -> tuple[dict, int]:
+        """The run's record and the robots' peak RSS (kB), sampled while it runs."""
+        results = tmp_path / f"{name}.json"
+        launcher = subprocess.Popen(
+            HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
+                    "--scenario-file", str(scenario), "--episodes", "1", "--seed", "7",
+                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results),
+                    "--step-deadline", "30", "--hop-deadline", "10"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+        peak = 0
+        context = None
+        try:
+            end = time.monotonic() + 90
+            robots: list[int] = []
+            while len(robots) < 3:
+                assert time.monotonic() < end and launcher.poll() is None, "robots did not start"
+                robots = [p for p in _descendants(launcher.pid)
+                          if "robot_id" in " ".join(_cmdline(p))]
+                time.sleep(0.1)
+            sent, t0 = 0, time.monotonic()
+            if flood:
+                context = rclpy.Context()
+                rclpy.init(context=context, domain_id=ros_domain)
+                node = rclpy.create_node("rogue", context=context)
+                pub = node.create_publisher(CommMessage, topics.group_topic(topics.COMM),
+                                            COMM_QOS)
+                msg = _comm(7, 0, 0, [0.0, 0.0], np.ones((3, HIDDEN), dtype=np.float32))
+            while launcher.poll() is None and time.monotonic() < t0 + 180:
+                if flood and time.monotonic() - t0 < 5.0:
+                    msg.episode = 1 + sent % 5000
+                    msg.sender_id = 3 + sent % 4000
+                    msg.step = sent % 50
+                    pub.publish(msg)
+                    sent += 1
+                    if sent % 50:
+                        continue
+                    time.sleep(max(0.0, t0 + sent / 5000 - time.monotonic()))  # ~5,000/s
+                else:
+                    time.sleep(0.05)
+                peak = max([peak] + [_rss_kb(p) for p in robots])
+            assert not flood or sent > 15_000, sent
+            out, _ = launcher.communicate(timeout=30)
+        finally:
+            if context is not None:
+                rclpy.try_shutdown(context=context)
+            _end(launcher)
+        assert launcher.returncode == 0, out
+        (record,) = json.loads(results.read_text())["records"]
+        return record, peak
+
+    clean, clean_peak = run("clean", flood=False)
+    flooded, flood_peak = run("flooded", flood=True)
+    assert flooded == clean
+    growth = flood_peak - clean_peak
+    print(f"robots' peak RSS: clean {clean_peak} kB, flooded {flood_peak} kB")
+    assert growth < 20 * 1024, f"robots' peak RSS {growth} kB above the clean run's"
