@@ -101,11 +101,16 @@ def test_each_hrmr_row_is_compared_with_orca_and_the_paper():
     table = specs.TABLES["table6"]
     results = {"hrmr-scal": [_metrics(s) for s in (0.98, 0.9, 0.8, 0.7)],
                "hrmr-r5": [_metrics(s) for s in (0.4, 0.2, 0.1, 0.0)],
-               "orca": [_metrics(s) for s in (0.9, 0.85, 0.83, 0.86)]}
+               "orca": [_metrics(s) for s in (0.9, 0.85, 0.83, 0.86)],
+               "orca-nearest": [_metrics(s) for s in (0.99, 0.1, 0.1, 0.1)]}
     lines = report.compare_lines(table, results)
-    assert len(lines) == 4
+    assert len(lines) == 6
     scal, r5 = specs.METHODS["hrmr-scal"].label, specs.METHODS["hrmr-r5"].label
-    assert f"- {scal} vs our ORCA (success): ahead at 12, 15; behind at 18, 20." in lines
+    orca = specs.METHODS["orca"].label
+    assert f"- {scal} vs our {orca} (success): ahead at 12, 15; behind at 18, 20." in lines
+    assert (f"- {scal} vs our {specs.METHODS['orca-nearest'].label} (success): ahead at 15, "
+            "18, 20; behind at 12.") in lines
     assert any(line.startswith(f"- {scal} vs the paper's") and "matched or beaten at 12;" in line
                for line in lines)
-    assert f"- {r5} vs our ORCA (success): ahead at no column; behind at 12, 15, 18, 20." in lines
+    assert (f"- {r5} vs our {orca} (success): ahead at no column; behind at 12, 15, 18, "
+            "20.") in lines

@@ -108,13 +108,13 @@ def compare_lines(table: Table, results: dict) -> list[str]:
     for ours_key in (k for k in OURS if k in results):
         ours = [m["success_rate"] for m in results[ours_key]]
         label = METHODS[ours_key].label
-        if "orca" in results:
-            orca = [m["success_rate"] for m in results["orca"]]
+        for orca_key in (k for k in ("orca", "orca-nearest") if k in results):
+            orca = [m["success_rate"] for m in results[orca_key]]
             ahead = [h for h, a, b in zip(heads, ours, orca, strict=True) if a > b]
             behind = [h for h, a, b in zip(heads, ours, orca, strict=True) if a < b]
             lines.append(
-                f"- {label} vs our ORCA (success): ahead at {', '.join(ahead) or 'no column'}; "
-                f"behind at {', '.join(behind) or 'no column'}."
+                f"- {label} vs our {METHODS[orca_key].label} (success): ahead at "
+                f"{', '.join(ahead) or 'no column'}; behind at {', '.join(behind) or 'no column'}."
             )
         paper_row = table.paper_success.get(ours_key)
         if paper_row:
