@@ -79,6 +79,10 @@ class MEPPOConfig:
     """weight of the value loss (Eq. 14)."""
     alpha: float = 0.01
     """temperature: weight of the entropy in the reward (MEPPO only) and in the loss."""
+    center_entropy_bonus: bool = True
+    """MEPPO's reward bonus alpha * H centred on the rollout's mean H (`meppo.augment_rewards`:
+    the bonus's constant part would be a living cost that collisions escape); False: Eq. 17
+    as printed."""
     auto_alpha: bool = False
     """tune alpha towards `target_entropy` (SAC-style log-alpha gradient step)."""
     target_entropy: float = -2.0

@@ -19,12 +19,23 @@ from policies.model import HRMRNavi, TorchObs, batched_forward
 
 
 def augment_rewards(
-    reward_ex: torch.Tensor, entropy: torch.Tensor, alpha: float, algo: str
+    reward_ex: torch.Tensor, entropy: torch.Tensor, alpha: float, algo: str,
+    valid: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Eq. 17: r = r_ex + alpha * H(pi(.|s_t)) for MEPPO; PPO2 keeps r_ex."""
-    if algo == "meppo":
-        return reward_ex + alpha * entropy
-    return reward_ex
+    """Eq. 17: r = r_ex + alpha * H(pi(.|s_t)) for MEPPO; PPO2 keeps r_ex.
+
+    With `valid` given, H is centred on its mean over the rollout's valid entries.  Why: the
+    zero of a continuous action's entropy is a choice of units (the squashed action's is
+    mostly negative), and as a per-step reward its constant part is a living cost (or bonus)
+    that a robot escapes by ending its episode: a collision then saves alpha * H / (1 - gamma),
+    more than the collision penalty.  Centring keeps what max-ent RL wants (states where the
+    policy can stay random pay more) and drops that incentive."""
+    if algo != "meppo":
+        return reward_ex
+    if valid is not None:
+        w = valid.to(entropy.dtype)
+        entropy = entropy - (entropy * w).sum() / w.sum().clamp(min=1.0)
+    return reward_ex + alpha * entropy
 
 
 def compute_gae(
@@ -159,7 +170,8 @@ def update(
 
     Returns the mean of each loss part over the minibatches plus the mean reward terms.
     """
-    rewards = augment_rewards(rollout.reward, rollout.entropy, alpha, cfg.algo)
+    rewards = augment_rewards(rollout.reward, rollout.entropy, alpha, cfg.algo,
+                              rollout.valid if cfg.center_entropy_bonus else None)
     if rollout.bootstrap is not None:
         rewards = rewards + rollout.bootstrap
     adv, ret = compute_gae(

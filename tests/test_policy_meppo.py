@@ -49,6 +49,15 @@ def test_reward_augmentation():
     torch.testing.assert_close(augment_rewards(r, h, 0.1, "ppo2"), r)
 
 
+def test_centred_entropy_bonus_is_no_living_cost():
+    r = torch.zeros(4)
+    h = torch.tensor([-4.0, -2.0, -3.0, 100.0])
+    valid = torch.tensor([True, True, True, False])
+    out = augment_rewards(r, h, 0.1, "meppo", valid)
+    assert float(out[valid].sum()) == pytest.approx(0.0, abs=1e-6)  # no constant part left
+    torch.testing.assert_close(out[:3], torch.tensor([-0.1, 0.1, 0.0]))  # the ordering stays
+
+
 def test_loss_by_hand():
     new = torch.tensor([0.0, math.log(1.5), math.log(0.5), 5.0])
     old = torch.zeros(4)

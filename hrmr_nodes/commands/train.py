@@ -47,6 +47,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--lr", type=float, default=1e-3)
     g.add_argument("--gamma", type=float, default=0.9)
     g.add_argument("--alpha", type=float, default=0.01, help="entropy temperature")
+    g.add_argument("--uncentered-entropy-bonus", action="store_true",
+                   help="MEPPO's reward bonus alpha * H exactly as Eq. 17 (default: centred on "
+                   "the rollout's mean H, so that it is no living cost a collision escapes)")
     g.add_argument("--auto-alpha", action="store_true", help="tune alpha to --target-entropy")
     g.add_argument("--target-entropy", type=float, default=-2.0)
     g.add_argument("--epochs", type=int, default=4)
@@ -119,6 +122,7 @@ def _handler(args: argparse.Namespace) -> int:
                     gamma=args.gamma,
                     alpha=args.alpha,
                     auto_alpha=args.auto_alpha,
+                    center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
                     epochs=args.epochs,
                     minibatches=args.minibatches,
