@@ -33,6 +33,10 @@ class ModelConfig:
     """upper clamp of the Gaussian's log standard deviation (pre-squash)."""
     mask_claimed_targets: bool = True
     """the target choice never picks a target flagged as claimed (unless all are)."""
+    max_observed: int = 0
+    """k: each robot encodes at most its k nearest observed robots and k nearest obstacles
+    (the observation's rows are nearest first), so a decision's cost does not grow with the
+    crowd; 0 = everything within detection range."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -44,6 +48,8 @@ class ModelConfig:
             )
         if self.architecture == "lstm" and self.hops != 0:
             raise ValueError("the lstm (GA3C-CADRL) baseline has no communication: hops must be 0")
+        if self.max_observed < 0:
+            raise ValueError(f"max_observed must be >= 0 (0 = all), got {self.max_observed}")
         if self.architecture != "hrmr" and self.intents:
             raise ValueError("intents apply to the hrmr architecture only")
         if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):

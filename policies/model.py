@@ -224,13 +224,19 @@ def _messages(model: HRMRNavi, h: torch.Tensor, hop: int):
 
 
 def model_columns(model: HRMRNavi, obs: TorchObs) -> TorchObs:
-    """The observation columns this model reads: without `intents`, the robot and target rows
-    of the observation as it was before intents existed (older checkpoints keep working)."""
-    if model.config.intents:
+    """What this model reads of an observation: without `intents`, the robot and target
+    columns as they were before intents existed (older checkpoints keep working); with
+    `max_observed` k, only the first (nearest) k robot and obstacle rows."""
+    cfg = model.config
+    k = cfg.max_observed or None
+    if cfg.intents and (k is None or (obs.robots.shape[-2] <= k
+                                      and obs.obstacles.shape[-2] <= k)):
         return obs
-    return TorchObs(obs.ego, obs.robots[..., :ROBOT_DIM_BASE], obs.robots_mask, obs.obstacles,
-                    obs.obstacles_mask, obs.targets[..., :TARGET_DIM_BASE], obs.targets_mask,
-                    obs.active, obs.comm_mask)
+    robot_cols = ROBOT_DIM if cfg.intents else ROBOT_DIM_BASE
+    target_cols = TARGET_DIM if cfg.intents else TARGET_DIM_BASE
+    return TorchObs(obs.ego, obs.robots[..., :k, :robot_cols], obs.robots_mask[..., :k],
+                    obs.obstacles[..., :k, :], obs.obstacles_mask[..., :k],
+                    obs.targets[..., :target_cols], obs.targets_mask, obs.active, obs.comm_mask)
 
 
 def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:

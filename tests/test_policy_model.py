@@ -229,3 +229,40 @@ def test_a_robot_that_observes_nobody_still_acts(kw):
         state = communication_hop(model, state, (empty, empty, empty))
     out = act(model, state, deterministic=True)
     assert out.raw.shape == (2,) and torch.isfinite(out.value)
+
+
+def test_max_observed_bounds_the_rows_and_agrees_when_fewer_are_in_range():
+    """k nearest robots and obstacles: identical to the full model while at most k are in
+    range; with more in range the farther ones are not read."""
+    from policies.model import model_columns
+    from sim_node import BatchedNavEnv, ScenarioConfig
+
+    full, bounded = _model(), _model(max_observed=4)
+    bounded.load_state_dict(full.state_dict())
+    few = BatchedNavEnv(ScenarioConfig.from_dict({"num_robots": 4, "num_obstacles": 4}), 3,
+                        seed=1)
+    obs = TorchObs.from_numpy(few.reset())
+    with torch.no_grad():
+        a = batched_forward(full, obs, deterministic=True)
+        b = batched_forward(bounded, obs, deterministic=True)
+    torch.testing.assert_close(a.raw, b.raw)
+    crowd = BatchedNavEnv(ScenarioConfig.from_dict({"scenario": "scalability",
+                                                    "num_robots": 20}), 2, seed=1)
+    obs = TorchObs.from_numpy(crowd.reset())
+    seen = model_columns(bounded, obs)
+    assert seen.robots.shape[-2] == 4 and seen.obstacles.shape[-2] == 4
+    assert bool((obs.robots_mask.sum(-1) > 4).any())  # more than k were in range
+    torch.testing.assert_close(seen.robots, obs.robots[..., :4, :7])  # the nearest ones
+    # 20 robots, so 19 robot slots: a robot with at most k robots and obstacles in range
+    # decides exactly as with the full model (no communication, to compare robot by robot)
+    full0, bounded0 = _model(hops=0), _model(hops=0, max_observed=4)
+    bounded0.load_state_dict(full0.state_dict())
+    with torch.no_grad():
+        a = batched_forward(full0, obs, deterministic=True)
+        b = batched_forward(bounded0, obs, deterministic=True)
+    few_in_range = (obs.robots_mask.sum(-1) <= 4) & (obs.obstacles_mask.sum(-1) <= 4)
+    assert bool(few_in_range.any()) and bool((~few_in_range).any())
+    torch.testing.assert_close(a.raw[few_in_range], b.raw[few_in_range])
+    assert not torch.allclose(a.raw[~few_in_range], b.raw[~few_in_range])
+    with pytest.raises(ValueError, match="max_observed"):
+        ModelConfig(max_observed=-1)

@@ -31,6 +31,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--gcn-layers", type=int, default=2, help="relational GCN layers L")
     g.add_argument(
+        "--max-observed", type=int, default=0, metavar="K",
+        help="encode at most the K nearest observed robots and K nearest obstacles (the "
+        "per-decision cost then does not grow with the crowd); 0 = all in range (default)",
+    )
+    g.add_argument(
         "--intents", action="store_true",
         help="the model reads the neighbours' intents (the target each observed robot heads "
         "for) for target deconfliction (hrmr only; with --init-from an older checkpoint its "
@@ -90,6 +95,7 @@ def _model_config(args: argparse.Namespace):
         hops=hops,
         hierarchical=args.model != "non-hierar",
         intents=args.intents,
+        max_observed=args.max_observed,
     )
 
 
