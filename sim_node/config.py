@@ -451,7 +451,12 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
 
     data: dict[str, Any] = {}
     if args.params is not None:
-        loaded = yaml.safe_load(Path(args.params).read_text()) or {}
+        try:
+            loaded = yaml.safe_load(Path(args.params).read_text()) or {}
+        except OSError as err:
+            raise ConfigError(f"--params {args.params}: cannot read it ({err.strerror})") from None
+        except yaml.YAMLError:
+            raise ConfigError(f"--params {args.params}: not valid YAML") from None
         if not isinstance(loaded, dict):
             raise ConfigError(f"{args.params}: expected a mapping of scenario parameters")
         data.update(loaded)

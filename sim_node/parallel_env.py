@@ -47,11 +47,11 @@ class HrmrParallelEnv(ParallelEnv):
             {
                 "ego": spaces.Box(-np.inf, np.inf, (EGO_DIM,), f32),
                 "robots": spaces.Box(-np.inf, np.inf, (max(N - 1, 0), ROBOT_DIM), f32),
-                "robots_mask": spaces.MultiBinary(max(N - 1, 0)),
+                "robots_mask": _mask_space(max(N - 1, 0)),
                 "obstacles": spaces.Box(-np.inf, np.inf, (n_obst, OBST_DIM), f32),
-                "obstacles_mask": spaces.MultiBinary(n_obst),
+                "obstacles_mask": _mask_space(n_obst),
                 "targets": spaces.Box(-np.inf, np.inf, (T, TARGET_DIM), f32),
-                "comm_mask": spaces.MultiBinary(N),
+                "comm_mask": _mask_space(N),
             }
         )
         self._act_space = spaces.Dict(
@@ -136,3 +136,11 @@ class HrmrParallelEnv(ParallelEnv):
             [ws["obstacle_pos"][0], ws["obstacle_vel"][0], ws["obstacle_radius"][0][:, None]],
             axis=1)
         return np.concatenate([robots.ravel(), obstacles.ravel()]).astype(np.float32)
+
+
+def _mask_space(size: int):
+    """0/1 flags of `size` rows as int8; a Box, because gymnasium's MultiBinary refuses size 0
+    (one robot observes no other robot; a scenario may have no obstacles)."""
+    from gymnasium import spaces
+
+    return spaces.Box(0, 1, (size,), np.int8)

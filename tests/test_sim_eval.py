@@ -68,9 +68,44 @@ def test_pettingzoo_parallel_api():
     assert env.observation_space("robot_0").contains(obs["robot_0"])
 
 
+@pytest.mark.parametrize("robots, obstacles", [(1, 1), (1, 0), (2, 0), (5, 5)])
+def test_pettingzoo_parallel_api_any_counts(robots, obstacles):
+    """One robot observes no other robot, a scenario may have no obstacle: both crashed
+    (gymnasium's MultiBinary(0))."""
+    from pettingzoo.test import parallel_api_test
+
+    env = make_parallel_env(num_robots=robots, num_obstacles=obstacles, max_steps=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        parallel_api_test(env, num_cycles=20)
+
+
 def test_hrmr_plot_from_an_episode_record(tmp_path):
     assert main(["eval", "--policy", "orca", "--robots", "1", "--episodes", "1",
                  "--plot", str(tmp_path), "--plot-episodes", "1", "--no-progress"]) == 0
     out = tmp_path / "again.png"
     assert main(["plot", str(tmp_path / "episode_0000.json"), "--out", str(out)]) == 0
     assert out.stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["eval", "--policy", "orca", "--params", "missing.yaml"], "--params missing.yaml: cannot"),
+    (["train", "--total-steps", "0"], "--total-steps must be >= 1"),
+    (["train", "--total-steps", "10", "--curriculum", "[[0,1,0],"], "--curriculum: not JSON"),
+    (["train", "--total-steps", "10", "--curriculum", "[[0,-1,0]]"], "--curriculum: expected"),
+    (["launch", "--robots", "-3"], "--robots must be >= 1"),
+    (["launch", "--obstacles", "-2"], "--obstacles must be >= 0"),
+])
+def test_bad_flags_are_one_line_naming_the_flag(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_hrmr_plot_of_one_episode_keeps_the_default_picture(tmp_path):
+    assert main(["eval", "--policy", "orca", "--robots", "1", "--episodes", "2",
+                 "--plot", str(tmp_path / "p"), "--plot-episodes", "2", "--no-progress"]) == 0
+    both = [json.loads((tmp_path / "p" / f"episode_000{k}.json").read_text()) for k in (0, 1)]
+    (tmp_path / "e.json").write_text(json.dumps({"records": both}))
+    assert main(["plot", str(tmp_path / "e.json"), "--episode", "1"]) == 0
+    assert (tmp_path / "e_episode1.png").is_file() and not (tmp_path / "e.png").exists()

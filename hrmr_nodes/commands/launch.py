@@ -95,6 +95,11 @@ def config_from_args(args: argparse.Namespace):
 
     if args.episodes < 1:
         raise CommandError("--episodes must be >= 1")
+    for flag, value, least in (("--robots", args.robots, 1), ("--obstacles", args.obstacles, -1),
+                               ("--static-obstacles", args.static_obstacles, -1)):
+        if value < least and value != -1:
+            raise CommandError(f"{flag} must be >= {max(least, 0)} (or -1 for the scenario's), "
+                               f"got {value}")
     return LaunchConfig(
         policy=args.policy or default_policy(), robots=args.robots, obstacles=args.obstacles,
         static_obstacles=args.static_obstacles, scenario=args.scenario,

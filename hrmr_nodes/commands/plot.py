@@ -68,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
         records = [r for r in records if r.get("episode_id") == args.episode]
     if not records:
         raise CommandError(f"{args.record}: no episode with a trajectory found")
-    out = args.out or args.record.with_suffix(".png")
+    suffix = ".png" if args.episode is None else f"_episode{args.episode}.png"
+    out = args.out or args.record.with_name(args.record.stem + suffix)  # never latest.png twice
     plot_episode(records[0], out, title=args.title or args.record.name)
     print(f"wrote {out}")
     return 0

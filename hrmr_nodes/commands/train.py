@@ -99,6 +99,24 @@ def _model_config(args: argparse.Namespace):
     )
 
 
+def _curriculum(text: str | None) -> list:
+    """--curriculum's JSON, checked: [[from_step, robots, obstacles], ...]."""
+    if not text:
+        return []
+    try:
+        stages = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise CommandError(f"--curriculum: not JSON ({err.msg} at character {err.pos}); "
+                           'expected e.g. "[[0,1,0],[80000,2,1]]"') from None
+    ok = isinstance(stages, list) and all(
+        isinstance(st, list) and len(st) == 3 and all(isinstance(x, int) for x in st)
+        and st[0] >= 0 and st[1] >= 1 and st[2] >= 0 for st in stages)
+    if not ok:
+        raise CommandError("--curriculum: expected a list of [from_step >= 0, robots >= 1, "
+                           f"obstacles >= 0] integer triples, got {text}")
+    return stages
+
+
 def _handler(args: argparse.Namespace) -> int:
     import torch
 
@@ -109,6 +127,8 @@ def _handler(args: argparse.Namespace) -> int:
 
     threads = args.threads or os.cpu_count() or 1
     torch.set_num_threads(threads)
+    if args.total_steps < 1:
+        raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
     if args.out is None:
         args.out = args.resume or Path("runs/policy.pt")
     log = args.log or args.out.with_suffix(".csv")
@@ -118,7 +138,7 @@ def _handler(args: argparse.Namespace) -> int:
                 args.resume, total_steps=args.total_steps, threads=threads
             )
         else:
-            curriculum = json.loads(args.curriculum) if args.curriculum else []
+            curriculum = _curriculum(args.curriculum)
             trainer = Trainer(
                 scenario_from_args(args),
                 _model_config(args),
