@@ -15,11 +15,13 @@ WORLD_STATE = "world_state"  # hrmr_msgs/WorldState, simulator -> recorder, trai
 EPISODE_RESULT = "episode_result"  # hrmr_msgs/EpisodeResult, simulator -> launcher, recorder
 MARKERS = "markers"  # visualization_msgs/MarkerArray, simulator -> Foxglove
 COMM = "comm"  # hrmr_msgs/CommMessage: the shared radio channel; receivers filter by range
+OBSTACLES = "obstacles"  # geometry_msgs/PoseArray: obstacle positions, for any ROS tool
 
 # Topics of one robot (relative to its namespace).
 OBSERVATION = "observation"  # hrmr_msgs/Observation, simulator -> robot
 COMMAND = "command"  # hrmr_msgs/RobotCommand, robot -> simulator
 TRANSITION = "transition"  # hrmr_msgs/Transition, robot -> trainer (training mode)
+ODOM = "odom"  # nav_msgs/Odometry, simulator -> RViz / Foxglove / any ROS tool
 
 
 def group_prefix(env: int | None = None) -> str:
@@ -40,13 +42,13 @@ def robot_namespace(robot_id: int, env: int | None = None) -> str:
 
 def robot_topic(robot_id: int, name: str, env: int | None = None) -> str:
     """Absolute name of one of a robot's topics, e.g. robot_topic(3, OBSERVATION)."""
-    if name not in (OBSERVATION, COMMAND, TRANSITION):
+    if name not in (OBSERVATION, COMMAND, TRANSITION, ODOM):
         raise ValueError(f"{name!r} is not a per-robot topic")
     return f"{robot_namespace(robot_id, env)}/{name}"
 
 
 def group_topic(name: str, env: int | None = None) -> str:
     """Absolute name of one of a simulator group's topics, e.g. group_topic(WORLD_STATE)."""
-    if name not in (WORLD_STATE, EPISODE_RESULT, MARKERS, COMM):
+    if name not in (WORLD_STATE, EPISODE_RESULT, MARKERS, COMM, OBSTACLES):
         raise ValueError(f"{name!r} is not a simulator-group topic")
     return f"{group_prefix(env)}/{name}"

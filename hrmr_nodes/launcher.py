@@ -293,6 +293,7 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     rclpy.init(context=context, domain_id=domain_id)
     listener = _ResultListener(context, cfg.episodes, cfg.quiet,
                                first_episode=_expected_first(cfg))
+    listener.bar.write(attach_line(domain_id))
     handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
     go = Path(handshake.name) / "start"
     try:
@@ -402,6 +403,12 @@ def log_tail(path: Path, lines: int = 8, max_bytes: int = 64 * 1024) -> list[str
     return text.splitlines()[-lines:]
 
 
+def attach_line(domain_id: int) -> str:
+    """Printed at the start: how to look at the run while it goes (ros2 CLI, Foxglove)."""
+    return (f"ROS domain {domain_id}: attach with ROS_DOMAIN_ID={domain_id} "
+            "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (e.g. `ros2 topic echo /robot_0/odom`)")
+
+
 def _expected_first(cfg: LaunchConfig) -> int | None:
     """The first episode id the simulator runs, when the launcher knows it for sure (a
     parameters file may set the simulator's `first_episode` itself)."""
@@ -480,6 +487,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
     nodes = []
     listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True,
                                first_episode=_expected_first(cfg))
+    listener.bar.write(attach_line(domain_id))
     try:
         recorder = None
         if cfg.record is not None:

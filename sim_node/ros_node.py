@@ -107,6 +107,7 @@ class SimulatorNode(Node):
             WorldState, topics.group_topic(topics.WORLD_STATE, group), STATE_QOS
         )
         self.pub_markers = self._marker_publisher(group)
+        self._standard_publishers(group, n)
         self.pub_result = self.create_publisher(
             EpisodeResult, topics.group_topic(topics.EPISODE_RESULT, group), RESULT_QOS
         )
@@ -147,6 +148,25 @@ class SimulatorNode(Node):
             f"{self.config.num_static_obstacles} static obstacles, {p['episodes']} episode(s) "
             f"from #{p['first_episode']} of seed {p['seed']}, {p['mode']}"
         )
+
+    def _standard_publishers(self, group, n: int) -> None:
+        from geometry_msgs.msg import PoseArray
+        from nav_msgs.msg import Odometry
+
+        self.pub_odom = [self.create_publisher(
+            Odometry, topics.robot_topic(i, topics.ODOM, group), STATE_QOS) for i in range(n)]
+        self.pub_obstacles = self.create_publisher(
+            PoseArray, topics.group_topic(topics.OBSTACLES, group), STATE_QOS)
+
+    def _publish_standard(self, frame: dict, stamp_ns: int) -> None:
+        """Odometry and obstacle poses, built only when somebody listens."""
+        from sim_node.standard_topics import obstacle_poses, robot_odometry
+
+        if any(p.get_subscription_count() for p in self.pub_odom):
+            for pub, msg in zip(self.pub_odom, robot_odometry(frame, stamp_ns), strict=True):
+                pub.publish(msg)
+        if self.pub_obstacles.get_subscription_count():
+            self.pub_obstacles.publish(obstacle_poses(frame, stamp_ns))
 
     def _marker_publisher(self, group):
         from visualization_msgs.msg import MarkerArray
@@ -254,6 +274,7 @@ class SimulatorNode(Node):
             stamp_ns = stamp_ns_from_seconds(float(final["time"]))
             self.pub_world.publish(to_msg(WorldState, world_state_data(
                 final, self.config, episode, step, stamp_ns)))
+            self._publish_standard(final, stamp_ns)
             if self.params["train"]:
                 self._publish_terminal(sorted(self._expected))
             self._finish_episode(result)
@@ -307,6 +328,7 @@ class SimulatorNode(Node):
             to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns)))
         if self.pub_markers.get_subscription_count():  # ~100 Marker objects: only for a reader
             self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
+        self._publish_standard(frame, stamp_ns)
         observations = observation_data(frame, self.config, episode, step, stamp_ns,
                                         self._outcome)
         if self.params["train"]:  # robots that left the arena (collided) get a terminal one

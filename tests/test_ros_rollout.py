@@ -80,6 +80,8 @@ def check_rollout(tmp_path: Path, ros_domain: int, single_process: bool, **model
     recorded = {e["episode_id"]: e["trajectory"] for e in episodes_from_bag(bag)}
     config = ScenarioConfig.builtin("square_crossing").replace(num_robots=ROBOTS)
     assert sorted(recorded) == list(range(EPISODES))
+    check_standard_topics(bag, [in_process_rollout(policy, config, r["episode_id"])[0]
+                                for r in result.records])
     for record in result.records:
         k = record["episode_id"]
         expected_pos, expected = in_process_rollout(policy, config, k)
@@ -91,6 +93,29 @@ def check_rollout(tmp_path: Path, ros_domain: int, single_process: bool, **model
         assert record["steps"] == expected["steps"]
         assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)
     check_bag_decodes(model.get("hops", 2) > 0, bag, result.records)
+
+
+def check_standard_topics(bag: Path, trajectories: list[np.ndarray]) -> None:
+    """Each robot's nav_msgs/Odometry poses are positions of its in-process trajectory
+    (best effort: a sample may be lost); obstacles come as a geometry_msgs/PoseArray."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    poses: dict[str, list] = {}
+    with bag.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, msg in reader.iter_decoded_messages(
+                topics=[f"/robot_{i}/odom" for i in range(ROBOTS)] + ["/obstacles"]):
+            poses.setdefault(channel.topic, []).append(msg)
+    steps = sum(len(t) for t in trajectories)
+    assert len(poses.get("/obstacles", [])) >= 0.9 * steps
+    for i in range(ROBOTS):
+        odom = poses[f"/robot_{i}/odom"]
+        assert len(odom) >= 0.9 * steps and odom[0].header.frame_id == "world"
+        expected = np.concatenate([t[:, i] for t in trajectories])
+        got = np.array([[m.pose.pose.position.x, m.pose.pose.position.y] for m in odom])
+        nearest = np.abs(got[:, None, :] - expected[None]).max(-1).min(1)
+        assert nearest.max() < 1e-6, f"robot {i}: an odometry pose off its trajectory"
 
 
 def check_bag_decodes(communicates: bool, bag: Path, records: list[dict]) -> None:
