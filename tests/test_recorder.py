@@ -89,7 +89,8 @@ def test_recorder_writes_decodable_bag(tmp_path: Path, ros_domain: int) -> None:
         assert "/robot_0/observation" in topics
 
 
-def test_killed_recorder_leaves_readable_file(tmp_path: Path, ros_domain: int) -> None:
+def _killed_recording(tmp_path: Path, ros_domain: int) -> Path:
+    """A bag of 20 observations whose recorder was SIGKILLed (no summary, no footer)."""
     import rclpy
 
     path = tmp_path / "killed.mcap"
@@ -102,6 +103,11 @@ def test_killed_recorder_leaves_readable_file(tmp_path: Path, ros_domain: int) -
         rclpy.shutdown(context=context)
         recorder.kill()
         recorder.wait(timeout=10)
+    return path
+
+
+def test_killed_recorder_leaves_readable_file(tmp_path: Path, ros_domain: int) -> None:
+    path = _killed_recording(tmp_path, ros_domain)
     steps = [m.step for topic, _, m in iter_messages(path) if topic == "/robot_0/observation"]
     assert steps == list(range(20)), "the killed recorder's flushed chunks lost messages"
 
@@ -113,20 +119,10 @@ def test_hrmr_bag_recover_completes_a_killed_recorders_file(tmp_path: Path,
     import subprocess
     import sys
 
-    import rclpy
     from mcap.reader import make_reader
     from rosbags.highlevel import AnyReader
 
-    path = tmp_path / "killed.mcap"
-    recorder = _start_recorder(path)
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=ros_domain)
-    try:
-        _publish_until_recorded(context, recorder, 20)
-    finally:
-        rclpy.shutdown(context=context)
-        recorder.kill()
-        recorder.wait(timeout=10)
+    path = _killed_recording(tmp_path, ros_domain)
     fixed = tmp_path / "fixed.mcap"
     out = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bag", "recover", str(path),
                           str(fixed)], capture_output=True, text=True, timeout=60)
