@@ -187,8 +187,13 @@ def _check_rows(type_name: str, rows: Mapping[str, int]) -> None:
             raise MessageError(f"{type_name}: these fields must have the same length: {sizes}")
 
 
+AUTH_TYPE = "hrmr_msgs/Auth"
+"""the one optional field type: `to_msg` leaves it empty, the signer fills it"""
+
+
 def to_msg(msg_class: type, data: Mapping[str, Any]) -> Any:
-    """Build a message of `msg_class` from plain data; every field of the type is required."""
+    """Build a message of `msg_class` from plain data; every field of the type is required
+    except an `Auth` (the signature block, filled in by the signer)."""
     type_name = _type_name(msg_class)
     fields = msg_class.get_fields_and_field_types()
     unknown = set(data) - set(fields) - {"stamp_ns"}
@@ -206,6 +211,8 @@ def to_msg(msg_class: type, data: Mapping[str, Any]) -> Any:
             msg.header.frame_id = FRAME_ID
             continue
         if name not in data:
+            if field_type == AUTH_TYPE:  # filled in by the sender's signer (hrmr_msgs_py.auth)
+                continue
             raise MessageError(f"{where}: missing")
         value = data[name]
         kind, base, size = _split_type(field_type)

@@ -67,6 +67,11 @@ class LaunchConfig:
     policy_version: int = -1  # training: version of `policy` (-1: its update counter)
     log_dir: Path | None = None
     """per-node log files (None: beside the recording as STEM_logs/, else runs/logs/TIME)"""
+    insecure: bool = False
+    """no keyring: messages are neither signed nor checked (any node on the domain can
+    steer the run)"""
+    keyring: Path | None = None
+    """the run's keyring folder (None: a fresh one in the log folder, unless insecure)"""
 
     def resolved_log_dir(self) -> Path:
         if self.log_dir is not None:
@@ -90,7 +95,11 @@ class LaunchConfig:
             "wait_for_recorder": self.record is not None,
             "result_readers": 1 + (self.record is not None),  # the launcher (+ the recorder)
             "train": self.train,
+            "keyring": self.keyring_param(),
         }
+
+    def keyring_param(self) -> str:
+        return "" if self.insecure or self.keyring is None else str(self.keyring)
 
     def robot_parameters(self, robot_id: int, comm_range: float) -> dict:
         return {
@@ -103,6 +112,7 @@ class LaunchConfig:
             "train": self.train,
             "policy_version": self.policy_version,
             "update_dir": str(Path(self.train_output).resolve().parent) if self.train else "",
+            "keyring": self.keyring_param(),
         }
 
     def trainer_parameters(self, robots: int) -> dict:
@@ -111,6 +121,7 @@ class LaunchConfig:
             "output": str(self.train_output),
             "steps_per_update": self.steps_per_update,
             "robots": robots,
+            "keyring": self.keyring_param(),
         }
 
 
@@ -166,7 +177,7 @@ class _ResultListener:
     """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
 
     def __init__(self, context, episodes: int, quiet: bool, events: bool = False,
-                 first_episode: int | None = None):
+                 first_episode: int | None = None, keyring: str = ""):
         import rclpy
         from hrmr_msgs.msg import EpisodeResult
 
@@ -179,6 +190,11 @@ class _ResultListener:
         self.executor.add_node(self.node)
         self.records: list[dict] = []
         self.dropped: Counter = Counter()
+        self.verifier = None
+        if keyring:  # results are accepted from the run's simulator only
+            from hrmr_msgs_py.auth import Keyring, Verifier
+
+            self.verifier = Verifier(Keyring.load(Path(keyring)))
         self.expected: set[int] | None = (
             None if first_episode is None else set(range(first_episode, first_episode + episodes)))
         self.node.create_subscription(
@@ -193,6 +209,11 @@ class _ResultListener:
     def _on_result(self, msg) -> None:
         from hrmr_msgs_py.convert import MessageError
 
+        if self.verifier is not None:
+            refused = self.verifier.check(msg, "simulator", "result")
+            if refused is not None:
+                self.dropped[f"unauthenticated result ({refused})"] += 1
+                return
         try:
             record = _episode_record(msg)
         except MessageError as err:  # e.g. a NaN reward: dropped and counted, never fatal
@@ -263,6 +284,7 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
     from sim_node.ros_node import scenario_from_parameters
 
     scenario = scenario_from_parameters(cfg.simulator_parameters())  # a bad scenario fails here
+    cfg = _with_keyring(cfg, int(scenario.num_robots))
     if cfg.single_process:
         return _launch_single_process(cfg, float(scenario.comm_range))
     return _launch_processes(cfg, float(scenario.comm_range), int(scenario.num_robots))
@@ -292,7 +314,7 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     listener = _ResultListener(context, cfg.episodes, cfg.quiet,
-                               first_episode=_expected_first(cfg))
+                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param())
     listener.bar.write(attach_line(domain_id))
     handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
     go = Path(handshake.name) / "start"
@@ -403,6 +425,26 @@ def log_tail(path: Path, lines: int = 8, max_bytes: int = 64 * 1024) -> list[str
     return text.splitlines()[-lines:]
 
 
+def _with_keyring(cfg: LaunchConfig, robots: int) -> LaunchConfig:
+    """The run's identities: the user's keyring, a fresh one in the log folder, or none."""
+    from dataclasses import replace
+
+    from hrmr_msgs_py.auth import Keyring, create_keyring
+
+    if cfg.insecure:
+        return cfg
+    identities = ["simulator", "trainer"] + [f"robot_{i}" for i in range(robots)]
+    if cfg.keyring is not None:
+        keyring = Keyring.load(cfg.keyring)  # KeyringError (a ValueError): one line
+        missing = [i for i in identities if i not in keyring.public_keys]
+        if missing:
+            raise ValueError(f"--keyring {cfg.keyring}: no key for {', '.join(missing)}")
+        return cfg
+    log_dir = cfg.resolved_log_dir()
+    return replace(cfg, log_dir=log_dir,
+                   keyring=create_keyring(log_dir / "keyring", identities).resolve())
+
+
 def attach_line(domain_id: int) -> str:
     """Printed at the start: how to look at the run while it goes (ros2 CLI, Foxglove)."""
     return (f"ROS domain {domain_id}: attach with ROS_DOMAIN_ID={domain_id} "
@@ -486,7 +528,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         cfg = replace(cfg, policy_version=int(checkpoint["counters"]["update"]))
     nodes = []
     listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True,
-                               first_episode=_expected_first(cfg))
+                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param())
     listener.bar.write(attach_line(domain_id))
     try:
         recorder = None

@@ -27,6 +27,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from hrmr_msgs_py import topics
+from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
 from policies.controller import load_model
@@ -53,6 +54,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "future_steps_kept": (2, "how many steps ahead early messages are kept for"),
     "train": (False, "training mode: sample actions, publish Transitions, load PolicyUpdates"),
     "policy_version": (-1, "version of the initial policy (-1: the checkpoint's update count)"),
+    "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
     "update_dir": ("", "training: file:// policy updates are read only from under this folder "
                        "(the trainer's output folder; empty: any folder)"),
 }
@@ -111,6 +113,8 @@ class RobotNode(Node):
         self.model = model.eval()
         self.hops = int(self.model.config.hops)
         self.max_inbox_keys = max(MAX_INBOX_KEYS, 2 * (self.future_steps + 2) * max(self.hops, 1))
+        self.auth = Authenticator.for_node(str(self.get_parameter("keyring").value),
+                                           f"robot_{self.robot_id}")
         self._warm_up()
         self.dim = int(self.model.config.hidden)
         self.generator = torch.Generator().manual_seed(
@@ -151,6 +155,10 @@ class RobotNode(Node):
 
     # ---- observation -> local encoding -------------------------------------------------------
     def _on_observation(self, msg: Observation) -> None:
+        refused = self.auth.check(msg, "simulator", "observation")
+        if refused is not None:
+            self._drop(f"unauthenticated observation ({refused})")
+            return
         try:
             data = from_msg(msg)
         except MessageError as err:
@@ -189,11 +197,11 @@ class RobotNode(Node):
             return
         q, k, v = self._state.message()
         episode, step = self._key
-        self.pub_comm.publish(to_msg(CommMessage, {
+        self.pub_comm.publish(self.auth.sign(to_msg(CommMessage, {
             "stamp_ns": self._obs["stamp_ns"], "sender_id": self.robot_id, "episode": episode,
             "step": step, "hop": self._hop, "sender_position": self._obs["ego"]["position"],
             "query": q.numpy(), "key": k.numpy(), "value": v.numpy(),
-        }))
+        })))
         self._waiting = True
         self._hop_timer.reset()
         self._check_hop()
@@ -210,6 +218,10 @@ class RobotNode(Node):
             return
         if self._key is not None and self._too_far_ahead((msg.episode, msg.step, msg.hop)):
             self._drop("message too far ahead")  # before the conversion: a flood costs little
+            return
+        refused = self.auth.check(msg, f"robot_{msg.sender_id}", "comm")
+        if refused is not None:  # e.g. one robot's key forging another robot's sender_id
+            self._drop(f"unauthenticated message ({refused})")
             return
         try:
             data = from_msg(msg)
@@ -301,12 +313,12 @@ class RobotNode(Node):
             v_pref = torch.tensor(np.float32(self._obs["v_pref"]))
             speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]))
         episode, step = self._key
-        self.pub_command.publish(to_msg(RobotCommand, {
+        self.pub_command.publish(self.auth.sign(to_msg(RobotCommand, {
             "stamp_ns": self._obs["stamp_ns"], "robot_id": self.robot_id, "episode": episode,
             "step": step, "speed": float(np.float32(speed.item())),
             "heading_change": float(np.float32(turn.item())),
             "target_index": int(out.target.item()),
-        }))
+        })))
         self.stats.steps += 1
         self.stats.decision_wall_s.append(time.perf_counter() - self._decision_started)
         if self.train:
@@ -374,7 +386,7 @@ class RobotNode(Node):
     def _publish_transition(self, step: dict, outcome: dict) -> None:
         from hrmr_msgs.msg import Transition
 
-        self.pub_transition.publish(to_msg(Transition, {
+        self.pub_transition.publish(self.auth.sign(to_msg(Transition, {
             "stamp_ns": step["data"]["stamp_ns"], "robot_id": self.robot_id,
             "policy_version": step["version"], "observation": step["data"],
             "raw_action": step["raw"], "speed": step["speed"], "heading_change": step["turn"],
@@ -382,17 +394,22 @@ class RobotNode(Node):
             "entropy": step["entropy"], "value": step["value"],
             "reward": float(outcome["reward"]), "done": bool(outcome["done"]),
             "truncated": bool(outcome["truncated"]),
-        }))
+        })))
         self.training.transitions_published += 1
 
     def _on_policy_update(self, msg) -> None:
         """Verify sha256 over the checkpoint bytes, load with weights_only, keep it ready for
         the next step.  A bad update is rejected (logged, counted); the current policy stays."""
+        refused = self.auth.check(msg, "trainer", "policy update")
+        if refused is not None:
+            self.training.updates_rejected += 1
+            self.get_logger().error(f"rejected a policy update: {refused}")
+            return
         version = int(msg.version)
         if version <= self.training.version:
             return  # the one we run (transient local replays it to late joiners)
         try:
-            model = verified_policy(msg, self.dim, self.hops,
+            model = verified_policy(msg, self.model.config,
                                     str(self.get_parameter("update_dir").value) or None)
         except PolicyUpdateError as err:
             self.training.updates_rejected += 1
@@ -491,7 +508,7 @@ def policy_update_bytes(msg, update_dir: str | None = None) -> bytes:
     return bytes(msg.checkpoint)
 
 
-def verified_policy(msg, hidden: int, hops: int, update_dir: str | None = None):
+def verified_policy(msg, running, update_dir: str | None = None):
     """The model of a PolicyUpdate after its sha256 matched, loaded with weights_only=True
     (`policies.checkpoint`) from a private copy of exactly the bytes that were hashed."""
     import hashlib
@@ -514,9 +531,13 @@ def verified_policy(msg, hidden: int, hops: int, update_dir: str | None = None):
         raise PolicyUpdateError(str(err).replace(tmp, "<update>")) from None
     finally:
         os.unlink(tmp)
-    if (model.config.hidden, model.config.hops) != (hidden, hops):
-        raise PolicyUpdateError(f"model shape changed (hidden {model.config.hidden}, hops "
-                                f"{model.config.hops}; running {hidden}, {hops})")
+    from policies.config import to_dict
+
+    new, old = to_dict(model.config), to_dict(running)
+    changed = {k: (old[k], new[k]) for k in old if old[k] != new[k]}
+    if changed:  # another team's or another architecture's weights, even with a valid sha256
+        detail = ", ".join(f"{k} {a!r} -> {b!r}" for k, (a, b) in sorted(changed.items()))
+        raise PolicyUpdateError(f"model_config differs from the running policy's: {detail}")
     return model.eval()
 
 

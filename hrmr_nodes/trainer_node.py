@@ -41,6 +41,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 from hrmr_msgs_py import topics
+from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.qos import EXPERIENCE_QOS, POLICY_QOS
 from hrmr_nodes.robot_node import local_observation
@@ -59,9 +60,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "inline": (False, "send the checkpoint bytes in the PolicyUpdate (robots on other hosts)"),
     "keep_versions": (3, "announced checkpoint files kept next to `output`"),
     "scene_timeout": (10.0, "wall seconds before a step still missing transitions is dropped"),
+    "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
 }
-REASONS = ("malformed", "duplicate", "stale version", "future version", "incomplete step",
-           "successor lost", "late")
+REASONS = ("malformed", "unauthenticated", "duplicate", "stale version", "future version",
+           "incomplete step", "successor lost", "late")
 _GAP = 3  # a scene still incomplete when one this many steps later is complete: dropped
 
 
@@ -106,6 +108,7 @@ class TrainerNode(Node):
         if p["max_version_lag"] < 0 or p["scene_timeout"] <= 0 or p["robots"] < 0:
             raise ValueError("max_version_lag and robots must be >= 0, scene_timeout > 0")
         self.params = p
+        self.auth = Authenticator.for_node(str(p["keyring"]), "trainer")
         self.output = Path(p["output"])
         # A restarted trainer resumes from its own last checkpoint, so that version numbers
         # never go back (robots ignore versions <= theirs; announced files must not change).
@@ -143,6 +146,10 @@ class TrainerNode(Node):
     def _on_transition(self, group: int, robot: int, msg: Transition) -> None:
         acc = self.accounting
         acc.received += 1
+        refused = self.auth.check(msg, f"robot_{robot}", f"transition {group} {robot}")
+        if refused is not None:
+            self._drop_one("unauthenticated", refused)
+            return
         try:
             data = from_msg(msg)
         except MessageError as err:
@@ -311,12 +318,12 @@ class TrainerNode(Node):
         old = version_path(self.output, self.version - int(self.params["keep_versions"]))
         old.unlink(missing_ok=True)
         inline = bool(self.params["inline"])
-        self.pub_update.publish(to_msg(PolicyUpdate, {
+        self.pub_update.publish(self.auth.sign(to_msg(PolicyUpdate, {
             "stamp_ns": self.get_clock().now().nanoseconds, "version": self.version,
             "sha256": sha, "uri": "" if inline else announced.resolve().as_uri(),
             "checkpoint": np.frombuffer(blob, dtype=np.uint8) if inline
             else np.zeros(0, np.uint8),
-        }))
+        })))
         return sha, len(blob)
 
     # ---- reporting ---------------------------------------------------------------------------

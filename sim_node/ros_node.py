@@ -27,6 +27,7 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
 
 from hrmr_msgs_py import topics
+from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, stamp_ns_from_seconds, to_msg
 from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, RESULT_QOS, STATE_QOS
 from hrmr_msgs_py.throttle import ThrottledWarnings
@@ -61,6 +62,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                          "started before the launch, so that it sees every step)"),
     "train": (False, "training: after a robot's last step of an episode, send it a terminal "
                      "observation that carries that step's reward (closes its transition)"),
+    "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
 }
 
 
@@ -126,6 +128,7 @@ class SimulatorNode(Node):
         ]
         self.stats = SimulatorStats()
         self._warn = ThrottledWarnings(self.get_logger().warning)
+        self.auth = Authenticator.for_node(str(p["keyring"]), "simulator")
         self.results: list[dict] = []
         self.frames: list[dict] = []  # world states of the current episode (for plots)
         self.episode_frames: list[list[dict]] = []
@@ -219,6 +222,11 @@ class SimulatorNode(Node):
         self._publish_step()
 
     def _on_command(self, robot: int, msg: RobotCommand) -> None:
+        refused = self.auth.check(msg, f"robot_{robot}", f"command {robot}")
+        if refused is not None:  # forged, replayed, another run's, or another robot's
+            self.stats.drop(f"unauthenticated ({refused})")
+            self._warn.warn(refused, f"dropped a command on robot_{robot}'s topic: {refused}")
+            return
         try:
             data = from_msg(msg)
         except MessageError as err:
@@ -272,8 +280,8 @@ class SimulatorNode(Node):
             self.frames.append(final)
             episode, step = self._current_key()
             stamp_ns = stamp_ns_from_seconds(float(final["time"]))
-            self.pub_world.publish(to_msg(WorldState, world_state_data(
-                final, self.config, episode, step, stamp_ns)))
+            self.pub_world.publish(self.auth.sign(to_msg(WorldState, world_state_data(
+                final, self.config, episode, step, stamp_ns))))
             self._publish_standard(final, stamp_ns)
             if self.params["train"]:
                 self._publish_terminal(sorted(self._expected))
@@ -297,7 +305,7 @@ class SimulatorNode(Node):
             "extra_time": -1.0 if np.isnan(extra) else float(extra),
             "mean_reward": record["episode_reward"],
         })
-        self.pub_result.publish(msg)
+        self.pub_result.publish(self.auth.sign(msg))
         self.get_logger().info(
             f"episode {record['episode_id']}: {record['outcome']} after {record['steps']} steps"
         )
@@ -324,8 +332,8 @@ class SimulatorNode(Node):
         clock.clock.sec, clock.clock.nanosec = divmod(stamp_ns, 1_000_000_000)
         self.pub_clock.publish(clock)
         episode, step = self._current_key()
-        self.pub_world.publish(
-            to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns)))
+        self.pub_world.publish(self.auth.sign(
+            to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns))))
         if self.pub_markers.get_subscription_count():  # ~100 Marker objects: only for a reader
             self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
         self._publish_standard(frame, stamp_ns)
@@ -336,7 +344,7 @@ class SimulatorNode(Node):
         self._expected = set(observations)
         self._commands = {}
         for robot, data in observations.items():
-            self.pub_obs[robot].publish(to_msg(Observation, data))
+            self.pub_obs[robot].publish(self.auth.sign(to_msg(Observation, data)))
         self._step_started = time.monotonic()
         self._step_timer.reset()
 
@@ -352,7 +360,7 @@ class SimulatorNode(Node):
         observations = observation_data(frame, self.config, episode, step, stamp_ns,
                                         self._outcome, robots=robots)
         for robot, data in observations.items():
-            self.pub_obs[robot].publish(to_msg(Observation, data))
+            self.pub_obs[robot].publish(self.auth.sign(to_msg(Observation, data)))
 
 
 def scenario_from_parameters(p: dict) -> ScenarioConfig:

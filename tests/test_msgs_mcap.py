@@ -68,4 +68,5 @@ def test_schema_lists_dependencies_once() -> None:
     assert text.count("MSG: std_msgs/Header") == 1
     assert text.count("MSG: builtin_interfaces/Time") == 1
     assert "MSG: hrmr_msgs/Observation" in text and "MSG: hrmr_msgs/RobotState" in text
-    assert text.count("=" * 80) == 4
+    assert text.count("MSG: hrmr_msgs/Auth") == 1  # in Transition and in its Observation
+    assert text.count("=" * 80) == 5

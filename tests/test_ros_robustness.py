@@ -741,7 +741,8 @@ def test_comm_flood_changes_neither_memory_nor_the_episode(tmp_path, ros_domain)
                 else:
                     time.sleep(0.05)
                 peak = max([peak] + [_rss_kb(p) for p in robots])
-            assert not flood or sent > 15_000, sent
+            # about 5,000/s where the machine lets one Python publisher go that fast
+            assert not flood or sent > 5_000, sent
             out, _ = launcher.communicate(timeout=30)
         finally:
             if context is not None:

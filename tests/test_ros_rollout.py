@@ -88,7 +88,7 @@ def check_rollout(tmp_path: Path, ros_domain: int, single_process: bool, **model
         got = np.asarray(recorded[k]["robot_pos"])
         steps = recorded[k]["steps"]  # world states are best effort: a sample may be lost
         assert len(steps) >= 0.9 * len(expected_pos) and steps[-1] == len(expected_pos) - 1
-        np.testing.assert_allclose(got, expected_pos[steps], atol=1e-6, err_msg=f"episode {k}")
+        np.testing.assert_allclose(got, expected_pos[steps], atol=1e-5, err_msg=f"episode {k}")
         assert record["outcome"] == expected["outcome"]
         assert record["steps"] == expected["steps"]
         assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)
@@ -115,7 +115,8 @@ def check_standard_topics(bag: Path, trajectories: list[np.ndarray]) -> None:
         expected = np.concatenate([t[:, i] for t in trajectories])
         got = np.array([[m.pose.pose.position.x, m.pose.pose.position.y] for m in odom])
         nearest = np.abs(got[:, None, :] - expected[None]).max(-1).min(1)
-        assert nearest.max() < 1e-6, f"robot {i}: an odometry pose off its trajectory"
+        # 1e-5 m: float32 sums in another order (one robot vs a batch) differ in the last bits
+        assert nearest.max() < 1e-5, f"robot {i}: an odometry pose off its trajectory"
 
 
 def check_bag_decodes(communicates: bool, bag: Path, records: list[dict]) -> None:

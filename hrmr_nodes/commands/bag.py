@@ -10,7 +10,7 @@ from hrmr_nodes.commands import CommandError
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "bag", help="recorded bags: recover one whose recorder died",
+        "bag", help="recorded bags: recover one whose recorder died, verify signatures",
         description="Tools for the MCAP bags `hrmr launch --record` writes.",
     )
     tools = parser.add_subparsers(dest="bag_command", metavar="<tool>", required=True)
@@ -24,6 +24,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     recover.add_argument("input", type=Path, help="the damaged .mcap")
     recover.add_argument("output", type=Path, help="the complete .mcap to write")
     recover.set_defaults(handler=_recover)
+    verify = tools.add_parser(
+        "verify", help="check every signed message of a bag against the run's keyring",
+        description="Every hrmr_msgs message in BAG must carry a valid signature of the node "
+        "allowed on its topic, from this run, with growing sequence numbers. Prints the "
+        "counts per topic; exit 1 if anything is refused.",
+    )
+    verify.add_argument("bag", type=Path, help="the recorded .mcap")
+    verify.add_argument("--keyring", type=Path, required=True,
+                        help="the run's keyring folder (RUN_logs/keyring by default)")
+    verify.set_defaults(handler=_verify)
 
 
 def _recover(args: argparse.Namespace) -> int:
@@ -38,3 +48,23 @@ def _recover(args: argparse.Namespace) -> int:
     print(f"wrote {args.output}: {report.messages} messages on {report.channels} channels "
           f"(input read until: {report.stopped_at})")
     return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    from hrmr_msgs_py.auth import KeyringError
+    from hrmr_nodes.bag_verify import verify_bag
+
+    if not args.bag.is_file():
+        raise CommandError(f"bag: no such file {args.bag}")
+    try:
+        counts = verify_bag(args.bag, args.keyring)
+    except KeyringError as err:
+        raise CommandError(str(err)) from err
+    refused = 0
+    for topic in sorted(counts):
+        parts = ", ".join(f"{reason} {n}" for reason, n in sorted(counts[topic].items()))
+        print(f"{topic}: {parts}")
+        refused += sum(n for reason, n in counts[topic].items() if reason != "ok")
+    print("every signed message verified" if not refused and counts
+          else f"{refused} message(s) refused" if refused else "no signed message in the bag")
+    return 1 if refused or not counts else 0

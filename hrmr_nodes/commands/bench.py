@@ -19,6 +19,7 @@ BENCHMARKS = {
     "env": ("sim_node.benchmark", "batched environment steps/s, side by side with VMAS"),
     "train": ("policies.benchmark", "training iteration steps/s and one robot's decision latency"),
     "ros": ("hrmr_nodes.bench_ros", "lockstep steps/s and latency of the ROS runtime"),
+    "auth": ("hrmr_nodes.bench_auth", "signing and verifying messages (Ed25519) next to HMAC"),
 }
 
 

@@ -36,6 +36,13 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
     parser.add_argument("--domain-id", type=int, default=None,
                         help="ROS_DOMAIN_ID (default: a free one in 1..101); refused when "
                         "another participant on this machine uses it, unless --force-domain")
+    parser.add_argument("--insecure", action="store_true",
+                        help="no message authentication: nothing is signed or checked, so any "
+                        "node on the domain can steer robots or fake results (the summary says "
+                        "so); default: a fresh keyring per run, every message signed")
+    parser.add_argument("--keyring", type=Path, default=None, metavar="DIR",
+                        help="use this keyring folder (public.json + one NAME.key per node, "
+                        "e.g. for robots on other machines) instead of a fresh one")
     parser.add_argument("--force-domain", action="store_true",
                         help="use --domain-id even when it is in use (e.g. to join your own "
                         "viewer or probe started on it first)")
@@ -106,7 +113,7 @@ def config_from_args(args: argparse.Namespace):
         scenario_file=args.scenario_file, episodes=args.episodes, seed=args.seed,
         first_episode=args.first_episode, record=args.record,
         single_process=args.single_process, domain_id=args.domain_id,
-        force_domain=args.force_domain,
+        force_domain=args.force_domain, insecure=args.insecure, keyring=args.keyring,
         params_file=args.params, mode=args.mode, step_deadline=args.step_deadline,
         hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.quiet,
         **_train_options(args),
@@ -146,6 +153,8 @@ def launch_and_report(cfg, results_path: Path | None):
             print(f"recorded {cfg.record}")
     if result.log_dir is not None:
         print(f"node logs in {result.log_dir}/")
+    if cfg.insecure:
+        print("INSECURE: messages were neither signed nor checked (--insecure)")
     if results_path is not None:
         write_results(results_path, cfg, result)
         print(f"wrote {results_path}")

@@ -11,3 +11,5 @@ float64[2] sender_position # [px, py] of the sender [m], world frame (for the ra
 float32[] query            # Q = W_Q h, length d (default 128)
 float32[] key              # K = W_K h, length d
 float32[] value            # V = W_V h, length d
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

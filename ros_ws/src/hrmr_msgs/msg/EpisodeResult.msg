@@ -12,3 +12,5 @@ uint32[] robot_ids              # length N
 float64[] arrival_times         # length N: time each robot claimed its target [s], -1 if it did not
 float64 extra_time              # mean over robots of arrival time - straight distance / v_pref [s]; -1 unless success
 float64 mean_reward             # episode reward summed over steps, averaged over robots
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

@@ -35,3 +35,5 @@ bool terminal                   # the episode is over for this robot: no command
                                 # observation only closes the previous transition (training)
 uint32[] present_ids            # every robot in the arena at this step (the trainer's scene);
                                 # for a terminal observation: the robots it goes to
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

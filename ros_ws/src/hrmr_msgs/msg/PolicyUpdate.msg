@@ -6,3 +6,5 @@ uint32 version                  # monotonically increasing policy version, from 
 string sha256                   # hex digest of the checkpoint file's bytes
 string uri                      # file:// path of the checkpoint, empty when the bytes are inline
 uint8[] checkpoint              # the checkpoint file's bytes (torch.save format), empty when uri is set
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

@@ -9,3 +9,5 @@ uint32 step                # step of the observation it answers
 float64 speed              # [m/s], in [0, v_pref]
 float64 heading_change     # [rad], in [-max_turn, +max_turn] (default 60 deg = pi/3)
 int32 target_index         # index of the chosen target in Observation.target_positions
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

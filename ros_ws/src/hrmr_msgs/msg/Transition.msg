@@ -16,3 +16,5 @@ float32 value                   # critic estimate V(s)
 float32 reward                  # extrinsic reward r_ex received after the action
 bool done                       # the robot's episode ended with this step (arrived, collided)
 bool truncated                  # the episode hit its step limit with this step
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

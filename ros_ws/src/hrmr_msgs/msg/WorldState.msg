@@ -18,3 +18,5 @@ bool[] obstacle_static          # length M
 
 float64[] target_positions      # N_t x 2, rows [px, py]
 int32[] target_claimed_by       # length N_t, robot id or -1
+
+Auth auth                       # sender, run, sequence number and signature (Auth.msg)

@@ -1,0 +1,38 @@
+"""Check every signed message of a recorded bag against the run's keyring.
+
+Why: the recorder stores messages as they travelled (CDR with their Auth block), so a bag
+can be shown afterwards to hold only what the run's own nodes sent, in order.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+
+def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
+    """Per topic: how many messages verified ('ok') and how many were refused, by reason."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    from hrmr_msgs_py.auth import Keyring, Verifier, allowed_senders
+    from hrmr_msgs_py.convert import message_class
+
+    verifier = Verifier(Keyring.load(keyring))
+    classes: dict[int, type | None] = {}
+    counts: dict[str, Counter] = {}
+    with open(bag, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.id not in classes:
+                classes[channel.id] = (message_class(schema.name)
+                                       if schema.name.startswith("hrmr_msgs/") else None)
+            cls = classes[channel.id]
+            if cls is None:
+                continue
+            msg = deserialize_message(message.data, cls)
+            allowed = allowed_senders(channel.topic, msg)
+            if allowed is None:
+                continue
+            reason = verifier.check(msg, allowed, channel.topic)
+            counts.setdefault(channel.topic, Counter())[reason or "ok"] += 1
+    return counts
