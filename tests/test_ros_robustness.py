@@ -758,3 +758,50 @@ def test_comm_flood_changes_neither_memory_nor_the_episode(tmp_path, ros_domain)
     growth = flood_peak - clean_peak
     print(f"robots' peak RSS: clean {clean_peak} kB, flooded {flood_peak} kB")
     assert growth < 20 * 1024, f"robots' peak RSS {growth} kB above the clean run's"
+
+
+@pytest.mark.slow
+def test_killed_simulator_ends_the_run_and_nothing_is_left(tmp_path, ros_domain):
+    policy = write_policy(tmp_path / "p.pt", hops=1)
+    launcher = subprocess.Popen(
+        HRMR + ["launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
+                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 2000)),
+                "--episodes", "3", "--domain-id", str(ros_domain), "--quiet",
+                "--record", str(tmp_path / "run.mcap")],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        end = time.monotonic() + 90
+        sim: list[int] = []
+        while not sim or not (tmp_path / "run.mcap").exists() or (
+                tmp_path / "run.mcap").stat().st_size < 20_000:
+            assert time.monotonic() < end and launcher.poll() is None, "the run did not start"
+            sim = [p for p in _descendants(launcher.pid) if "simulator" in _cmdline(p)]
+            time.sleep(0.1)
+        nodes = _descendants(launcher.pid)
+        os.kill(sim[0], signal.SIGKILL)
+        out, _ = launcher.communicate(timeout=60)  # ends by itself, well before 3 episodes
+    finally:
+        _end(launcher)
+    assert launcher.returncode == 1, out
+    assert "simulator failed (exit -9); the run ends" in out
+    assert "the run goes on without it" not in out
+    alive = [p for p in nodes if Path(f"/proc/{p}").exists()
+             and "hrmr_nodes" in " ".join(_cmdline(p))]
+    assert not alive
+
+
+@pytest.mark.slow
+def test_launch_stops_at_once_when_its_trainer_cannot_start(tmp_path, ros_domain):
+    policy = write_policy(tmp_path / "p.pt")
+    params = tmp_path / "params.yaml"  # well-typed, so only the trainer itself refuses it
+    params.write_text("/trainer:\n  ros__parameters:\n    steps_per_update: 0\n")
+    start = time.monotonic()
+    out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
+                                 "--episodes", "2", "--train", "--params", str(params),
+                                 "--train-output", str(tmp_path / "t.pt"),
+                                 "--domain-id", str(ros_domain), "--quiet"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "the trainer could not start" in out.stdout + out.stderr
+    assert "steps_per_update" in out.stdout + out.stderr  # its log's last lines are shown
+    assert time.monotonic() - start < 60
