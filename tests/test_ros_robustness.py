@@ -750,13 +750,15 @@ def test_comm_flood_changes_neither_memory_nor_the_episode(tmp_path, ros_domain)
             _end(launcher)
         assert launcher.returncode == 0, out
         (record,) = json.loads(results.read_text())["records"]
+        steps_line = next(line for line in out.splitlines() if line.startswith("simulator:"))
+        print(f"{name}: {sent} junk messages sent; {steps_line.split(';')[0]}")
         return record, peak
 
     clean, clean_peak = run("clean", flood=False)
     flooded, flood_peak = run("flooded", flood=True)
     assert flooded == clean
     growth = flood_peak - clean_peak
-    print(f"robots' peak RSS: clean {clean_peak} kB, flooded {flood_peak} kB")
+    print(f"robots' peak RSS: clean {clean_peak} kB, flooded {flood_peak} kB")  # run with -s
     assert growth < 20 * 1024, f"robots' peak RSS {growth} kB above the clean run's"
 
 
