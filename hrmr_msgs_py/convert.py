@@ -226,6 +226,11 @@ def to_msg(msg_class: type, data: Mapping[str, Any]) -> Any:
         if kind == "scalar":
             setattr(msg, name, _scalar_to_msg(where, base, value))
             continue
+        if base == "string":  # a list of strings (Auth.receivers)
+            if isinstance(value, str) or not all(isinstance(v, str) for v in value):
+                raise MessageError(f"{where}: expected a list of strings")
+            setattr(msg, name, list(value))
+            continue
         values = _as_array(where, base, value)
         columns = MATRIX_COLUMNS.get((type_name, name))
         if columns is not None:
@@ -273,6 +278,9 @@ def from_msg(msg: Any) -> dict[str, Any]:
             if base in ("float", "double") and not math.isfinite(value):
                 raise MessageError(f"{where}: non-finite value {value!r}")
             data[name] = value
+            continue
+        if base == "string":
+            data[name] = list(value)
             continue
         if isinstance(value, array.array):
             values = np.frombuffer(value, dtype=_NUMPY_DTYPES[base]) if len(value) else (

@@ -44,6 +44,8 @@ def _values(base: str, count: int, rng: np.random.Generator) -> np.ndarray:
         return (rng.normal(size=count) * 10.0).astype(np.float32)
     if base == "boolean":
         return rng.random(count) < 0.5
+    if base == "string":
+        return ["".join(rng.choice(list("abcdef0123456789"), size=8)) for _ in range(count)]
     low, high = _INT_RANGES[base]
     return rng.integers(max(low, -1000), min(high, 1000), size=count, endpoint=True)
 

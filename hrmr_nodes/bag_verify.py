@@ -1,4 +1,5 @@
-"""Check every signed message of a recorded bag against the run's keyring.
+"""Check every tagged message of a recorded bag against the run's keyring (its master
+secret, which gives every link's key).
 
 Why: the recorder stores messages as they travelled (CDR with their Auth block), so a bag
 can be shown afterwards to hold only what the run's own nodes sent, in order.
@@ -18,7 +19,7 @@ def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
     from hrmr_msgs_py.auth import Keyring, Verifier, allowed_senders
     from hrmr_msgs_py.convert import message_class
 
-    verifier = Verifier(Keyring.load(keyring))
+    verifier = Verifier(Keyring.load(keyring), run_id=None)  # the bag's run, checked by tag
     classes: dict[int, type | None] = {}
     counts: dict[str, Counter] = {}
     with open(bag, "rb") as f:
@@ -33,6 +34,6 @@ def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
             allowed = allowed_senders(channel.topic, msg)
             if allowed is None:
                 continue
-            reason = verifier.check(msg, allowed, channel.topic)
+            reason = verifier.check(msg, message.data, allowed, channel.topic)
             counts.setdefault(channel.topic, Counter())[reason or "ok"] += 1
     return counts

@@ -1,9 +1,11 @@
-"""`hrmr bench auth`: the cost of signing and verifying our messages, side by side with HMAC.
+"""`hrmr bench auth`: the cost of tagging and checking our messages, side by side with
+Ed25519 signatures.
 
 Figures per message type (a realistic one: a 5-robot observation, a 128-d CommMessage, a
-command): microseconds to build its canonical bytes, to sign them with Ed25519, to verify,
-and, for comparison, one HMAC-SHA256 over the same bytes (what a per-link shared-key scheme
-would cost per receiver).
+command): microseconds to serialise it (what publishing costs anyway); to serialise and tag it
+(our scheme, HMAC-SHA256 per link) for one receiver and for four (a robot's typical radio
+neighbours); to check it at a receiver; and, as the reference the scheme was chosen against,
+an Ed25519 signature and its verification over the same bytes (the `cryptography` package).
 """
 
 from __future__ import annotations
@@ -48,35 +50,42 @@ def _median_us(fn, repeats: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
-    import hashlib
-    import hmac
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    from rclpy.serialization import deserialize_message, serialize_message
 
-    from hrmr_msgs_py.auth import Keyring, Signer, Verifier, canonical_bytes, create_keyring
+    from hrmr_msgs_py.auth import Keyring, Signer, Verifier, create_keyring
     from hrmr_nodes.machine import machine_info, machine_line
 
+    robots = [f"robot_{i}" for i in range(4)]
     with tempfile.TemporaryDirectory() as tmp:
-        ring = create_keyring(Path(tmp) / "k", ["simulator"])
+        ring = create_keyring(Path(tmp) / "k", ["simulator", *robots])
         signer = Signer(Keyring.load(ring, "simulator"))
-        verifier = Verifier(Keyring.load(ring))
-    key = b"k" * 32
+        verifier = Verifier(Keyring.load(ring, "robot_0"))
+    ed_key = Ed25519PrivateKey.generate()
+    ed_public = ed_key.public_key()
     figures = {"machine": machine_info(), "repeats": args.repeats, "messages": {}}
     print(machine_line())
-    print(f"{'message':<24} {'bytes':>6} {'canonical us':>13} {'sign us':>8} {'verify us':>10} "
-          f"{'HMAC us':>8}")
+    print(f"{'message':<24} {'bytes':>6} {'serialise':>10} {'tag x1':>7} {'tag x4':>7} "
+          f"{'check':>6} {'Ed25519 sign':>13} {'verify':>7}   (microseconds)")
     for name, msg in _samples().items():
-        data = canonical_bytes(msg)
-        signer.sign(msg)
+        wire = signer.sign(msg, ["robot_0"])
+        received = deserialize_message(wire, type(msg))
+        data = wire[:-32]
+        signature = ed_key.sign(data)
         row = {
-            "bytes": len(data),
-            "canonical_us": _median_us(lambda m=msg: canonical_bytes(m), args.repeats),
-            "sign_us": _median_us(lambda m=msg: signer.sign(m), args.repeats),
-            "verify_us": _median_us(lambda m=msg: verifier._reason(m, {"simulator"}, "bench"),
-                                    args.repeats),
-            "hmac_us": _median_us(lambda d=data: hmac.new(key, d, hashlib.sha256).digest(),
-                                  args.repeats),
+            "bytes": len(wire),
+            "serialise_us": _median_us(lambda m=msg: serialize_message(m), args.repeats),
+            "tag_4_us": _median_us(lambda m=msg: signer.sign(m, robots), args.repeats),
+            "tag_1_us": _median_us(lambda m=msg: signer.sign(m, ["robot_0"]), args.repeats),
+            "check_us": _median_us(  # the replay test is its last step: it runs in full
+                lambda m=received, w=wire: verifier._reason(m, w, {"simulator"}, "bench"),
+                args.repeats),
+            "ed25519_sign_us": _median_us(lambda d=data: ed_key.sign(d), args.repeats),
+            "ed25519_verify_us": _median_us(
+                lambda d=data, s=signature: ed_public.verify(s, d), args.repeats),
         }
-        verifier.last_seq.clear()
         figures["messages"][name] = row
-        print(f"{name:<24} {row['bytes']:>6} {row['canonical_us']:>13.1f} {row['sign_us']:>8.1f} "
-              f"{row['verify_us']:>10.1f} {row['hmac_us']:>8.1f}")
+        print(f"{name:<24} {row['bytes']:>6} {row['serialise_us']:>10.1f} "
+              f"{row['tag_1_us']:>7.1f} {row['tag_4_us']:>7.1f} {row['check_us']:>6.1f} "
+              f"{row['ed25519_sign_us']:>13.1f} {row['ed25519_verify_us']:>7.1f}")
     return figures

@@ -74,6 +74,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robots' per-hop deadline [s] (0.2)")
     parser.add_argument("--timeout", type=float, default=600.0,
                         help="wall limit of one configuration [s] (600)")
+    parser.add_argument("--auth", choices=["on", "off", "both"], default="on",
+                        help="signed messages (on, the product's default), --insecure (off), "
+                             "or both side by side, to measure what authentication costs (on)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="runs of each configuration, interleaved (signed and insecure "
+                             "alternate); the cost is then the median's (1)")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
 
 
@@ -85,6 +91,8 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError("--hops must be >= 0")
     if args.steps < 1:
         raise ValueError("--steps must be >= 1")
+    if args.repeat < 1:
+        raise ValueError("--repeat must be >= 1")
     if any(n < 1 for n in args.robots):
         raise ValueError("--robots must be >= 1")
     modes = (["single"] if args.single_process else ["processes"] if args.processes
@@ -104,13 +112,14 @@ def run(args: argparse.Namespace) -> dict:
         scenario_file = Path(tmp) / "scenario.yaml"
         for n in args.robots:
             episodes = episodes_for(n, args.steps, args.seed, policy, scenario_file)
-            for mode in modes:
+            for mode, secure in schedule(modes, args.auth, args.repeat):
                 job = {"robots": n, "mode": mode, "policy": str(policy), "seed": args.seed,
                        "episodes": episodes, "scenario_file": str(scenario_file),
                        "step_deadline": args.step_deadline, "hop_deadline": args.hop_deadline,
-                       "timeout": args.timeout}
+                       "timeout": args.timeout, "secure": secure}
                 figures = measure(job)
-                figures.update(robots=n, hops=hops, mode=mode, episodes=episodes)
+                figures.update(robots=n, hops=hops, mode=mode, episodes=episodes,
+                               auth="signed" if secure else "insecure")
                 runs.append(figures)
                 print(_row(figures), flush=True)
     load_after = os.getloadavg()
@@ -118,7 +127,7 @@ def run(args: argparse.Namespace) -> dict:
     result = {"benchmark": "ros", "machine": info, "hops": hops, "steps_requested": args.steps,
               "load_average_before": load_before, "load_average_after": load_after,
               "scenario": {"scenario": "scalability", **BENCH_SCENARIO}, "runs": runs,
-              "goals": goals_of(runs)}
+              "goals": goals_of(runs) + auth_cost_of(runs)}
     print(format_table(runs))
     for line in result["goals"]:
         print(line)
@@ -133,6 +142,45 @@ def goals_of(runs: list[dict]) -> list[str]:
             met = "met" if run_["steps_per_s"] >= goal else "NOT met"
             lines.append(f"goal {run_['mode']}: 20 robots, 2 hops >= {goal:g} steps/s: "
                          f"{run_['steps_per_s']:.2f} steps/s, {met}")
+    return lines
+
+
+def schedule(modes: list[str], auth: str, repeat: int) -> list[tuple[str, bool]]:
+    """(mode, secure) in run order: with both, signed and insecure alternate which goes
+    first, so a drift of the machine's load hits both alike."""
+    order = {"on": [True], "off": [False], "both": [False, True]}[auth]
+    return [(mode, secure) for mode in modes for r in range(repeat)
+            for secure in (order if r % 2 == 0 else order[::-1])]
+
+
+def auth_cost_of(runs: list[dict]) -> list[str]:
+    """Signed vs insecure for each (N, mode) measured both ways, medians over the repeats:
+    steps/s and CPU per step (issue 13's goal: at most 10% fewer steps/s at 20 robots,
+    2 hops)."""
+    import statistics
+
+    lines = []
+    for n, mode in dict.fromkeys((r["robots"], r["mode"]) for r in runs):
+        def median(auth: str, key: str, n=n, mode=mode) -> float | None:
+            values = [r[key] for r in runs if (r["robots"], r["mode"], r["auth"]) == (
+                n, mode, auth) and r.get(key)]
+            return statistics.median(values) if values else None
+
+        base, signed = median("insecure", "steps_per_s"), median("signed", "steps_per_s")
+        if base is None or signed is None:
+            continue
+        cpu_base, cpu_signed = median("insecure", "cpu_ms_per_step"), median(
+            "signed", "cpu_ms_per_step")
+        cost = 1.0 - signed / base
+        count = sum(1 for r in runs if (r["robots"], r["mode"]) == (n, mode)) // 2
+        line = (f"authentication cost, {n} robots {mode} (median of {count}): "
+                f"{base:.2f} -> {signed:.2f} steps/s ({100 * cost:+.1f}% fewer)")
+        if cpu_base and cpu_signed:
+            line += (f"; CPU {cpu_base:.1f} -> {cpu_signed:.1f} ms/step "
+                     f"({100 * (cpu_signed / cpu_base - 1):+.1f}%)")
+        if n == 20 and runs[0]["hops"] == 2:
+            line += f"; goal <= 10% fewer steps/s: {'met' if cost <= 0.10 else 'NOT met'}"
+        lines.append(line)
     return lines
 
 
@@ -332,7 +380,7 @@ def _worker(job: dict) -> dict:
         scenario="scalability", scenario_file=Path(job["scenario_file"]),
         episodes=job["episodes"], seed=job["seed"], single_process=job["mode"] == "single",
         step_deadline=job["step_deadline"], hop_deadline=job["hop_deadline"],
-        timeout_s=job["timeout"], quiet=True,
+        timeout_s=job["timeout"], quiet=True, insecure=not job.get("secure", True),
     )
     result = launch(cfg)
     figures = parse_simulator_report(result.node_reports)
@@ -340,6 +388,7 @@ def _worker(job: dict) -> dict:
         wall_s=round(result.wall_s, 2), failures=result.failures,
         outcomes=[r["outcome"] for r in result.records],
         robot_messages_missing=_robot_missing(result.node_reports),
+        auth_ms_per_step=_auth_ms_per_step(result.node_reports, figures.get("steps") or 0),
     )
     print(_RESULT_TAG + json.dumps(figures), flush=True)
     return figures
@@ -363,6 +412,13 @@ def parse_simulator_report(reports: list[str]) -> dict:
             "simulator_report": reports}
 
 
+def _auth_ms_per_step(reports: list[str], steps: int) -> float | None:
+    """Time every node spent tagging and checking messages, per lockstep step (the nodes'
+    own perf_counter sums, from their report lines)."""
+    total = [float(m[1]) for line in reports if (m := re.search(r"auth ([\d.]+) ms", line))]
+    return round(sum(total) / steps, 2) if total and steps else None
+
+
 def _robot_missing(reports: list[str]) -> int:
     total = 0
     for line in reports:
@@ -382,7 +438,7 @@ def _num(value, spec: str) -> str:
 
 
 def _row(r: dict) -> str:
-    return (f"{r['robots']:>3} robots  K={r['hops']}  {r['mode']:<9}  "
+    return (f"{r['robots']:>3} robots  K={r['hops']}  {r['mode']:<9}  {r['auth']:<8}  "
             f"{_num(r.get('steps_per_s'), '7.2f')} steps/s  "
             f"p50 {_num(r.get('latency_p50_ms'), '6.1f')} ms  "
             f"p99 {_num(r.get('latency_p99_ms'), '6.1f')} ms  "
@@ -390,17 +446,19 @@ def _row(r: dict) -> str:
             f"({_num(r.get('cpu_cores_used'), '.2f')} cores; {r['cpu_s_total']:.1f} s total)  "
             f"peak RSS {r['peak_rss_mib']:.0f} MiB (PSS {r['peak_pss_mib']:.0f})  "
             f"{r['processes']} proc  {r.get('steps', 0)} steps / {r['episodes']} ep  "
-            f"held {r.get('robot_steps_held', '-')}"
+            f"held {r.get('robot_steps_held', '-')}  "
+            f"auth {_num(r.get('auth_ms_per_step'), '.1f')} ms/step"
             + (f"  FAILURES {r['failures']}" if r.get("failures") else ""))
 
 
 def format_table(runs: list[dict]) -> str:
-    head = ("| N | K | mode | steps/s | p50 ms | p99 ms | CPU ms/step | CPU cores | "
+    head = ("| N | K | mode | auth | steps/s | p50 ms | p99 ms | CPU ms/step | CPU cores | "
             "CPU s total | peak RSS MiB | peak PSS MiB | procs | steps | held |")
-    lines = [head, "|" + "---|" * 14]
+    lines = [head, "|" + "---|" * 15]
     for r in runs:
         lines.append(
-            f"| {r['robots']} | {r['hops']} | {r['mode']} | {_num(r.get('steps_per_s'), '.2f')}"
+            f"| {r['robots']} | {r['hops']} | {r['mode']} | {r['auth']} "
+            f"| {_num(r.get('steps_per_s'), '.2f')}"
             f" | {_num(r.get('latency_p50_ms'), '.1f')} | {_num(r.get('latency_p99_ms'), '.1f')}"
             f" | {_num(r.get('cpu_ms_per_step'), '.1f')} | {_num(r.get('cpu_cores_used'), '.2f')}"
             f" | {r['cpu_s_total']:.1f} | {r['peak_rss_mib']:.0f} | {r['peak_pss_mib']:.0f}"

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import secrets
 import signal
 import subprocess
 import sys
@@ -72,6 +73,9 @@ class LaunchConfig:
     steer the run)"""
     keyring: Path | None = None
     """the run's keyring folder (None: a fresh one in the log folder, unless insecure)"""
+    run_id: int = 0
+    """this launch's id in every Auth block (0: the keyring's); a fresh one per launch, so
+    messages recorded in an earlier launch with the same keyring are refused"""
 
     def resolved_log_dir(self) -> Path:
         if self.log_dir is not None:
@@ -96,6 +100,7 @@ class LaunchConfig:
             "result_readers": 1 + (self.record is not None),  # the launcher (+ the recorder)
             "train": self.train,
             "keyring": self.keyring_param(),
+            "run_id": self.run_id,
         }
 
     def keyring_param(self) -> str:
@@ -113,6 +118,7 @@ class LaunchConfig:
             "policy_version": self.policy_version,
             "update_dir": str(Path(self.train_output).resolve().parent) if self.train else "",
             "keyring": self.keyring_param(),
+            "run_id": self.run_id,
         }
 
     def trainer_parameters(self, robots: int) -> dict:
@@ -122,6 +128,7 @@ class LaunchConfig:
             "steps_per_update": self.steps_per_update,
             "robots": robots,
             "keyring": self.keyring_param(),
+            "run_id": self.run_id,
         }
 
 
@@ -177,7 +184,7 @@ class _ResultListener:
     """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
 
     def __init__(self, context, episodes: int, quiet: bool, events: bool = False,
-                 first_episode: int | None = None, keyring: str = ""):
+                 first_episode: int | None = None, keyring: str = "", run_id: int = 0):
         import rclpy
         from hrmr_msgs.msg import EpisodeResult
 
@@ -190,15 +197,16 @@ class _ResultListener:
         self.executor.add_node(self.node)
         self.records: list[dict] = []
         self.dropped: Counter = Counter()
-        self.verifier = None
-        if keyring:  # results are accepted from the run's simulator only
-            from hrmr_msgs_py.auth import Keyring, Verifier
+        from hrmr_msgs_py.auth import Authenticator, Keyring, Verifier
 
-            self.verifier = Verifier(Keyring.load(Path(keyring)))
+        self.auth = Authenticator(None, None)
+        if keyring:  # results are accepted from the run's simulator only
+            self.auth = Authenticator(None, Verifier(Keyring.load(Path(keyring), "launcher"),
+                                                     run_id))
         self.expected: set[int] | None = (
             None if first_episode is None else set(range(first_episode, first_episode + episodes)))
-        self.node.create_subscription(
-            EpisodeResult, topics.group_topic(topics.EPISODE_RESULT), self._on_result,
+        self.auth.subscribe(
+            self.node, EpisodeResult, topics.group_topic(topics.EPISODE_RESULT), self._on_result,
             RESULT_QOS,
         )
         from tqdm import tqdm
@@ -206,14 +214,17 @@ class _ResultListener:
         self.bar = tqdm(total=episodes, desc="episodes", unit="ep", disable=quiet,
                         dynamic_ncols=True)
 
+    def report(self) -> list[str]:
+        """The launcher's own line for the run summary: results it refused, by reason."""
+        return [f"launcher: results dropped {dict(self.dropped)}"] if self.dropped else []
+
     def _on_result(self, msg) -> None:
         from hrmr_msgs_py.convert import MessageError
 
-        if self.verifier is not None:
-            refused = self.verifier.check(msg, "simulator", "result")
-            if refused is not None:
-                self.dropped[f"unauthenticated result ({refused})"] += 1
-                return
+        refused = self.auth.check(msg, "simulator", "result")
+        if refused is not None:
+            self.dropped[f"unauthenticated result ({refused})"] += 1
+            return
         try:
             record = _episode_record(msg)
         except MessageError as err:  # e.g. a NaN reward: dropped and counted, never fatal
@@ -314,7 +325,8 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     listener = _ResultListener(context, cfg.episodes, cfg.quiet,
-                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param())
+                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param(),
+                               run_id=cfg.run_id)
     listener.bar.write(attach_line(domain_id))
     handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
     go = Path(handshake.name) / "start"
@@ -362,7 +374,7 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: rclpy may see it first
         result.interrupted = True
     finally:
-        result.node_reports = _stop_all(children, result, log_dir)
+        result.node_reports = _stop_all(children, result, log_dir) + listener.report()
         result.records = sorted(listener.records, key=lambda r: r["episode_id"])
         listener.close()
         rclpy.try_shutdown(context=context)
@@ -433,16 +445,23 @@ def _with_keyring(cfg: LaunchConfig, robots: int) -> LaunchConfig:
 
     if cfg.insecure:
         return cfg
-    identities = ["simulator", "trainer"] + [f"robot_{i}" for i in range(robots)]
+    identities = keyring_identities(robots)
+    run_id = secrets.randbits(63) or 1
     if cfg.keyring is not None:
-        keyring = Keyring.load(cfg.keyring)  # KeyringError (a ValueError): one line
-        missing = [i for i in identities if i not in keyring.public_keys]
+        keyring = Keyring.load(cfg.keyring, master=False)  # KeyringError (a ValueError): one line
+        missing = [i for i in identities if i not in keyring.identities]
         if missing:
             raise ValueError(f"--keyring {cfg.keyring}: no key for {', '.join(missing)}")
-        return cfg
+        return replace(cfg, run_id=run_id)
     log_dir = cfg.resolved_log_dir()
-    return replace(cfg, log_dir=log_dir,
+    return replace(cfg, log_dir=log_dir, run_id=run_id,
                    keyring=create_keyring(log_dir / "keyring", identities).resolve())
+
+
+def keyring_identities(robots: int) -> list[str]:
+    """Every node of a run with `robots` robots (per group: groups share the identities)."""
+    return ["simulator", "trainer", "launcher", "recorder"] + [f"robot_{i}"
+                                                               for i in range(robots)]
 
 
 def attach_line(domain_id: int) -> str:
@@ -528,7 +547,8 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         cfg = replace(cfg, policy_version=int(checkpoint["counters"]["update"]))
     nodes = []
     listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True,
-                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param())
+                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param(),
+                               run_id=cfg.run_id)
     listener.bar.write(attach_line(domain_id))
     try:
         recorder = None
@@ -574,7 +594,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
 
         result.node_reports = [line for node in nodes if (line := report_line(node))]
         result.node_reports += [node.summary_line() for node in nodes
-                                if hasattr(node, "summary_line")]
+                                if hasattr(node, "summary_line")] + listener.report()
         listener.executor.shutdown(timeout_sec=1.0)  # it holds the nodes' handles
         for node in nodes:
             if hasattr(node, "close"):

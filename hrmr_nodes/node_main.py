@@ -165,9 +165,14 @@ def report_line(node) -> str | None:
     if hasattr(node, "robot_id"):
         return (f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} "
                 f"messages used, {stats.messages_missing} missing at deadline, dropped "
-                f"{dict(stats.dropped)}")
+                f"{dict(stats.dropped)}{_auth(node)}")
     return (f"simulator: {stats.steps} steps{_stepping(stats)}, {stats.robots_held} robot-steps "
-            f"held, commands dropped {stats.commands_dropped}{_window(stats)}")
+            f"held, commands dropped {stats.commands_dropped}{_auth(node)}{_window(stats)}")
+
+
+def _auth(node) -> str:
+    auth = getattr(node, "auth", None)
+    return auth.report() if auth is not None else ""
 
 
 def _stepping(stats) -> str:

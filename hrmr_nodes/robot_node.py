@@ -29,6 +29,7 @@ from rclpy.parameter import Parameter
 from hrmr_msgs_py import topics
 from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
+from hrmr_msgs_py.peek import comm_routing
 from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
 from policies.controller import load_model
 from policies.model import (
@@ -43,6 +44,8 @@ from policies.model import (
 )
 from sim_node.observation import build_local_observation
 
+SIMULATOR, TRAINER = ["simulator"], ["trainer"]  # the receivers of commands, transitions
+
 PARAMETERS: dict[str, tuple[object, str]] = {
     "robot_id": (0, "this robot's index i (namespace /robot_<i>)"),
     "policy": ("", "policy checkpoint (.pt) written by `hrmr train`"),
@@ -55,6 +58,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "train": (False, "training mode: sample actions, publish Transitions, load PolicyUpdates"),
     "policy_version": (-1, "version of the initial policy (-1: the checkpoint's update count)"),
     "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
+    "run_id": (0, "the launch's id in every Auth block (0: the keyring's own run id)"),
     "update_dir": ("", "training: file:// policy updates are read only from under this folder "
                        "(the trainer's output folder; empty: any folder)"),
 }
@@ -114,7 +118,8 @@ class RobotNode(Node):
         self.hops = int(self.model.config.hops)
         self.max_inbox_keys = max(MAX_INBOX_KEYS, 2 * (self.future_steps + 2) * max(self.hops, 1))
         self.auth = Authenticator.for_node(str(self.get_parameter("keyring").value),
-                                           f"robot_{self.robot_id}")
+                                           f"robot_{self.robot_id}",
+                                           int(self.get_parameter("run_id").value))
         self._warm_up()
         self.dim = int(self.model.config.hidden)
         self.generator = torch.Generator().manual_seed(
@@ -129,12 +134,13 @@ class RobotNode(Node):
             RobotCommand, topics.robot_topic(self.robot_id, topics.COMMAND, group_arg),
             CONTROL_QOS,
         )
-        self.create_subscription(
-            Observation, topics.robot_topic(self.robot_id, topics.OBSERVATION, group_arg),
+        self.auth.subscribe(
+            self, Observation, topics.robot_topic(self.robot_id, topics.OBSERVATION, group_arg),
             self._on_observation, CONTROL_QOS,
         )
-        self.create_subscription(
-            CommMessage, topics.group_topic(topics.COMM, group_arg), self._on_comm, COMM_QOS
+        self.auth.subscribe(  # raw: most of the channel is dropped before deserialising
+            self, CommMessage, topics.group_topic(topics.COMM, group_arg), self._on_comm,
+            COMM_QOS, prefilter=self._comm_wanted,
         )
         self.stats = RobotNodeStats()
         self._key: tuple[int, int] | None = None  # (episode, step) being decided
@@ -186,6 +192,7 @@ class RobotNode(Node):
         self._decision_started = time.perf_counter()
         self._key, self._hop, self._obs = key, 0, data
         self._expected = {int(j) for j in data["comm_neighbor_ids"]} - {self.robot_id}
+        self._neighbour_identities = [f"robot_{j}" for j in sorted(self._expected)]
         self._forget_before(key)
         with torch.no_grad():
             self._state = local_encoding(self.model, local_observation(data))
@@ -201,23 +208,38 @@ class RobotNode(Node):
             "stamp_ns": self._obs["stamp_ns"], "sender_id": self.robot_id, "episode": episode,
             "step": step, "hop": self._hop, "sender_position": self._obs["ego"]["position"],
             "query": q.numpy(), "key": k.numpy(), "value": v.numpy(),
-        })))
+        }), self._neighbour_identities))
         self._waiting = True
         self._hop_timer.reset()
         self._check_hop()
 
     # ---- communication -----------------------------------------------------------------------
+    def _comm_wanted(self, wire: bytes) -> bool:
+        """On the raw bytes: False for what the routing fields alone rule out."""
+        routing = comm_routing(wire)
+        return routing is None or self._early_comm_drop(*routing) is None
+
+    def _early_comm_drop(self, sender: int, episode: int, step: int, hop: int) -> str | None:
+        """Why a radio message is of no use, judged on its routing fields (counted), or None.
+        With many robots most of the shared channel's traffic ends here."""
+        if sender == self.robot_id:
+            return "own"  # our own transmission on the shared channel (not counted)
+        if self._key is None:
+            return None
+        reason = None
+        if (episode, step) == self._key and sender not in self._expected and 0 <= hop < max(
+                self.hops, 1):
+            reason = "stale message" if hop < self._hop else "sender not a neighbour"
+        elif (episode, step) < self._key:
+            reason = "stale message"
+        elif self._too_far_ahead((episode, step, hop)):
+            reason = "message too far ahead"  # a flood costs little
+        if reason is not None:
+            self._drop(reason)
+        return reason
+
     def _on_comm(self, msg: CommMessage) -> None:
-        if msg.sender_id == self.robot_id:
-            return  # our own transmission on the shared channel
-        if (self._key is not None and (msg.episode, msg.step) == self._key
-                and msg.sender_id not in self._expected and 0 <= msg.hop < max(self.hops, 1)):
-            # From a robot outside this step's neighbour table: never used, so dropped before
-            # the conversion (with many robots, most of the shared channel's traffic).
-            self._drop("stale message" if msg.hop < self._hop else "sender not a neighbour")
-            return
-        if self._key is not None and self._too_far_ahead((msg.episode, msg.step, msg.hop)):
-            self._drop("message too far ahead")  # before the conversion: a flood costs little
+        if self._early_comm_drop(msg.sender_id, msg.episode, msg.step, msg.hop) is not None:
             return
         refused = self.auth.check(msg, f"robot_{msg.sender_id}", "comm")
         if refused is not None:  # e.g. one robot's key forging another robot's sender_id
@@ -318,7 +340,7 @@ class RobotNode(Node):
             "step": step, "speed": float(np.float32(speed.item())),
             "heading_change": float(np.float32(turn.item())),
             "target_index": int(out.target.item()),
-        })))
+        }), SIMULATOR))
         self.stats.steps += 1
         self.stats.decision_wall_s.append(time.perf_counter() - self._decision_started)
         if self.train:
@@ -341,8 +363,8 @@ class RobotNode(Node):
             Transition, topics.robot_topic(self.robot_id, topics.TRANSITION, group),
             EXPERIENCE_QOS,
         )
-        self.create_subscription(PolicyUpdate, topics.POLICY_UPDATE, self._on_policy_update,
-                                 POLICY_QOS)
+        self.auth.subscribe(self, PolicyUpdate, topics.POLICY_UPDATE, self._on_policy_update,
+                            POLICY_QOS)
 
     def _training_observation(self, data: dict, key: tuple[int, int]) -> bool:
         """Between two steps: go live with a verified new policy, close the previous step's
@@ -394,7 +416,7 @@ class RobotNode(Node):
             "entropy": step["entropy"], "value": step["value"],
             "reward": float(outcome["reward"]), "done": bool(outcome["done"]),
             "truncated": bool(outcome["truncated"]),
-        })))
+        }), TRAINER))
         self.training.transitions_published += 1
 
     def _on_policy_update(self, msg) -> None:

@@ -61,6 +61,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "keep_versions": (3, "announced checkpoint files kept next to `output`"),
     "scene_timeout": (10.0, "wall seconds before a step still missing transitions is dropped"),
     "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
+    "run_id": (0, "the launch's id in every Auth block (0: the keyring's own run id)"),
 }
 REASONS = ("malformed", "unauthenticated", "duplicate", "stale version", "future version",
            "incomplete step", "successor lost", "late")
@@ -108,7 +109,8 @@ class TrainerNode(Node):
         if p["max_version_lag"] < 0 or p["scene_timeout"] <= 0 or p["robots"] < 0:
             raise ValueError("max_version_lag and robots must be >= 0, scene_timeout > 0")
         self.params = p
-        self.auth = Authenticator.for_node(str(p["keyring"]), "trainer")
+        self.auth = Authenticator.for_node(str(p["keyring"]), "trainer",
+                                           int(p["run_id"]))
         self.output = Path(p["output"])
         # A restarted trainer resumes from its own last checkpoint, so that version numbers
         # never go back (robots ignore versions <= theirs; announced files must not change).
@@ -130,8 +132,8 @@ class TrainerNode(Node):
         for group in self.groups:
             g = None if group < 0 else group
             for i in range(p["robots"] or int(self.trainer.scenario.num_robots)):
-                self.create_subscription(
-                    Transition, topics.robot_topic(i, topics.TRANSITION, g),
+                self.auth.subscribe(
+                    self, Transition, topics.robot_topic(i, topics.TRANSITION, g),
                     lambda msg, group=group, i=i: self._on_transition(group, i, msg),
                     EXPERIENCE_QOS,
                 )
@@ -323,7 +325,7 @@ class TrainerNode(Node):
             "sha256": sha, "uri": "" if inline else announced.resolve().as_uri(),
             "checkpoint": np.frombuffer(blob, dtype=np.uint8) if inline
             else np.zeros(0, np.uint8),
-        })))
+        }), self.auth.robots()))
         return sha, len(blob)
 
     # ---- reporting ---------------------------------------------------------------------------

@@ -35,6 +35,8 @@ from sim_node.config import ConfigError, ScenarioConfig
 from sim_node.env import BatchedNavEnv
 from sim_node.markers import world_markers
 
+LAUNCHER = ["launcher"]  # who checks world states and results live (bag verify: any tag)
+
 OUTCOME_CODES = {
     "success": EpisodeResult.OUTCOME_SUCCESS,
     "collision": EpisodeResult.OUTCOME_COLLISION,
@@ -63,6 +65,7 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "train": (False, "training: after a robot's last step of an episode, send it a terminal "
                      "observation that carries that step's reward (closes its transition)"),
     "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
+    "run_id": (0, "the launch's id in every Auth block (0: the keyring's own run id)"),
 }
 
 
@@ -104,6 +107,8 @@ class SimulatorNode(Node):
         self.env = BatchedNavEnv(self.config, num_envs=1, seed=p["seed"], auto_reset=False)
         n = self.config.num_robots
         self.wall = Clock(clock_type=ClockType.STEADY_TIME)
+        self.auth = Authenticator.for_node(str(p["keyring"]), "simulator",
+                                           int(p["run_id"]))
         self.pub_clock = self.create_publisher(ClockMsg, topics.CLOCK, CLOCK_QOS)
         self.pub_world = self.create_publisher(
             WorldState, topics.group_topic(topics.WORLD_STATE, group), STATE_QOS
@@ -120,15 +125,14 @@ class SimulatorNode(Node):
             for i in range(n)
         ]
         self.subs = [
-            self.create_subscription(
-                RobotCommand, topics.robot_topic(i, topics.COMMAND, group),
+            self.auth.subscribe(
+                self, RobotCommand, topics.robot_topic(i, topics.COMMAND, group),
                 lambda msg, i=i: self._on_command(i, msg), CONTROL_QOS,
             )
             for i in range(n)
         ]
         self.stats = SimulatorStats()
         self._warn = ThrottledWarnings(self.get_logger().warning)
-        self.auth = Authenticator.for_node(str(p["keyring"]), "simulator")
         self.results: list[dict] = []
         self.frames: list[dict] = []  # world states of the current episode (for plots)
         self.episode_frames: list[list[dict]] = []
@@ -281,7 +285,7 @@ class SimulatorNode(Node):
             episode, step = self._current_key()
             stamp_ns = stamp_ns_from_seconds(float(final["time"]))
             self.pub_world.publish(self.auth.sign(to_msg(WorldState, world_state_data(
-                final, self.config, episode, step, stamp_ns))))
+                final, self.config, episode, step, stamp_ns)), LAUNCHER))
             self._publish_standard(final, stamp_ns)
             if self.params["train"]:
                 self._publish_terminal(sorted(self._expected))
@@ -305,7 +309,7 @@ class SimulatorNode(Node):
             "extra_time": -1.0 if np.isnan(extra) else float(extra),
             "mean_reward": record["episode_reward"],
         })
-        self.pub_result.publish(self.auth.sign(msg))
+        self.pub_result.publish(self.auth.sign(msg, LAUNCHER))
         self.get_logger().info(
             f"episode {record['episode_id']}: {record['outcome']} after {record['steps']} steps"
         )
@@ -333,7 +337,8 @@ class SimulatorNode(Node):
         self.pub_clock.publish(clock)
         episode, step = self._current_key()
         self.pub_world.publish(self.auth.sign(
-            to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns))))
+            to_msg(WorldState, world_state_data(frame, self.config, episode, step, stamp_ns)),
+            LAUNCHER))
         if self.pub_markers.get_subscription_count():  # ~100 Marker objects: only for a reader
             self.pub_markers.publish(world_markers(frame, self.config, stamp_ns))
         self._publish_standard(frame, stamp_ns)
@@ -344,7 +349,8 @@ class SimulatorNode(Node):
         self._expected = set(observations)
         self._commands = {}
         for robot, data in observations.items():
-            self.pub_obs[robot].publish(self.auth.sign(to_msg(Observation, data)))
+            self.pub_obs[robot].publish(self.auth.sign(to_msg(Observation, data),
+                                                       [f"robot_{robot}"]))
         self._step_started = time.monotonic()
         self._step_timer.reset()
 
@@ -360,7 +366,8 @@ class SimulatorNode(Node):
         observations = observation_data(frame, self.config, episode, step, stamp_ns,
                                         self._outcome, robots=robots)
         for robot, data in observations.items():
-            self.pub_obs[robot].publish(self.auth.sign(to_msg(Observation, data)))
+            self.pub_obs[robot].publish(self.auth.sign(to_msg(Observation, data),
+                                                       [f"robot_{robot}"]))
 
 
 def scenario_from_parameters(p: dict) -> ScenarioConfig:

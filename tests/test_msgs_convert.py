@@ -121,3 +121,27 @@ def test_throttled_warnings_fold_repeats_into_a_count():
     assert lines[0] == "robot 1 held"
     assert lines[1].startswith("robot 1 held (and 99 more like it")
     assert lines[-1] == "another reason gets its own line"
+
+
+def test_comm_routing_read_from_the_bytes_matches_the_message():
+    """Robots drop most of /comm on these four fields before deserialising: they must be
+    the message's own, and anything laid out otherwise must fall back (None)."""
+    from hrmr_msgs.msg import CommMessage
+    from rclpy.serialization import serialize_message
+
+    from hrmr_msgs_py.peek import comm_routing
+
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        data = sample_data(CommMessage, rng, rows=int(rng.integers(0, 9)))
+        data.pop("auth")
+        data.update(sender_id=int(rng.integers(0, 2**32)), episode=int(rng.integers(0, 2**32)),
+                    step=int(rng.integers(0, 2**32)), hop=int(rng.integers(0, 256)))
+        wire = serialize_message(to_msg(CommMessage, data))
+        assert comm_routing(wire) == (data["sender_id"], data["episode"], data["step"],
+                                      data["hop"])
+    odd = to_msg(CommMessage, data)
+    odd.header.frame_id = "map"
+    assert comm_routing(serialize_message(odd)) is None
+    assert comm_routing(b"\x00\x00" + wire[2:]) is None  # big-endian CDR: not read here
+    assert comm_routing(wire[:20]) is None

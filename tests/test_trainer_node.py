@@ -157,6 +157,89 @@ def test_bad_policy_updates_rejected_good_one_loaded(ros_domain, tiny_policy, sh
         rclpy.shutdown(context=context)
 
 
+def test_policy_updates_need_the_trainers_tag(ros_domain, tiny_policy, short_episodes,
+                                              tmp_path):
+    """Issue 13: with a keyring, an update is loaded only when the run's trainer tagged it
+    and its model_config equals the robot's.  Refused: a correct-sha256 update with no key,
+    one tagged by an insider holding robot_1's key, a trainer-tagged one of another
+    architecture, and a replay of the genuine one."""
+    import rclpy
+    from hrmr_msgs.msg import PolicyUpdate
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.auth import Keyring, Signer, create_keyring
+    from hrmr_msgs_py.convert import to_msg
+    from hrmr_msgs_py.qos import POLICY_QOS
+    from hrmr_nodes.launcher import keyring_identities
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+    from sim_node.ros_node import SimulatorNode
+
+    torch.set_num_threads(1)
+    ring = create_keyring(tmp_path / "ring", keyring_identities(2))
+    trainer, insider = (Signer(Keyring.load(ring, who)) for who in ("trainer", "robot_1"))
+    other = tmp_path / "other.pt"
+    scenario = ScenarioConfig.builtin("square_crossing").replace(
+        num_robots=2, num_targets=None, num_obstacles=0)
+    Trainer(scenario, ModelConfig(hidden=32, hops=1), MEPPOConfig(),
+            RunConfig(num_envs=1, steps_per_update=8)).save(other)
+
+    def update(version: int, path: Path) -> PolicyUpdate:
+        blob = path.read_bytes()
+        return to_msg(PolicyUpdate, {"version": version, "sha256": hashlib.sha256(
+            blob).hexdigest(), "uri": "", "checkpoint": np.frombuffer(blob, np.uint8)})
+
+    robot_ids = ["robot_0", "robot_1"]
+    wrong_architecture = trainer.sign(update(7, other), robot_ids)
+    genuine = trainer.sign(update(8, tiny_policy), robot_ids)
+    updates = [  # (at simulator step, message)
+        (0, update(5, tiny_policy)),
+        (3, insider.sign(update(6, tiny_policy), robot_ids)),  # tags robot_0 only
+        (6, wrong_architecture),
+        (9, genuine),
+        (15, genuine),
+    ]
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    nodes = []
+    try:
+        keyring = Parameter("keyring", value=str(ring))
+        sim = SimulatorNode([Parameter("robots", value=2), Parameter("obstacles", value=0),
+                             Parameter("static_obstacles", value=0),
+                             Parameter("scenario_file", value=str(short_episodes)),
+                             Parameter("train", value=True), keyring], context=context)
+        robots = []
+        for i in range(2):
+            model, _ = load_model(tiny_policy)
+            robots.append(RobotNode(robot_id=i, model=model, context=context, parameter_overrides=[
+                Parameter("train", value=True), Parameter("comm_range", value=1.5), keyring]))
+        probe = rclpy.create_node("rogue", context=context)
+        nodes = [sim, *robots, probe]
+        pub = probe.create_publisher(PolicyUpdate, topics.POLICY_UPDATE, POLICY_QOS)
+        executor = SingleThreadedExecutor(context=context)
+        for node in nodes:
+            executor.add_node(node)
+        deadline = time.monotonic() + 45
+        while not sim.finished and time.monotonic() < deadline:
+            if updates and sim.stats.steps >= updates[0][0]:
+                pub.publish(updates.pop(0)[1])
+            executor.spin_once(timeout_sec=0.02)
+        assert sim.finished and not updates, "the episode did not finish in time"
+        assert sim.stats.robots_held == 0
+        for robot in robots:
+            assert robot.training.updates_rejected == 4, robot.training
+            assert robot.training.updates_loaded == 1 and robot.training.version == 8
+        for robot in robots:
+            assert robot.auth.verifier.rejected == {"unsigned": 1, "sender not allowed here": 1,
+                                                    "replayed": 1}
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
 def test_trainer_starts_from_a_shipped_policy_and_resumes_its_own_versions(tmp_path,
                                                                             ros_domain):
     """A weights-only checkpoint (what ships) starts a fresh optimiser instead of failing;

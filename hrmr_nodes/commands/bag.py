@@ -10,7 +10,7 @@ from hrmr_nodes.commands import CommandError
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "bag", help="recorded bags: recover one whose recorder died, verify signatures",
+        "bag", help="recorded bags: recover one whose recorder died, verify its tags",
         description="Tools for the MCAP bags `hrmr launch --record` writes.",
     )
     tools = parser.add_subparsers(dest="bag_command", metavar="<tool>", required=True)
@@ -25,10 +25,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     recover.add_argument("output", type=Path, help="the complete .mcap to write")
     recover.set_defaults(handler=_recover)
     verify = tools.add_parser(
-        "verify", help="check every signed message of a bag against the run's keyring",
-        description="Every hrmr_msgs message in BAG must carry a valid signature of the node "
-        "allowed on its topic, from this run, with growing sequence numbers. Prints the "
-        "counts per topic; exit 1 if anything is refused.",
+        "verify", help="check every tagged message of a bag against the run's keyring",
+        description="Every hrmr_msgs message in BAG must carry valid tags (HMAC per link) "
+        "of the node allowed on its topic, all of one launch, with growing sequence numbers. "
+        "Needs the keyring's master.key. Prints the counts per topic; exit 1 if anything is "
+        "refused.",
     )
     verify.add_argument("bag", type=Path, help="the recorded .mcap")
     verify.add_argument("--keyring", type=Path, required=True,
@@ -66,5 +67,5 @@ def _verify(args: argparse.Namespace) -> int:
         print(f"{topic}: {parts}")
         refused += sum(n for reason, n in counts[topic].items() if reason != "ok")
     print("every signed message verified" if not refused and counts
-          else f"{refused} message(s) refused" if refused else "no signed message in the bag")
+          else f"{refused} message(s) refused" if refused else "no tagged message in the bag")
     return 1 if refused or not counts else 0

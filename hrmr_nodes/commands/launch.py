@@ -37,12 +37,13 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
                         help="ROS_DOMAIN_ID (default: a free one in 1..101); refused when "
                         "another participant on this machine uses it, unless --force-domain")
     parser.add_argument("--insecure", action="store_true",
-                        help="no message authentication: nothing is signed or checked, so any "
+                        help="no message authentication: nothing is tagged or checked, so any "
                         "node on the domain can steer robots or fake results (the summary says "
-                        "so); default: a fresh keyring per run, every message signed")
+                        "so); default: a fresh keyring per run, every message tagged")
     parser.add_argument("--keyring", type=Path, default=None, metavar="DIR",
-                        help="use this keyring folder (public.json + one NAME.key per node, "
-                        "e.g. for robots on other machines) instead of a fresh one")
+                        help="use this keyring folder (public.json, master.key, one NAME.key "
+                        "per node; a remote robot needs public.json and its own key) instead "
+                        "of a fresh one")
     parser.add_argument("--force-domain", action="store_true",
                         help="use --domain-id even when it is in use (e.g. to join your own "
                         "viewer or probe started on it first)")
@@ -154,7 +155,7 @@ def launch_and_report(cfg, results_path: Path | None):
     if result.log_dir is not None:
         print(f"node logs in {result.log_dir}/")
     if cfg.insecure:
-        print("INSECURE: messages were neither signed nor checked (--insecure)")
+        print("INSECURE: messages were neither tagged nor checked (--insecure)")
     if results_path is not None:
         write_results(results_path, cfg, result)
         print(f"wrote {results_path}")

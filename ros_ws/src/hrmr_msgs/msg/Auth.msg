@@ -1,8 +1,10 @@
 # Who sent a message, for which run, in which order, and the proof of it (issue 13).
-# The tag is an Ed25519 signature by the sender's key of the whole message serialised (CDR)
-# with this `tag` left empty; receivers hold every node's public key (the run's keyring).
+# `tag` holds one HMAC-SHA256 per receiver, in the order of `receivers`, each keyed with the
+# key of the link sender <-> receiver (the run's keyring) and computed over the message's
+# canonical bytes (every field but `tag`, see hrmr_msgs_py/auth.py).
 
 string sender        # node identity: simulator, robot_<i>, trainer
-uint64 run_id        # the run's id (from its keyring): messages of another run are dropped
+uint64 run_id        # the launch's id: messages of another run (or launch) are dropped
 uint64 seq           # per-sender counter, strictly increasing: a replayed message is dropped
-uint8[] tag          # the signature; empty when the run is --insecure
+string[] receivers   # the identities the message is tagged for
+uint8[] tag          # 32 bytes per receiver; empty when the run is --insecure
