@@ -1,8 +1,16 @@
-"""`hrmr bench train`: env steps/s of a full training iteration and one robot's decision latency.
+"""`hrmr bench train`: where a training iteration's time goes, at several team sizes.
 
-Figures: steps/s of rollout + MEPPO update for R robots / M obstacles / B envs (default 5/5/24,
-640 steps per env as in training), and the median latency in microseconds of one robot's
-decentralised step (local encoding + K hops over its received messages + act).
+For each robots/obstacles size (default 5/5 on `square_crossing`, 12/10 and 20/10 on
+`scalability`, the sizes of Tables II and VI), one MEPPO iteration of B envs x T steps is
+timed in its two halves:
+- the rollout (batched env steps with sampled actions) and the update (MEPPO epochs over the
+  rollout), as env-steps/s and robot-steps/s, and overall;
+- FLOPs of one robot's decision (local encoding + K hops over its neighbours' messages + act,
+  counted by `torch.utils.flop_counter`), and the update's FLOPs (counted on a second,
+  untimed update of the same rollout) divided by its time: the update's achieved GFLOP/s;
+- beside them, the GFLOP/s of a plain fp32 matmul on this machine with the same threads,
+  measured in the same run: the peak the update is compared with (issue 11).
+Also the median latency of one robot's decision at the first size.
 """
 
 from __future__ import annotations
@@ -10,15 +18,72 @@ from __future__ import annotations
 import argparse
 import time
 
+DEFAULT_SIZES = ["5/5", "12/10", "20/10"]
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--robots", type=int, default=5)
-    parser.add_argument("--obstacles", type=int, default=5)
-    parser.add_argument("--num-envs", type=int, default=24)
-    parser.add_argument("--steps-per-update", type=int, default=640)
-    parser.add_argument("--iterations", type=int, default=1, help="training iterations timed")
+    parser.add_argument("--sizes", nargs="+", default=DEFAULT_SIZES, metavar="N/M",
+                        help="robots/obstacles per size (default: 5/5 12/10 20/10; 5 robots "
+                             "or fewer on square_crossing, more on scalability)")
+    parser.add_argument("--num-envs", type=int, default=24, help="envs B (24, as training)")
+    parser.add_argument("--steps-per-update", type=int, default=64,
+                        help="steps T per env and iteration (64; training uses 640: the rates "
+                             "are per step, a longer rollout only takes longer)")
+    parser.add_argument("--max-observed", type=int, default=0, metavar="K",
+                        help="model option: encode at most K robots and K obstacles (0: all)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0 = cores)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
+
+
+def _parse_size(text: str) -> tuple[int, int]:
+    try:
+        robots, obstacles = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"--sizes: {text!r} is not ROBOTS/OBSTACLES, e.g. 12/10") from None
+    if robots < 1 or obstacles < 0:
+        raise ValueError(f"--sizes: {text!r} needs >= 1 robot and >= 0 obstacles")
+    return robots, obstacles
+
+
+def matmul_peak_gflops(threads: int, size: int = 1024, repeats: int = 8) -> float:
+    """Best-of GFLOP/s of an fp32 size x size matmul with `threads` torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - start)
+    return 2 * size**3 / best / 1e9
+
+
+def _decision(model, tobs, n: int):
+    """One robot's decentralised step; its neighbours' messages given."""
+    import torch
+
+    from policies.model import act, communication_hop, local_encoding
+
+    d = model.config.hidden
+    msgs = tuple(torch.randn(max(n - 1, 0), d) for _ in range(3))
+    state = local_encoding(model, tobs.robot(0, 0))
+    for _ in range(model.config.hops):
+        state = communication_hop(model, state, msgs)
+    return act(model, state, deterministic=True)
+
+
+def decision_flops(model, obs) -> int:
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from policies.model import TorchObs
+
+    tobs = TorchObs.from_numpy(obs)
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        _decision(model, tobs, obs.num_robots)
+    return int(counter.get_total_flops())
 
 
 def decision_latency_us(model, obs, repeats: int) -> float:
@@ -26,75 +91,111 @@ def decision_latency_us(model, obs, repeats: int) -> float:
     import numpy as np
     import torch
 
-    from policies.model import TorchObs, act, communication_hop, local_encoding
+    from policies.model import TorchObs
 
     tobs = TorchObs.from_numpy(obs)
-    n = obs.num_robots
-    d = model.config.hidden
-    msgs = tuple(torch.randn(max(n - 1, 0), d) for _ in range(3))
     times = []
     with torch.no_grad():
         for _ in range(repeats):
             start = time.perf_counter()
-            state = local_encoding(model, tobs.robot(0, 0))
-            for _ in range(model.config.hops):
-                state = communication_hop(model, state, msgs)
-            act(model, state, deterministic=True)
+            _decision(model, tobs, obs.num_robots)
             times.append(time.perf_counter() - start)
     return float(np.median(times) * 1e6)
 
 
-def run(args: argparse.Namespace) -> dict:
-    import os
+def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
+    """Rollout and update of one iteration at this size, timed apart; FLOPs of both."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
 
+    from policies.config import MEPPOConfig, ModelConfig, RunConfig
+    from policies.trainer import Trainer, collect_rollout
+    from sim_node import ScenarioConfig
+
+    scenario_name = "square_crossing" if robots <= 5 else "scalability"
+    scenario = ScenarioConfig.builtin(scenario_name).replace(
+        num_robots=robots, num_obstacles=obstacles)
+    run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.steps_per_update,
+                        seed=0, threads=args.threads)
+    trainer = Trainer(scenario, ModelConfig(max_observed=args.max_observed), MEPPOConfig(),
+                      run_cfg)
+    env = trainer._env_for(trainer.counts_at(0))
+    cfg = trainer.meppo_config
+
+    def rollout():
+        obs = env.reset(seed=1 + trainer.update_index)
+        return collect_rollout(env, trainer.model, obs, run_cfg.steps_per_update,
+                               trainer._max_turn, trainer.generator, cfg.gamma)[0]
+
+    trainer.apply_update(rollout(), run_cfg.batch_steps)  # warm-up (allocator, lazy set-up)
+    start = time.perf_counter()
+    data = rollout()
+    rollout_s = time.perf_counter() - start
+    start = time.perf_counter()
+    trainer.apply_update(data, run_cfg.batch_steps)
+    update_s = time.perf_counter() - start
+    with FlopCounterMode(display=False) as counter:  # the same work again, counted
+        trainer.apply_update(data, run_cfg.batch_steps)
+    update_flops = int(counter.get_total_flops())
+    obs = env.reset(seed=1)
+    steps = run_cfg.batch_steps
+    torch.set_num_threads(args.threads)
+    return {
+        "robots": robots, "obstacles": obstacles, "scenario": scenario_name,
+        "env_steps": steps,
+        "rollout_s": rollout_s, "update_s": update_s,
+        "rollout_env_steps_per_s": steps / rollout_s,
+        "update_env_steps_per_s": steps / update_s,
+        "env_steps_per_s": steps / (rollout_s + update_s),
+        "robot_steps_per_s": steps * robots / (rollout_s + update_s),
+        "decision_flops": decision_flops(trainer.model, obs),
+        "update_flops": update_flops,
+        "update_gflops_per_s": update_flops / update_s / 1e9,
+        "_model": trainer.model, "_obs": obs,
+    }
+
+
+def run(args: argparse.Namespace) -> dict:
     import torch
 
     from hrmr_nodes.machine import machine_info, machine_line
-    from policies.config import MEPPOConfig, ModelConfig, RunConfig
-    from policies.trainer import Trainer
-    from sim_node import ScenarioConfig
 
-    threads = args.threads or os.cpu_count() or 1
-    torch.set_num_threads(threads)
-    scenario = ScenarioConfig.builtin("square_crossing").replace(
-        num_robots=args.robots, num_obstacles=args.obstacles
-    )
-    run_cfg = RunConfig(
-        num_envs=args.num_envs, steps_per_update=args.steps_per_update, seed=0, threads=threads
-    )
-    trainer = Trainer(scenario, ModelConfig(), MEPPOConfig(), run_cfg)
-    trainer.train_update()  # warm-up (env construction, allocator)
-    start = time.perf_counter()
-    for _ in range(args.iterations):
-        trainer.train_update()
-    elapsed = time.perf_counter() - start
-    steps = args.iterations * run_cfg.batch_steps
-    env = trainer._env
-    latency = decision_latency_us(trainer.model, env.reset(seed=1), args.latency_repeats)
-    figures = {
-        "benchmark": "train",
-        "robots": args.robots,
-        "obstacles": args.obstacles,
-        "num_envs": args.num_envs,
-        "steps_per_update": args.steps_per_update,
-        "threads": threads,
-        "iteration_s": elapsed / args.iterations,
-        "env_steps_per_s": steps / elapsed,
-        "robot_steps_per_s": steps * args.robots / elapsed,
-        "decision_latency_us": latency,
-        "hops": trainer.model_config.hops,
-        "machine": machine_info(),
-    }
-    print(
-        f"training iteration ({args.robots} robots, {args.obstacles} obstacles, "
-        f"{args.num_envs} envs x {args.steps_per_update} steps, rollout + MEPPO update, "
-        f"{threads} threads): {figures['iteration_s']:.2f} s, "
-        f"{figures['env_steps_per_s']:.0f} env steps/s "
-        f"({figures['robot_steps_per_s']:.0f} robot steps/s)"
-    )
-    print(
-        f"one robot's decentralised step (local encoding + {trainer.model_config.hops} hops + "
-        f"act): {latency:.0f} us median"
-    )
+    if args.threads < 1:
+        raise ValueError("--threads must be >= 1")
+    if args.num_envs < 1 or args.steps_per_update < 1:
+        raise ValueError("--num-envs and --steps-per-update must be >= 1")
+    sizes = [_parse_size(text) for text in args.sizes]
+    torch.set_num_threads(args.threads)
     print(machine_line())
-    return figures
+    peak = matmul_peak_gflops(args.threads)
+    print(f"matmul peak (fp32 1024 x 1024, {args.threads} thread(s)): {peak:.1f} GFLOP/s")
+    print(f"{'robots/obst':>11} {'rollout':>9} {'update':>9} {'overall':>9} {'robot':>9} "
+          f"{'MFLOP per':>10} {'update':>8} {'of peak':>8}")
+    print(f"{'':>11} {'env st/s':>9} {'env st/s':>9} {'env st/s':>9} {'steps/s':>9} "
+          f"{'decision':>10} {'GFLOP/s':>8} {'':>8}")
+    rows = []
+    for robots, obstacles in sizes:
+        row = measure_size(robots, obstacles, args)
+        row["update_share_of_peak"] = row["update_gflops_per_s"] / peak
+        rows.append(row)
+        print(f"{robots:>6}/{obstacles:<4} {row['rollout_env_steps_per_s']:>9.0f} "
+              f"{row['update_env_steps_per_s']:>9.0f} {row['env_steps_per_s']:>9.0f} "
+              f"{row['robot_steps_per_s']:>9.0f} {row['decision_flops'] / 1e6:>10.2f} "
+              f"{row['update_gflops_per_s']:>8.1f} {100 * row['update_share_of_peak']:>7.0f}%",
+              flush=True)
+    first = rows[0]
+    latency = decision_latency_us(first.pop("_model"), first.pop("_obs"), args.latency_repeats)
+    for row in rows[1:]:
+        row.pop("_model"), row.pop("_obs")
+    print(f"one robot's decentralised step at {first['robots']}/{first['obstacles']} (local "
+          f"encoding + hops + act): {latency:.0f} us median")
+    by_size = {(r["robots"], r["obstacles"]): r for r in rows}
+    if (5, 5) in by_size and (20, 10) in by_size:
+        ratio = by_size[(20, 10)]["robot_steps_per_s"] / by_size[(5, 5)]["robot_steps_per_s"]
+        print(f"robot-steps/s at 20/10 over 5/5: {ratio:.2f} (issue 11's goal: >= 0.7)")
+    print(f"update efficiency goal (issue 11): >= 50% of the matmul peak; "
+          f"{args.num_envs} envs x {args.steps_per_update} steps per iteration")
+    return {"benchmark": "train", "threads": args.threads, "num_envs": args.num_envs,
+            "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
+            "matmul_peak_gflops": peak, "decision_latency_us": latency, "sizes": rows,
+            "machine": machine_info()}

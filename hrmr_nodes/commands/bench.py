@@ -45,7 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _runner(module):
     def handler(args: argparse.Namespace) -> int:
-        figures = module.run(args)
+        try:
+            figures = module.run(args)
+        except ValueError as err:  # the benchmarks' checks of their flags: one line, exit 2
+            raise CommandError(str(err)) from None
         if args.json is not None:
             write_json_atomic(args.json, figures)
             print(f"wrote {args.json}")

@@ -1,0 +1,34 @@
+"""`hrmr bench train` (issue 11): per size, rollout and update rates, FLOPs, matmul peak."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+
+def test_bench_train_reports_each_size(tmp_path: Path) -> None:
+    out = tmp_path / "train.json"
+    done = subprocess.run(
+        [sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes", "2/1", "6/3",
+         "--num-envs", "2", "--steps-per-update", "4", "--latency-repeats", "5",
+         "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    figures = json.loads(out.read_text())
+    assert figures["matmul_peak_gflops"] > 1.0
+    small, large = figures["sizes"]
+    assert (small["robots"], large["robots"], large["scenario"]) == (2, 6, "scalability")
+    for row in (small, large):
+        assert row["env_steps"] == 2 * 4
+        assert row["robot_steps_per_s"] == row["env_steps_per_s"] * row["robots"]
+        assert row["env_steps_per_s"] < min(row["rollout_env_steps_per_s"],
+                                            row["update_env_steps_per_s"])
+        assert row["update_flops"] > 0 and row["update_gflops_per_s"] > 0
+    # everything in range is encoded: a robot's decision costs more in a bigger team
+    assert large["decision_flops"] > small["decision_flops"] > 0
+    assert "matmul peak" in done.stdout and "MFLOP per" in done.stdout
+
+    bad = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes",
+                          "5x5"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--sizes: '5x5' is not ROBOTS/OBSTACLES" in bad.stderr
