@@ -45,7 +45,7 @@ def _parse_size(text: str) -> tuple[int, int]:
     return robots, obstacles
 
 
-def matmul_peak_gflops(threads: int, size: int = 1024, repeats: int = 8) -> float:
+def matmul_peak_gflops(threads: int, size: int = 1024, repeats: int = 20) -> float:
     """Best-of GFLOP/s of an fp32 size x size matmul with `threads` torch threads."""
     import torch
 
@@ -167,22 +167,31 @@ def run(args: argparse.Namespace) -> dict:
     sizes = [_parse_size(text) for text in args.sizes]
     torch.set_num_threads(args.threads)
     print(machine_line())
-    peak = matmul_peak_gflops(args.threads)
-    print(f"matmul peak (fp32 1024 x 1024, {args.threads} thread(s)): {peak:.1f} GFLOP/s")
+    peak_before = matmul_peak_gflops(args.threads)
+    print(f"matmul peak (fp32 1024 x 1024, {args.threads} thread(s)): {peak_before:.1f} "
+          "GFLOP/s (measured again at the end; the higher one is the peak)")
     print(f"{'robots/obst':>11} {'rollout':>9} {'update':>9} {'overall':>9} {'robot':>9} "
-          f"{'MFLOP per':>10} {'update':>8} {'of peak':>8}")
+          f"{'MFLOP per':>10} {'update':>8} {'of peak':>8}  (peak at the start)")
     print(f"{'':>11} {'env st/s':>9} {'env st/s':>9} {'env st/s':>9} {'steps/s':>9} "
           f"{'decision':>10} {'GFLOP/s':>8} {'':>8}")
     rows = []
     for robots, obstacles in sizes:
         row = measure_size(robots, obstacles, args)
-        row["update_share_of_peak"] = row["update_gflops_per_s"] / peak
         rows.append(row)
+        share = row["update_gflops_per_s"] / peak_before
         print(f"{robots:>6}/{obstacles:<4} {row['rollout_env_steps_per_s']:>9.0f} "
               f"{row['update_env_steps_per_s']:>9.0f} {row['env_steps_per_s']:>9.0f} "
               f"{row['robot_steps_per_s']:>9.0f} {row['decision_flops'] / 1e6:>10.2f} "
-              f"{row['update_gflops_per_s']:>8.1f} {100 * row['update_share_of_peak']:>7.0f}%",
+              f"{row['update_gflops_per_s']:>8.1f} {100 * share:>7.0f}%",
               flush=True)
+    peak_after = matmul_peak_gflops(args.threads)
+    peak = max(peak_before, peak_after)
+    for row in rows:
+        row["update_share_of_peak"] = row["update_gflops_per_s"] / peak
+    print(f"matmul peak at the end: {peak_after:.1f} GFLOP/s; update share of the peak "
+          f"({peak:.1f}): " + ", ".join(
+              f"{r['robots']}/{r['obstacles']} {100 * r['update_share_of_peak']:.0f}%"
+              for r in rows))
     first = rows[0]
     latency = decision_latency_us(first.pop("_model"), first.pop("_obs"), args.latency_repeats)
     for row in rows[1:]:
@@ -197,5 +206,6 @@ def run(args: argparse.Namespace) -> dict:
           f"{args.num_envs} envs x {args.steps_per_update} steps per iteration")
     return {"benchmark": "train", "threads": args.threads, "num_envs": args.num_envs,
             "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
-            "matmul_peak_gflops": peak, "decision_latency_us": latency, "sizes": rows,
+            "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],
+            "decision_latency_us": latency, "sizes": rows,
             "machine": machine_info()}

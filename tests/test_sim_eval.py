@@ -109,3 +109,19 @@ def test_hrmr_plot_of_one_episode_keeps_the_default_picture(tmp_path):
     (tmp_path / "e.json").write_text(json.dumps({"records": both}))
     assert main(["plot", str(tmp_path / "e.json"), "--episode", "1"]) == 0
     assert (tmp_path / "e_episode1.png").is_file() and not (tmp_path / "e.png").exists()
+
+
+@pytest.mark.parametrize("command, shown", [
+    (["train"], ["--lr LR               (default: 0.001)", "--seed SEED           (default: 0)",
+                 "(default: the scenario's)", "(default: 2000000)"]),
+    (["eval"], ["(default: 100)", "(default: the scenario's)"]),
+    (["bench", "train"], ["(default: 5/5 12/10 20/10"]),
+])
+def test_every_help_shows_the_defaults(command, shown, capsys):
+    """Issue 14: `--help` of each subcommand states what a flag left out means."""
+    with pytest.raises(SystemExit) as done:
+        main([*command, "--help"])
+    assert done.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # the wrapping is the terminal's
+    for expected in shown:
+        assert " ".join(expected.split()) in text, expected
