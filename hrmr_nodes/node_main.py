@@ -57,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     executor = _executor(SingleThreadedExecutor)
     executor.add_node(node)
     ready = _readiness(node, handshake)
+    profiler = _profiler(node)
     try:
         while rclpy.ok() and not stop and not getattr(node, "finished", False):
             executor.spin_once(timeout_sec=0.05)
@@ -70,6 +71,9 @@ def main(argv: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if profiler is not None:
+            profiler.disable()
+            profiler.dump_stats(profiler.hrmr_path)
         line = report_line(node)
         if line:
             print(line, flush=True)
@@ -145,6 +149,25 @@ def _executor(fallback):
     except ImportError:
         return fallback()
     return EventsExecutor()
+
+
+def _profiler(node):
+    """With HRMR_PROFILE_DIR set, profile this node's spinning (cProfile) into
+    DIR/<node>.prof: where a node's time goes in a process-per-node run."""
+    import os
+
+    folder = os.environ.get("HRMR_PROFILE_DIR")
+    if not folder:
+        return None
+    import cProfile
+    from pathlib import Path
+
+    Path(folder).mkdir(parents=True, exist_ok=True)
+    name = f"robot_{node.robot_id}" if hasattr(node, "robot_id") else node.get_name()
+    profiler = cProfile.Profile()
+    profiler.hrmr_path = str(Path(folder) / f"{name}.prof")
+    profiler.enable()
+    return profiler
 
 
 def _make_node(kind: str):

@@ -296,14 +296,22 @@ def test_forgeries_and_replays_change_nothing(tmp_path, ros_domain):
 def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
     from tests.test_ros_robustness import _scenario_file, write_policy
 
+    import os
+    import pstats
+
     policy = write_policy(tmp_path / "p.pt", hops=1)
     bag = tmp_path / "run.mcap"
+    profiles = tmp_path / "profiles"  # (and each node profiles itself when asked to)
     out = subprocess.run(HRMR + [
         "launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
         "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 20)), "--episodes", "1",
         "--domain-id", str(ros_domain), "--quiet", "--record", str(bag)],
-        capture_output=True, text=True, timeout=180)
+        capture_output=True, text=True, timeout=180,
+        env={**os.environ, "HRMR_PROFILE_DIR": str(profiles)})
     assert out.returncode == 0, out.stdout + out.stderr
+    for node in ("simulator", "robot_0", "robot_1"):
+        calls = pstats.Stats(str(profiles / f"{node}.prof")).stats
+        assert any("spin_once" in name for (_f, _l, name) in calls), node
     keyring = tmp_path / "run_logs" / "keyring"
     ok = subprocess.run(HRMR + ["bag", "verify", str(bag), "--keyring", str(keyring)],
                         capture_output=True, text=True, timeout=60)
