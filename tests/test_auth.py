@@ -294,10 +294,10 @@ def test_forgeries_and_replays_change_nothing(tmp_path, ros_domain):
 
 @pytest.mark.slow
 def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
-    from tests.test_ros_robustness import _scenario_file, write_policy
-
     import os
     import pstats
+
+    from tests.test_ros_robustness import _scenario_file, write_policy
 
     policy = write_policy(tmp_path / "p.pt", hops=1)
     bag = tmp_path / "run.mcap"
