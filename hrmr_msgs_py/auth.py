@@ -227,8 +227,8 @@ class Verifier:
     def _reason(self, msg, wire: bytes | None, allowed: set[str], channel: str) -> str | None:
         auth = msg.auth
         tag = bytes(auth.tag)
-        if not tag:
-            return "unsigned"
+        if not tag:  # a robot with no radio neighbours tags its message for nobody
+            return "not addressed here" if auth.sender and not auth.receivers else "unsigned"
         if self.run_id is not None and auth.run_id != self.run_id:
             return "other run"
         if auth.sender not in allowed:

@@ -67,9 +67,11 @@ def test_verifier_refuses_each_kind_of_forgery(tmp_path):
     assert simulator.check(*_received(bytes(flipped)), "robot_0") == "bad tag"
     to_robot1 = _received(robot0.sign(_command(), ["robot_1"]))
     assert simulator.check(*to_robot1, "robot_0") == "not addressed here"
+    to_nobody = _received(robot0.sign(_command(), []))  # e.g. a robot with no neighbours
+    assert simulator.check(*to_nobody, "robot_0") == "not addressed here"
     assert dict(simulator.rejected) == {"replayed": 1, "unsigned": 1, "other run": 1,
                                         "sender not allowed here": 1, "bad tag": 3,
-                                        "not addressed here": 1}
+                                        "not addressed here": 2}
     # the whole keyring (bag verify) checks every receiver's tag and learns the run id
     whole = Verifier(Keyring.load(ring), run_id=None)
     assert whole.check(*_received(robot0.sign(_command(), ["simulator", "robot_1"])),
