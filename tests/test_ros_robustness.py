@@ -430,7 +430,11 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
         out, _ = launcher.communicate(timeout=90)
     finally:
         watcher.terminate()
-        watcher.wait(timeout=10)
+        try:
+            watcher.wait(timeout=10)
+        except subprocess.TimeoutExpired:  # blocked writing to a pipe nobody reads any more
+            watcher.kill()
+            watcher.wait(timeout=10)
         if launcher is not None:
             _end(launcher)
     assert launcher.returncode == 1, out
