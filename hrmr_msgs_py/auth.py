@@ -167,7 +167,6 @@ class Signer:
         self.keyring = keyring
         self.run_id = run_id or keyring.run_id
         self.seq = time.time_ns()
-        self._keys = dict(keyring.links)
 
     def sign(self, msg, receivers: list[str]) -> bytes:
         """`msg` serialised and tagged for those of `receivers` this node has a link to: the
@@ -175,7 +174,8 @@ class Signer:
         from rclpy.serialization import serialize_message
 
         self.seq += 1
-        keys = [(r, self._keys[r]) for r in receivers if r in self._keys]
+        links = self.keyring.links
+        keys = [(r, links[r]) for r in receivers if r in links]
         room = TAG_BYTES * len(keys)
         auth = msg.auth
         auth.sender, auth.run_id, auth.seq = self.keyring.identity, self.run_id, self.seq
@@ -184,13 +184,13 @@ class Signer:
         auth.tag = placeholder
         wire = serialize_message(msg)
         at = wire.rfind(placeholder) if room else len(wire)
-        if at < 0 or not _only_padding(wire[at + room:]):
+        if at < 0 or not _is_slack(wire[at + room:]):
             raise ValueError(f"{type(msg).__name__}: its Auth block is not the message's end")
         body = wire[:at]  # the slack after the tags is dropped (rosbags refuses it)
         return body + b"".join(hmac.digest(key, body, _DIGEST) for _, key in keys)
 
 
-def _only_padding(tail: bytes) -> bool:
+def _is_slack(tail: bytes) -> bool:
     """What may follow a message's last field: slack bytes.  `serialize_message` leaves up
     to 16, not zeroed (measured over every tagged type and size); our signer drops them,
     another serialiser may not.  Deserialising ignores them, so they stay outside the tags."""
@@ -237,7 +237,7 @@ class Verifier:
             return "unknown sender"
         receivers = list(auth.receivers)
         at = -1 if wire is None else wire.rfind(tag)
-        if len(tag) != TAG_BYTES * len(receivers) or at < 0 or not _only_padding(
+        if len(tag) != TAG_BYTES * len(receivers) or at < 0 or not _is_slack(
                 wire[at + len(tag):]):
             return "bad tag"  # the tags are the message's last field: only padding follows
         me = self.keyring.identity

@@ -20,6 +20,7 @@ from hrmr_msgs_py.convert import FRAME_ID
 _CDR_LE = b"\x00\x01"
 _FRAME = FRAME_ID.encode() + b"\x00"
 _FRAME_AT = 4 + 8  # after the encapsulation and the stamp (int32 sec, uint32 nanosec)
+_FRAME_FIELD = struct.pack("<I", len(_FRAME)) + _FRAME  # the string's length, then its bytes
 _ROUTING_AT = 4 + ((8 + 4 + len(_FRAME) + 3) // 4) * 4  # the next 4-aligned offset
 _ROUTING = struct.Struct("<IIIB")  # sender_id, episode, step, hop
 
@@ -28,7 +29,6 @@ def comm_routing(wire: bytes) -> tuple[int, int, int, int] | None:
     """(sender_id, episode, step, hop) of a serialised CommMessage, or None if the bytes are
     not laid out as our nodes send them."""
     if (wire[:2] != _CDR_LE or len(wire) < _ROUTING_AT + _ROUTING.size
-            or wire[_FRAME_AT:_FRAME_AT + 4] != struct.pack("<I", len(_FRAME))
-            or wire[_FRAME_AT + 4:_FRAME_AT + 4 + len(_FRAME)] != _FRAME):
+            or wire[_FRAME_AT:_FRAME_AT + len(_FRAME_FIELD)] != _FRAME_FIELD):
         return None
     return _ROUTING.unpack_from(wire, _ROUTING_AT)

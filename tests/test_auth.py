@@ -351,6 +351,7 @@ def test_every_message_type_is_tagged_and_checked_as_sent(tmp_path):
         assert verifier.check(deserialize_message(wire, cls), wire, "simulator", name) is None
         # exactly the message, as rosbags (which allows 3 bytes of padding) reads it
         assert typestore.deserialize_cdr(wire, f"hrmr_msgs/msg/{name}") is not None
+        checked = 0
         for index in (len(wire) // 3, len(wire) // 2, len(wire) - 1):
             bad = bytearray(signer.sign(to_msg(cls, data), ["robot_0"]))
             bad[index] ^= 0x40
@@ -360,6 +361,8 @@ def test_every_message_type_is_tagged_and_checked_as_sent(tmp_path):
                 continue
             assert verifier.check(received, bytes(bad), "simulator", name) is not None, (
                 name, index)
+            checked += 1
+        assert checked >= 1, name  # the last byte is a tag byte: it always deserialises
 
 
 def _rosbags_typestore():

@@ -73,6 +73,41 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
         out.read_bytes()).hexdigest()
 
 
+def _training_team(context, policy: Path, scenario_file: Path, extra=()):
+    """A simulator and two training robots in this process (`extra`: parameters of all)."""
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+    from sim_node.ros_node import SimulatorNode
+
+    sim = SimulatorNode([Parameter("robots", value=2), Parameter("obstacles", value=0),
+                         Parameter("static_obstacles", value=0),
+                         Parameter("scenario_file", value=str(scenario_file)),
+                         Parameter("train", value=True), *extra], context=context)
+    robots = [RobotNode(robot_id=i, model=load_model(policy)[0], context=context,
+                        parameter_overrides=[Parameter("train", value=True),
+                                             Parameter("comm_range", value=1.5), *extra])
+              for i in range(2)]
+    return sim, robots
+
+
+def _run_publishing(context, nodes, sim, pub, updates: list) -> object:
+    """Spin `nodes` until the episode ends (45 s at most), publishing each (step, message) of
+    `updates` (emptied as it goes) once the simulator reaches that step; the executor."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor(context=context)
+    for node in nodes:
+        executor.add_node(node)
+    deadline = time.monotonic() + 45
+    while not sim.finished and time.monotonic() < deadline:
+        if updates and sim.stats.steps >= updates[0][0]:
+            pub.publish(updates.pop(0)[1])
+        executor.spin_once(timeout_sec=0.02)
+    return executor
+
+
 def test_bad_policy_updates_rejected_good_one_loaded(ros_domain, tiny_policy, short_episodes,
                                                      tmp_path):
     """A wrong-sha256 update and a corrupt checkpoint are rejected (robots keep acting with
@@ -80,30 +115,17 @@ def test_bad_policy_updates_rejected_good_one_loaded(ros_domain, tiny_policy, sh
     episode's return."""
     import rclpy
     from hrmr_msgs.msg import EpisodeResult, PolicyUpdate, Transition
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
 
     from hrmr_msgs_py import topics
     from hrmr_msgs_py.convert import from_msg, to_msg
     from hrmr_msgs_py.qos import CONTROL_QOS, EXPERIENCE_QOS, POLICY_QOS
-    from hrmr_nodes.robot_node import RobotNode
-    from policies.controller import load_model
-    from sim_node.ros_node import SimulatorNode
 
     torch.set_num_threads(1)
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=ros_domain)
     nodes = []
     try:
-        sim = SimulatorNode([Parameter("robots", value=2), Parameter("obstacles", value=0),
-                             Parameter("static_obstacles", value=0),
-                             Parameter("scenario_file", value=str(short_episodes)),
-                             Parameter("train", value=True)], context=context)
-        robots = []
-        for i in range(2):
-            model, _ = load_model(tiny_policy)
-            robots.append(RobotNode(robot_id=i, model=model, context=context, parameter_overrides=[
-                Parameter("train", value=True), Parameter("comm_range", value=1.5)]))
+        sim, robots = _training_team(context, tiny_policy, short_episodes)
         probe = rclpy.create_node("probe", context=context)
         nodes = [sim, *robots, probe]
         transitions: list[dict] = []
@@ -123,14 +145,8 @@ def test_bad_policy_updates_rejected_good_one_loaded(ros_domain, tiny_policy, sh
             (12, {"version": 7, "sha256": hashlib.sha256(good).hexdigest(), "uri": "",
                   "checkpoint": np.frombuffer(good, np.uint8)}),
         ]
-        executor = SingleThreadedExecutor(context=context)
-        for node in nodes:
-            executor.add_node(node)
-        deadline = time.monotonic() + 45
-        while not sim.finished and time.monotonic() < deadline:
-            if updates and sim.stats.steps >= updates[0][0]:
-                pub.publish(to_msg(PolicyUpdate, updates.pop(0)[1]))
-            executor.spin_once(timeout_sec=0.02)
+        executor = _run_publishing(context, nodes, sim, pub, [
+            (step, to_msg(PolicyUpdate, data)) for step, data in updates])
         end = time.monotonic() + 1.5
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.02)
@@ -165,7 +181,6 @@ def test_policy_updates_need_the_trainers_tag(ros_domain, tiny_policy, short_epi
     architecture, and a replay of the genuine one."""
     import rclpy
     from hrmr_msgs.msg import PolicyUpdate
-    from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
     from hrmr_msgs_py import topics
@@ -173,9 +188,6 @@ def test_policy_updates_need_the_trainers_tag(ros_domain, tiny_policy, short_epi
     from hrmr_msgs_py.convert import to_msg
     from hrmr_msgs_py.qos import POLICY_QOS
     from hrmr_nodes.launcher import keyring_identities
-    from hrmr_nodes.robot_node import RobotNode
-    from policies.controller import load_model
-    from sim_node.ros_node import SimulatorNode
 
     torch.set_num_threads(1)
     ring = create_keyring(tmp_path / "ring", keyring_identities(2))
@@ -205,27 +217,12 @@ def test_policy_updates_need_the_trainers_tag(ros_domain, tiny_policy, short_epi
     rclpy.init(context=context, domain_id=ros_domain)
     nodes = []
     try:
-        keyring = Parameter("keyring", value=str(ring))
-        sim = SimulatorNode([Parameter("robots", value=2), Parameter("obstacles", value=0),
-                             Parameter("static_obstacles", value=0),
-                             Parameter("scenario_file", value=str(short_episodes)),
-                             Parameter("train", value=True), keyring], context=context)
-        robots = []
-        for i in range(2):
-            model, _ = load_model(tiny_policy)
-            robots.append(RobotNode(robot_id=i, model=model, context=context, parameter_overrides=[
-                Parameter("train", value=True), Parameter("comm_range", value=1.5), keyring]))
+        sim, robots = _training_team(context, tiny_policy, short_episodes,
+                                     [Parameter("keyring", value=str(ring))])
         probe = rclpy.create_node("rogue", context=context)
         nodes = [sim, *robots, probe]
         pub = probe.create_publisher(PolicyUpdate, topics.POLICY_UPDATE, POLICY_QOS)
-        executor = SingleThreadedExecutor(context=context)
-        for node in nodes:
-            executor.add_node(node)
-        deadline = time.monotonic() + 45
-        while not sim.finished and time.monotonic() < deadline:
-            if updates and sim.stats.steps >= updates[0][0]:
-                pub.publish(updates.pop(0)[1])
-            executor.spin_once(timeout_sec=0.02)
+        _run_publishing(context, nodes, sim, pub, updates)
         assert sim.finished and not updates, "the episode did not finish in time"
         assert sim.stats.robots_held == 0
         for robot in robots:
