@@ -10,7 +10,10 @@ timed in its two halves:
   untimed update of the same rollout) divided by its time: the update's achieved GFLOP/s;
 - beside them, the GFLOP/s of a plain fp32 matmul on this machine with the same threads,
   measured in the same run: the peak the update is compared with (issue 11).
-Also the median latency of one robot's decision at the first size.
+Also the median latency of one robot's decision at the first size, and the update at the
+training's own size (5/5, 24 envs x 640 steps) on the old path (one forward/backward per
+minibatch) beside today's chunked one, from the same weights: at that size the old path's
+activations were fresh mmaps and page faults took a quarter of the update.
 """
 
 from __future__ import annotations
@@ -33,6 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="model option: encode at most K robots and K obstacles (0: all)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
+    parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",
+                        help="env-steps per forward/backward pass of the update, >= 1 (as "
+                             "`hrmr train --update-chunk`; the old path is a whole minibatch)")
+    parser.add_argument("--compare-steps", type=int, default=640, metavar="T",
+                        help="steps per env of the old-vs-chunked update comparison at 5/5 "
+                             "(640, as training; 0 = skip it)")
 
 
 def _parse_size(text: str) -> tuple[int, int]:
@@ -116,7 +125,7 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
     scenario = ScenarioConfig.builtin(scenario_name).replace(
         num_robots=robots, num_obstacles=obstacles)
     run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.steps_per_update,
-                        seed=0, threads=args.threads)
+                        seed=0, threads=args.threads, update_chunk=args.update_chunk)
     trainer = Trainer(scenario, ModelConfig(max_observed=args.max_observed), MEPPOConfig(),
                       run_cfg)
     env = trainer._env_for(trainer.counts_at(0))
@@ -155,6 +164,79 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
     }
 
 
+def chunk_comparison(args: argparse.Namespace) -> dict:
+    """One update epoch at 5/5 and training size, whole minibatches (the old path) against
+    chunks of `--update-chunk`, interleaved twice from the same weights and generator: best
+    wall time, system time and page faults of each, the largest parameter difference between
+    the two results, and the iteration's overall rate (rollout + every epoch) on each path."""
+    import copy
+    import resource
+
+    import torch
+
+    from policies.config import MEPPOConfig, ModelConfig, RunConfig
+    from policies.meppo import update
+    from policies.trainer import Trainer, collect_rollout
+    from sim_node import ScenarioConfig
+
+    scenario = ScenarioConfig.builtin("square_crossing").replace(num_robots=5, num_obstacles=5)
+    run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.compare_steps, seed=0,
+                        threads=args.threads)
+    epochs = MEPPOConfig().epochs
+    trainer = Trainer(scenario, ModelConfig(max_observed=args.max_observed),
+                      MEPPOConfig(epochs=1), run_cfg)
+    env = trainer._env_for(trainer.counts_at(0))
+    start = time.perf_counter()
+    data = collect_rollout(env, trainer.model, env.reset(seed=1), args.compare_steps,
+                           trainer._max_turn, trainer.generator, trainer.meppo_config.gamma)[0]
+    rollout_s = time.perf_counter() - start
+    weights = copy.deepcopy(trainer.model.state_dict())
+    adam = copy.deepcopy(trainer.optimizer.state_dict())
+    paths = {0: [], args.update_chunk: []}
+    params = {}
+    for _ in range(2):
+        for chunk in paths:
+            trainer.model.load_state_dict(weights)
+            trainer.optimizer.load_state_dict(adam)
+            before = resource.getrusage(resource.RUSAGE_SELF)
+            start = time.perf_counter()
+            update(trainer.model, trainer.optimizer, data, trainer.meppo_config, 0.01,
+                   torch.Generator().manual_seed(0), chunk=chunk)
+            wall = time.perf_counter() - start
+            after = resource.getrusage(resource.RUSAGE_SELF)
+            paths[chunk].append((wall, after.ru_stime - before.ru_stime,
+                                 after.ru_minflt - before.ru_minflt))
+            params[chunk] = torch.cat([p.detach().flatten() for p in trainer.model.parameters()])
+    steps = run_cfg.batch_steps
+    result = {"robots": 5, "obstacles": 5, "num_envs": args.num_envs,
+              "steps_per_update": args.compare_steps, "rollout_s": rollout_s, "epochs": epochs,
+              "max_param_diff": float((params[0] - params[args.update_chunk]).abs().max())}
+    for chunk, runs in paths.items():
+        wall, sys_s, faults = min(runs)
+        result["old_path" if chunk == 0 else "chunked"] = {
+            "chunk": chunk, "epoch_s": wall, "sys_s": sys_s, "page_faults": faults,
+            "env_steps_per_s": steps / (rollout_s + epochs * wall)}
+    return result
+
+
+def _print_chunk_comparison(c: dict) -> None:
+    old, new = c["old_path"], c["chunked"]
+
+    def path(p):
+        return (f"{p['epoch_s']:.2f} s (system {p['sys_s']:.2f} s, {p['page_faults']:,} page "
+                f"faults)")
+
+    print(f"update at training size (5/5, {c['num_envs']} envs x {c['steps_per_update']} "
+          f"steps, one epoch, best of 2): whole minibatches (old path) {path(old)}; chunks of "
+          f"{new['chunk']} {path(new)}: {old['epoch_s'] / new['epoch_s']:.2f}x; parameters "
+          f"afterwards differ by at most {c['max_param_diff']:.1e}")
+    gain = new["env_steps_per_s"] / old["env_steps_per_s"]
+    print(f"one training iteration at that size (rollout {c['rollout_s']:.1f} s + "
+          f"{c['epochs']} epochs): {old['env_steps_per_s']:.0f} env-steps/s old path, "
+          f"{new['env_steps_per_s']:.0f} chunked: {gain:.2f}x (issue 11's goal: >= 2x)",
+          flush=True)
+
+
 def run(args: argparse.Namespace) -> dict:
     import torch
 
@@ -164,6 +246,8 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError("--threads must be >= 1")
     if args.num_envs < 1 or args.steps_per_update < 1:
         raise ValueError("--num-envs and --steps-per-update must be >= 1")
+    if args.update_chunk < 1 or args.compare_steps < 0:
+        raise ValueError("--update-chunk must be >= 1 and --compare-steps >= 0")
     sizes = [_parse_size(text) for text in args.sizes]
     torch.set_num_threads(args.threads)
     print(machine_line())
@@ -204,7 +288,11 @@ def run(args: argparse.Namespace) -> dict:
         print(f"robot-steps/s at 20/10 over 5/5: {ratio:.2f} (issue 11's goal: >= 0.7)")
     print(f"update efficiency goal (issue 11): >= 50% of the matmul peak; "
           f"{args.num_envs} envs x {args.steps_per_update} steps per iteration")
-    return {"benchmark": "train", "threads": args.threads, "num_envs": args.num_envs,
+    comparison = chunk_comparison(args) if args.compare_steps else None
+    if comparison:
+        _print_chunk_comparison(comparison)
+    return {"benchmark": "train", "chunk_comparison": comparison,
+            "update_chunk": args.update_chunk, "threads": args.threads, "num_envs": args.num_envs,
             "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
             "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],
             "decision_latency_us": latency, "sizes": rows,

@@ -123,6 +123,10 @@ class RunConfig:
     """wall seconds between checkpoints (one is always written at the end)."""
     curriculum: list = field(default_factory=list)
     """optional [[from_step, robots, obstacles], ...]: counts switch at those steps."""
+    update_chunk: int = 480
+    """env-steps per forward/backward pass inside a minibatch, the gradient accumulated over
+    the passes: the same update, faster (activations the allocator can reuse, see
+    `meppo.update`); 0 = the whole minibatch in one pass."""
     snapshot_every: int = 0
     """every this many updates also keep OUT_u<update>.pt, so that a checkpoint can be picked
     afterwards on a validation seed (a run's last one is not always its best); 0 = none."""

@@ -165,9 +165,16 @@ def update(
     cfg: MEPPOConfig,
     alpha: float,
     generator: torch.Generator,
+    chunk: int = 0,
 ) -> dict[str, float]:
     """GAE on the (augmented) rewards, then `cfg.epochs` x `cfg.minibatches` Adam steps.
 
+    `chunk` > 0 runs each minibatch's forward/backward over at most `chunk` env-steps at a
+    time and accumulates the gradient, each chunk's loss weighted by its share of the
+    minibatch's valid entries: the same Adam step (up to float summation order), with
+    activations small enough for the allocator to reuse (a training minibatch's are ~60 MB
+    each, beyond glibc's mmap threshold, so every one was a fresh mmap and a quarter of the
+    update went to page faults; measured by `hrmr bench train --update-chunk`).
     Returns the mean of each loss part over the minibatches plus the mean reward terms.
     """
     rewards = augment_rewards(rollout.reward, rollout.entropy, alpha, cfg.algo,
@@ -187,6 +194,7 @@ def update(
     b_adv, b_ret, b_valid = flat(adv), flat(ret), flat(rollout.valid)
     total = t_len * b
     mb_size = max(1, total // cfg.minibatches)
+    step = chunk if chunk > 0 else mb_size
     sums: dict[str, float] = {}
     count = 0
     model.train()
@@ -194,30 +202,40 @@ def update(
         order = torch.randperm(total, generator=generator)
         for start in range(0, total - mb_size + 1, mb_size):
             idx = order[start : start + mb_size]
-            mb_obs = b_obs.map(lambda x, idx=idx: x[idx])
-            out = batched_forward(model, mb_obs, action=(b_raw[idx], b_target[idx]))
             mb_valid = b_valid[idx]
             mb_adv = b_adv[idx]
             if cfg.normalize_advantages:
                 mb_adv = normalize(mb_adv, mb_valid)
-            parts = ppo_loss(
-                out.log_prob,
-                b_logp[idx],
-                mb_adv,
-                b_ret[idx],
-                out.value,
-                out.entropy,
-                mb_valid,
-                cfg.clip,
-                cfg.value_coef,
-                alpha,
-            )
+            mb_count = float(mb_valid.sum().clamp(min=1))
             optimizer.zero_grad()
-            parts["loss"].backward()
+            mb_parts: dict[str, float] = {}
+            for c in range(0, mb_size, step):
+                cidx = idx[c : c + step]
+                c_valid = mb_valid[c : c + step]
+                weight = float(c_valid.sum()) / mb_count
+                if weight == 0.0:
+                    continue
+                out = batched_forward(model, b_obs.map(lambda x, i=cidx: x[i]),
+                                      action=(b_raw[cidx], b_target[cidx]))
+                parts = ppo_loss(
+                    out.log_prob,
+                    b_logp[cidx],
+                    mb_adv[c : c + step],
+                    b_ret[cidx],
+                    out.value,
+                    out.entropy,
+                    c_valid,
+                    cfg.clip,
+                    cfg.value_coef,
+                    alpha,
+                )
+                (parts["loss"] * weight).backward()
+                for k, v in parts.items():
+                    mb_parts[k] = mb_parts.get(k, 0.0) + weight * float(v.detach())
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
-            for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            for k in ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl"):
+                sums[k] = sums.get(k, 0.0) + mb_parts.get(k, 0.0)
             count += 1
     model.eval()
     stats = {k: v / max(count, 1) for k, v in sums.items()}

@@ -244,7 +244,8 @@ class Trainer:
         update on `rollout`, the temperature step, counters.  Returns (loss parts, alpha)."""
         cfg = self.meppo_config
         alpha = math.exp(self.log_alpha)
-        parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator)
+        parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator,
+                       chunk=self.run_config.update_chunk)
         if cfg.auto_alpha:
             self.log_alpha = update_log_alpha(
                 self.log_alpha, parts["rollout_entropy"], cfg.target_entropy, cfg.alpha_lr

@@ -7,12 +7,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     out = tmp_path / "train.json"
     done = subprocess.run(
         [sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes", "2/1", "6/3",
          "--num-envs", "2", "--steps-per-update", "4", "--latency-repeats", "5",
+         "--compare-steps", "8", "--update-chunk", "1",
          "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     figures = json.loads(out.read_text())
@@ -21,13 +24,19 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     assert (small["robots"], large["robots"], large["scenario"]) == (2, 6, "scalability")
     for row in (small, large):
         assert row["env_steps"] == 2 * 4
-        assert row["robot_steps_per_s"] == row["env_steps_per_s"] * row["robots"]
+        assert row["robot_steps_per_s"] == pytest.approx(row["env_steps_per_s"] * row["robots"])
         assert row["env_steps_per_s"] < min(row["rollout_env_steps_per_s"],
                                             row["update_env_steps_per_s"])
         assert row["update_flops"] > 0 and row["update_gflops_per_s"] > 0
     # everything in range is encoded: a robot's decision costs more in a bigger team
     assert large["decision_flops"] > small["decision_flops"] > 0
     assert "matmul peak" in done.stdout and "MFLOP per" in done.stdout
+    # the old path and the chunked update run side by side and end with the same weights
+    comparison = figures["chunk_comparison"]
+    assert comparison["old_path"]["chunk"] == 0 and comparison["chunked"]["chunk"] == 1
+    assert comparison["max_param_diff"] < 1e-5
+    assert comparison["old_path"]["epoch_s"] > 0 and comparison["chunked"]["epoch_s"] > 0
+    assert "whole minibatches (old path)" in done.stdout
 
     bad = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes",
                           "5x5"], capture_output=True, text=True, timeout=120)

@@ -82,33 +82,62 @@ def test_auto_alpha_moves_towards_target():
     assert update_log_alpha(0.0, entropy=-2.0, target=-2.0, lr=0.1) == 0.0
 
 
-@pytest.mark.parametrize("algo", ["meppo", "ppo2"])
-def test_update_on_tiny_batch_runs_finite(algo):
-    torch.manual_seed(0)
-    model = HRMRNavi(ModelConfig(hidden=16)).eval()
-    rng = np.random.default_rng(0)
-    t_len, b, n = 4, 2, 3
-    steps = [TorchObs.from_numpy(random_observation(rng, b, n, 2)) for _ in range(t_len)]
-    obs = stack_obs(steps)
+def _tiny_rollout(model, t_len=4, b=2, n=3, valid=None) -> Rollout:
     from policies.model import batched_forward
 
+    rng = np.random.default_rng(0)
+    steps = [TorchObs.from_numpy(random_observation(rng, b, n, 2)) for _ in range(t_len)]
+    obs = stack_obs(steps)
     with torch.no_grad():
         out = batched_forward(model, obs.map(lambda x: x.reshape(t_len * b, *x.shape[2:])))
     shape = (t_len, b, n)
-    rollout = Rollout(
+    return Rollout(
         obs=obs,
         raw=out.raw.reshape(*shape, 2),
         target=out.target.reshape(shape),
         log_prob=out.log_prob.reshape(shape),
         value=out.value.reshape(shape),
         entropy=out.entropy.reshape(shape),
-        reward=torch.randn(shape),
+        reward=torch.randn(shape, generator=torch.Generator().manual_seed(1)),
         done=torch.zeros(shape, dtype=torch.bool),
-        valid=torch.ones(shape, dtype=torch.bool),
+        valid=torch.ones(shape, dtype=torch.bool) if valid is None else valid,
         last_value=torch.zeros(b, n),
     )
+
+
+@pytest.mark.parametrize("algo", ["meppo", "ppo2"])
+def test_update_on_tiny_batch_runs_finite(algo):
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+    rollout = _tiny_rollout(model)
     cfg = MEPPOConfig(algo=algo, epochs=2, minibatches=2)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     stats = update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
     for key in ("loss", "policy", "value", "entropy", "approx_kl", "reward_ex"):
         assert math.isfinite(stats[key])
+
+
+def test_chunked_update_is_the_same_update():
+    """Accumulating a minibatch's gradient over chunks (each weighted by its share of the
+    valid entries) must give the parameters and loss parts of the one-pass update, also when
+    the chunks hold different numbers of valid robots and one chunk holds none."""
+    t_len, b, n = 6, 2, 3
+    valid = torch.ones(t_len, b, n, dtype=torch.bool)
+    valid[:, :, 2] = torch.rand(t_len, b, generator=torch.Generator().manual_seed(3)) > 0.5
+    valid[2:4] = False  # whole env-steps with no valid robot
+    results = []
+    for chunk in (0, 1, 2, 5):
+        torch.manual_seed(0)
+        model = HRMRNavi(ModelConfig(hidden=16)).eval()
+        rollout = _tiny_rollout(model, t_len, b, n, valid)
+        cfg = MEPPOConfig(epochs=2, minibatches=2)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+        stats = update(model, opt, rollout, cfg, alpha=0.01,
+                       generator=torch.Generator().manual_seed(0), chunk=chunk)
+        params = torch.cat([p.detach().flatten() for p in model.parameters()])
+        results.append((chunk, params, stats))
+    _, whole, whole_stats = results[0]
+    for chunk, params, stats in results[1:]:
+        assert torch.allclose(params, whole, atol=1e-6), f"chunk {chunk} changed the update"
+        for key in ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl"):
+            assert stats[key] == pytest.approx(whole_stats[key], abs=1e-6), (chunk, key)

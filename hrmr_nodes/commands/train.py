@@ -81,6 +81,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "validation seed (0 = none)",
     )
     g.add_argument("--threads", type=int, default=0, help="torch threads (0 = machine cores)")
+    g.add_argument(
+        "--update-chunk", type=int, default=480, metavar="ENV_STEPS",
+        help="env-steps per forward/backward pass of the update, gradients accumulated over a "
+        "minibatch: speed only, the update is the same (0 = whole minibatch; also applies "
+        "with --resume)",
+    )
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(handler=_handler)
 
@@ -129,13 +135,16 @@ def _handler(args: argparse.Namespace) -> int:
     torch.set_num_threads(threads)
     if args.total_steps < 1:
         raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
+    if args.update_chunk < 0:
+        raise CommandError(f"--update-chunk must be >= 0, got {args.update_chunk}")
     if args.out is None:
         args.out = args.resume or Path("runs/policy.pt")
     log = args.log or args.out.with_suffix(".csv")
     try:
         if args.resume is not None:
             trainer = Trainer.from_checkpoint(
-                args.resume, total_steps=args.total_steps, threads=threads
+                args.resume, total_steps=args.total_steps, threads=threads,
+                update_chunk=args.update_chunk,
             )
         else:
             curriculum = _curriculum(args.curriculum)
@@ -162,6 +171,7 @@ def _handler(args: argparse.Namespace) -> int:
                     checkpoint_every_s=args.checkpoint_every,
                     curriculum=curriculum,
                     snapshot_every=args.snapshot_every,
+                    update_chunk=args.update_chunk,
                 ),
             )
         if args.init_from is not None:
