@@ -257,6 +257,8 @@ class TreeSampler(threading.Thread):
         self.peak_pss = 0
         self.peak_processes = 0
         self.cpu_timeline: list[tuple[float, float]] = []  # (monotonic, CPU s of the tree)
+        self.role_timeline: list[tuple[float, dict[str, float]]] = []  # CPU s by node role
+        self._roles: dict[int, str] = {}
         self._halt = threading.Event()
         self._page = os.sysconf("SC_PAGE_SIZE")
         self._tick = os.sysconf("SC_CLK_TCK")
@@ -291,10 +293,28 @@ class TreeSampler(threading.Thread):
             todo.extend(parents.get(pid, []))
         return tree
 
+    def _role(self, pid: int) -> str:
+        """'simulator', 'robots', 'recorder', ... for a node process (`node_main ROLE`), else
+        'launcher' (the launch itself and anything else in the tree)."""
+        if pid not in self._roles:
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    argv = f.read().split(b"\0")
+            except OSError:
+                argv = []
+            role = "launcher"
+            if b"hrmr_nodes.node_main" in argv:
+                at = argv.index(b"hrmr_nodes.node_main") + 1
+                role = argv[at].decode() if at < len(argv) else role
+                role = "robots" if role == "robot" else role
+            self._roles[pid] = role
+        return self._roles[pid]
+
     def sample(self, with_pss: bool = False) -> None:
         now = time.monotonic()
         rss = pss = 0
         cpu = 0.0
+        by_role: dict[str, float] = {}
         pids = self._tree()
         for pid in pids:
             try:
@@ -302,7 +322,10 @@ class TreeSampler(threading.Thread):
                     fields = f.read().rsplit(")", 1)[1].split()
                 with open(f"/proc/{pid}/statm") as f:
                     rss += int(f.read().split()[1]) * self._page
-                cpu += (int(fields[11]) + int(fields[12])) / self._tick  # utime + stime
+                used = (int(fields[11]) + int(fields[12])) / self._tick  # utime + stime
+                cpu += used
+                role = self._role(pid)
+                by_role[role] = by_role.get(role, 0.0) + used
                 if with_pss:
                     with open(f"/proc/{pid}/smaps_rollup") as f:
                         for line in f:
@@ -315,6 +338,16 @@ class TreeSampler(threading.Thread):
         self.peak_pss = max(self.peak_pss, pss)
         self.peak_processes = max(self.peak_processes, len(pids))
         self.cpu_timeline.append((now, cpu))
+        self.role_timeline.append((now, by_role))
+
+    def role_cpu_between(self, t0: float, t1: float) -> dict[str, float]:
+        """CPU seconds each role used between the last samples at or before t0 and t1."""
+        def at(t):
+            before = [roles for when, roles in self.role_timeline if when <= t]
+            return before[-1] if before else {}
+
+        start, end = at(t0), at(t1)
+        return {role: end[role] - start.get(role, 0.0) for role in sorted(end)}
 
     def cpu_at(self, t: float) -> float | None:
         """CPU seconds of the tree at monotonic time t (linear between samples)."""
@@ -365,6 +398,9 @@ def measure(job: dict) -> dict:
         figures["cpu_s_stepping"] = round(cpu1 - cpu0, 2)
         figures["cpu_ms_per_step"] = round(1e3 * (cpu1 - cpu0) / figures["steps"], 1)
         figures["cpu_cores_used"] = round((cpu1 - cpu0) / run_s, 2) if run_s > 0 else None
+        figures["cpu_ms_per_step_by_role"] = {
+            role: round(1e3 * used / figures["steps"], 1)
+            for role, used in sampler.role_cpu_between(*window).items()}
     else:
         figures["cpu_s_stepping"] = figures["cpu_ms_per_step"] = None
         figures["cpu_cores_used"] = None
@@ -448,6 +484,9 @@ def _row(r: dict) -> str:
             f"{r['processes']} proc  {r.get('steps', 0)} steps / {r['episodes']} ep  "
             f"held {r.get('robot_steps_held', '-')}  "
             f"auth {_num(r.get('auth_ms_per_step'), '.1f')} ms/step"
+            + ("  CPU ms/step by node: " + ", ".join(
+                f"{role} {ms:.1f}" for role, ms in r["cpu_ms_per_step_by_role"].items())
+               if r.get("cpu_ms_per_step_by_role") else "")
             + (f"  FAILURES {r['failures']}" if r.get("failures") else ""))
 
 

@@ -17,6 +17,7 @@ class _ShowsDefaults:
         text = (action.help or "").strip()
         default = action.default
         if (default is argparse.SUPPRESS or isinstance(default, bool) or action.nargs == 0
+                or (isinstance(default, list | tuple) and not default)
                 or "default" in text.lower() or "%(default)" in text
                 or (default is not None and f"({_shown(default)})" in text)):
             return text

@@ -42,11 +42,13 @@ class LaunchConfig:
     """What `hrmr launch` starts.  Scenario values of -1 mean: the scenario's own."""
 
     policy: Path
-    robots: int = 5
+    robots: int = -1
     obstacles: int = -1
     static_obstacles: int = -1
     scenario: str = "square_crossing"
     scenario_file: Path | None = None
+    scenario_overrides: dict = field(default_factory=dict)
+    """scenario parameters applied last (`--set`), nested like the scenario YAML"""
     episodes: int = 3
     seed: int = 0
     first_episode: int = 0
@@ -88,6 +90,7 @@ class LaunchConfig:
         return {
             "scenario": self.scenario,
             "scenario_file": str(self.scenario_file or ""),
+            "scenario_overrides": json.dumps(self.scenario_overrides),
             "robots": self.robots,
             "obstacles": self.obstacles,
             "static_obstacles": self.static_obstacles,
@@ -102,6 +105,13 @@ class LaunchConfig:
             "keyring": self.keyring_param(),
             "run_id": self.run_id,
         }
+
+    def resolved_scenario(self):
+        """The scenario this launch runs (built-in, file, counts, --set): what the summary
+        prints, whatever was left to the scenario's defaults."""
+        from sim_node.ros_node import scenario_from_parameters
+
+        return scenario_from_parameters(self.simulator_parameters())
 
     def keyring_param(self) -> str:
         return "" if self.insecure or self.keyring is None else str(self.keyring)
@@ -292,9 +302,7 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
         load_model(cfg.policy)  # a bad checkpoint fails here, once, naming the parameter
     except CheckpointError as err:
         raise CheckpointError(f"policy: {err}") from err
-    from sim_node.ros_node import scenario_from_parameters
-
-    scenario = scenario_from_parameters(cfg.simulator_parameters())  # a bad scenario fails here
+    scenario = cfg.resolved_scenario()  # a bad scenario fails here
     cfg = _with_keyring(cfg, int(scenario.num_robots))
     if cfg.single_process:
         return _launch_single_process(cfg, float(scenario.comm_range))
@@ -631,6 +639,7 @@ def write_results(path: Path, cfg: LaunchConfig, result: LaunchResult) -> None:
         "domain_id": result.domain_id,
         "wall_s": round(result.wall_s, 3),
         "config": {k: (str(v) if isinstance(v, Path) else v) for k, v in cfg.__dict__.items()},
+        "scenario": cfg.resolved_scenario().to_dict(),  # what ran, defaults resolved
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

@@ -67,17 +67,17 @@ def validate_params_file(path: Path) -> None:
     try:
         data = yaml.safe_load(path.read_text())
     except OSError as err:
-        raise ParamsFileError(f"--params {path}: cannot read it ({err.strerror})") from None
+        raise ParamsFileError(f"--ros-params {path}: cannot read it ({err.strerror})") from None
     except yaml.YAMLError as err:
         where = getattr(err, "problem_mark", None)
         line = f" at line {where.line + 1}" if where is not None else ""
-        raise ParamsFileError(f"--params {path}: not valid YAML{line}") from None
+        raise ParamsFileError(f"--ros-params {path}: not valid YAML{line}") from None
     if not isinstance(data, dict) or not data:
-        raise ParamsFileError(f"--params {path}: expected a mapping of node names to "
+        raise ParamsFileError(f"--ros-params {path}: expected a mapping of node names to "
                               "`ros__parameters`")
     nodes = _node_parameters()
     for key, section in data.items():
-        where = f"--params {path}: {key}"
+        where = f"--ros-params {path}: {key}"
         if not isinstance(section, dict) or set(section) != {"ros__parameters"} or not (
                 isinstance(section["ros__parameters"], dict)):
             raise ParamsFileError(f"{where}: expected exactly one key `ros__parameters` "

@@ -100,7 +100,8 @@ class RobotNode(Node):
         super().__init__("robot", namespace=namespace, parameter_overrides=overrides,
                          context=context)
         for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=description, read_only=True))  # read once, at start
         self.robot_id = int(self.get_parameter("robot_id").value)
         if self.robot_id < 0:
             raise ValueError(f"robot_id: must be >= 0, got {self.robot_id}")

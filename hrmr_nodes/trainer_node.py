@@ -97,7 +97,8 @@ class TrainerNode(Node):
         super().__init__("trainer", parameter_overrides=parameter_overrides or [],
                          context=context)
         for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=description, read_only=True))  # read once, at start
         p = {name: self.get_parameter(name).value for name in PARAMETERS}
         if not p["policy"]:
             raise ValueError("policy: the checkpoint to start from is required")

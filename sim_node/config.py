@@ -419,16 +419,19 @@ _FLAGS: list[tuple[str, str, type, str]] = [
 def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the scenario flags shared by `hrmr eval` and `hrmr train`.
 
-    Precedence: built-in `--scenario`, then `--params FILE.yaml`, then the flags, then `--set`.
+    Precedence: built-in `--scenario`, then `--scenario-file FILE.yaml`, then the flags, then
+    `--set` (the command line over the file over the scenario).
     """
     group = parser.add_argument_group("scenario")
     group.add_argument(
         "--scenario",
         default=None,
         choices=sorted(BUILTIN_SCENARIOS),
-        help="built-in scenario (default square_crossing, or the `scenario` key of --params)",
+        help="built-in scenario (default square_crossing, or the `scenario` key of "
+        "--scenario-file)",
     )
-    group.add_argument("--params", type=Path, default=None, help="YAML file of scenario parameters")
+    group.add_argument("--scenario-file", type=Path, default=None,
+                       help="YAML file of scenario parameters")
     for flag, dest, kind, help_text in _FLAGS:
         group.add_argument(flag, dest=f"scn_{dest}", type=kind, default=None, help=help_text)
     group.add_argument(
@@ -450,15 +453,17 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
     import yaml
 
     data: dict[str, Any] = {}
-    if args.params is not None:
+    path = args.scenario_file
+    if path is not None:
         try:
-            loaded = yaml.safe_load(Path(args.params).read_text()) or {}
+            loaded = yaml.safe_load(Path(path).read_text()) or {}
         except OSError as err:
-            raise ConfigError(f"--params {args.params}: cannot read it ({err.strerror})") from None
+            raise ConfigError(f"--scenario-file {path}: cannot read it ({err.strerror})") from None
         except yaml.YAMLError:
-            raise ConfigError(f"--params {args.params}: not valid YAML") from None
+            raise ConfigError(f"--scenario-file {path}: not valid YAML") from None
         if not isinstance(loaded, dict):
-            raise ConfigError(f"{args.params}: expected a mapping of scenario parameters")
+            raise ConfigError(f"--scenario-file {path}: expected a mapping of scenario "
+                              "parameters")
         data.update(loaded)
     if args.scenario is not None:
         data["scenario"] = args.scenario
@@ -468,9 +473,18 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
             data[dest] = value
     if args.scn_obstacles_see_robots is not None:
         data["obstacles_see_robots"] = True
-    for item in args.scn_set:
+    merge_overrides(data, set_items_to_dict(args.scn_set))
+    return ScenarioConfig.from_dict(data)
+
+
+def set_items_to_dict(items: list[str]) -> dict[str, Any]:
+    """`--set KEY=VALUE` items (dotted keys for nested groups, YAML values) as a nested dict."""
+    import yaml
+
+    data: dict[str, Any] = {}
+    for item in items:
         key, sep, raw = item.partition("=")
-        if not sep:
+        if not sep or not key.strip():
             raise ConfigError(f"--set {item!r}: expected KEY=VALUE")
         node = data
         parts = key.strip().split(".")
@@ -478,5 +492,18 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
             node = node.setdefault(part, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"--set {key}: {part} is not a group of parameters")
-        node[parts[-1]] = yaml.safe_load(raw)
-    return ScenarioConfig.from_dict(data)
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise ConfigError(f"--set {item!r}: the value is not valid YAML") from None
+    return data
+
+
+def merge_overrides(data: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """Nested update of `data` by `overrides` (groups merged key by key), in place."""
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            merge_overrides(data[key], value)
+        else:
+            data[key] = value
+    return data

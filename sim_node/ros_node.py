@@ -47,6 +47,8 @@ OUTCOME_CODES = {
 PARAMETERS: dict[str, tuple[object, str]] = {
     "scenario": ("square_crossing", "built-in scenario the configuration starts from"),
     "scenario_file": ("", "YAML file of scenario parameters (applied after `scenario`)"),
+    "scenario_overrides": ("{}", "JSON mapping of scenario parameters applied last (`hrmr "
+                                 "launch --set`)"),
     "robots": (-1, "number of robots N (-1: the scenario's)"),
     "obstacles": (-1, "number of moving obstacles M (-1: the scenario's)"),
     "static_obstacles": (-1, "number of static obstacles S (-1: the scenario's)"),
@@ -90,7 +92,8 @@ class SimulatorNode(Node):
         super().__init__("simulator", parameter_overrides=parameter_overrides or [],
                          context=context)
         for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+            self.declare_parameter(name, default, ParameterDescriptor(
+                description=description, read_only=True))  # read once, at start
         p = {name: self.get_parameter(name).value for name in PARAMETERS}
         self.config = scenario_from_parameters(p)
         if p["mode"] not in ("lockstep", "realtime"):
@@ -372,8 +375,13 @@ class SimulatorNode(Node):
 
 def scenario_from_parameters(p: dict) -> ScenarioConfig:
     """The validated scenario of the node's parameters: built-in, then file, then counts,
-    merged first and validated once (a count may be what makes the file's values fit)."""
+    then `scenario_overrides`, merged first and validated once (a count may be what makes the
+    file's values fit)."""
+    import json
+
     import yaml
+
+    from sim_node.config import merge_overrides
 
     data: dict = {}
     if p["scenario_file"]:
@@ -388,6 +396,13 @@ def scenario_from_parameters(p: dict) -> ScenarioConfig:
                        ("static_obstacles", "num_static_obstacles")):
         if p[param] >= 0:
             data[key] = p[param]
+    try:
+        overrides = json.loads(p.get("scenario_overrides") or "{}")
+    except json.JSONDecodeError as err:
+        raise ConfigError(f"scenario_overrides: not JSON ({err.msg})") from None
+    if not isinstance(overrides, dict):
+        raise ConfigError("scenario_overrides: expected a JSON mapping")
+    merge_overrides(data, overrides)
     return ScenarioConfig.from_dict(data, base=ScenarioConfig.builtin(p["scenario"]))
 
 

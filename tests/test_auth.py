@@ -245,7 +245,7 @@ def test_forgeries_and_replays_change_nothing(tmp_path, ros_domain):
         launcher = subprocess.Popen(
             HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
                     "--scenario-file", str(scenario), "--episodes", "1", "--seed", "7",
-                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results),
+                    "--domain-id", str(ros_domain), "--no-progress", "--json", str(results),
                     "--keyring", str(ring), "--step-deadline", "30", "--hop-deadline", "10",
                     "--record", str(tmp_path / f"{name}.mcap")],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -307,7 +307,7 @@ def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
     out = subprocess.run(HRMR + [
         "launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
         "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 20)), "--episodes", "1",
-        "--domain-id", str(ros_domain), "--quiet", "--record", str(bag)],
+        "--domain-id", str(ros_domain), "--no-progress", "--record", str(bag)],
         capture_output=True, text=True, timeout=180,
         env={**os.environ, "HRMR_PROFILE_DIR": str(profiles)})
     assert out.returncode == 0, out.stdout + out.stderr

@@ -358,7 +358,7 @@ def test_termination_signal_stops_every_node_and_closes_the_bag(tmp_path, ros_do
     launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
                 "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 2000)),
-                "--episodes", "5", "--domain-id", str(ros_domain), "--quiet",
+                "--episodes", "5", "--domain-id", str(ros_domain), "--no-progress",
                 "--record", str(bag)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
     )
@@ -407,8 +407,8 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
             HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
                     "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
                     "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
-                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results),
-                    "--params", str(params), "--force-domain"],  # the watcher is there
+                    "--domain-id", str(ros_domain), "--no-progress", "--json", str(results),
+                    "--ros-params", str(params), "--force-domain"],  # the watcher is there
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             start_new_session=True,
         )
@@ -460,7 +460,7 @@ def test_launch_rejects_bad_parameters_in_one_line(tmp_path, ros_domain, args, n
     (tmp_path / "corrupt.pt").write_bytes(b"not a checkpoint\n" * 10)
     args = [{"MISSING": str(tmp_path / "missing.pt"),
              "CORRUPT": str(tmp_path / "corrupt.pt")}.get(a, a) for a in args]
-    done = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--quiet", *args],
+    done = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--no-progress", *args],
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
@@ -494,7 +494,7 @@ def test_single_process_gives_the_outcomes_of_process_mode(tmp_path, ros_domain)
         done = subprocess.run(
             HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--episodes", "3",
                     "--seed", "4", "--hop-deadline", "2.0", "--step-deadline", "10",
-                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results)]
+                    "--domain-id", str(ros_domain), "--no-progress", "--json", str(results)]
             + (["--single-process"] if mode == "single" else []),
             capture_output=True, text=True, timeout=120)
         assert done.returncode == 0, done.stdout + done.stderr
@@ -648,7 +648,7 @@ def test_params_file_checked_before_anything_starts(tmp_path, text, message):
     policy = write_policy(tmp_path / "p.pt")
     start = time.monotonic()
     out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
-                                 "--params", str(params), "--quiet"],
+                                 "--ros-params", str(params), "--no-progress"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2, out.stdout + out.stderr
     lines = out.stderr.strip().splitlines()
@@ -674,7 +674,7 @@ def test_launch_refuses_a_domain_in_use(tmp_path, ros_domain, ros_context):
     node = rclpy.create_node("another_run", context=ros_context)  # a participant on it
     try:
         out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
-                                     "--domain-id", str(ros_domain), "--quiet"],
+                                     "--domain-id", str(ros_domain), "--no-progress"],
                              capture_output=True, text=True, timeout=60)
     finally:
         node.destroy_node()
@@ -711,7 +711,7 @@ def test_comm_flood_changes_neither_memory_nor_the_episode(tmp_path, ros_domain)
         launcher = subprocess.Popen(
             HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
                     "--scenario-file", str(scenario), "--episodes", "1", "--seed", "7",
-                    "--domain-id", str(ros_domain), "--quiet", "--results", str(results),
+                    "--domain-id", str(ros_domain), "--no-progress", "--json", str(results),
                     "--step-deadline", "30", "--hop-deadline", "10"],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
         peak = 0
@@ -772,7 +772,7 @@ def test_killed_simulator_ends_the_run_and_nothing_is_left(tmp_path, ros_domain)
     launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
                 "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 2000)),
-                "--episodes", "3", "--domain-id", str(ros_domain), "--quiet",
+                "--episodes", "3", "--domain-id", str(ros_domain), "--no-progress",
                 "--record", str(tmp_path / "run.mcap")],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
@@ -803,11 +803,38 @@ def test_launch_stops_at_once_when_its_trainer_cannot_start(tmp_path, ros_domain
     params.write_text("/trainer:\n  ros__parameters:\n    steps_per_update: 0\n")
     start = time.monotonic()
     out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
-                                 "--episodes", "2", "--train", "--params", str(params),
+                                 "--episodes", "2", "--train", "--ros-params", str(params),
                                  "--train-output", str(tmp_path / "t.pt"),
-                                 "--domain-id", str(ros_domain), "--quiet"],
+                                 "--domain-id", str(ros_domain), "--no-progress"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "the trainer could not start" in out.stdout + out.stderr
     assert "steps_per_update" in out.stdout + out.stderr  # its log's last lines are shown
     assert time.monotonic() - start < 60
+
+
+def test_startup_parameters_are_read_only(tmp_path, ros_context):
+    """Setting `robot_id` at runtime returned success and changed nothing: every parameter
+    is read once at start, so a runtime set is refused, naming the parameter."""
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+    from sim_node.ros_node import SimulatorNode
+
+    model, _ = load_model(write_policy(tmp_path / "p.pt", hops=0))
+    robot = RobotNode(robot_id=0, model=model, context=ros_context)
+    sim = SimulatorNode([Parameter("robots", value=1), Parameter("obstacles", value=0)],
+                        context=ros_context)
+    try:
+        for node, name, value in ((robot, "robot_id", 3), (robot, "hop_deadline", 0.9),
+                                  (sim, "seed", 7)):
+            before = node.get_parameter(name).value
+            result, = node.set_parameters([Parameter(name, value=value)])
+            assert not result.successful and "read-only" in result.reason, result
+            assert node.get_parameter(name).value == before
+            assert node.describe_parameter(name).read_only
+        assert robot.robot_id == 0
+    finally:
+        robot.destroy_node()
+        sim.destroy_node()

@@ -58,7 +58,8 @@ def test_cli_flags_precedence(tmp_path):
     params.write_text("num_robots: 4\ndetection_range: 0.8\n")
     parser = argparse.ArgumentParser()
     add_scenario_arguments(parser)
-    args = parser.parse_args(["--scenario", "hybrid", "--params", str(params), "--robots", "5",
+    args = parser.parse_args(["--scenario", "hybrid", "--scenario-file", str(params),
+                              "--robots", "5",
                               "--set", "reward.alpha=0.1", "--set", "comm_range=2"])
     cfg = scenario_from_args(args)
     assert (cfg.scenario, cfg.num_robots, cfg.detection_range, cfg.comm_range) == (

@@ -89,17 +89,59 @@ def test_hrmr_plot_from_an_episode_record(tmp_path):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["eval", "--policy", "orca", "--params", "missing.yaml"], "--params missing.yaml: cannot"),
+    (["eval", "--policy", "orca", "--scenario-file", "missing.yaml"],
+     "--scenario-file missing.yaml: cannot"),
     (["train", "--total-steps", "0"], "--total-steps must be >= 1"),
     (["train", "--total-steps", "10", "--curriculum", "[[0,1,0],"], "--curriculum: not JSON"),
     (["train", "--total-steps", "10", "--curriculum", "[[0,-1,0]]"], "--curriculum: expected"),
     (["launch", "--robots", "-3"], "--robots must be >= 1"),
     (["launch", "--obstacles", "-2"], "--obstacles must be >= 0"),
+    (["launch", "--set", "max_steps"], "--set 'max_steps': expected KEY=VALUE"),
+    (["train", "--threads", "-1"], "--threads must be >= 0"),
+    (["train", "--total-steps", "10", "--update-chunk", "-5"], "--update-chunk must be >= 0"),
 ])
 def test_bad_flags_are_one_line_naming_the_flag(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("argv, new", [
+    (["launch", "--params", "p.yaml"], "--ros-params"),
+    (["run", "--results", "r.json"], "--json"),
+    (["launch", "--quiet"], "--no-progress"),
+    (["train", "--params", "s.yaml"], "--scenario-file"),
+    (["eval", "--policy", "orca", "--params", "s.yaml"], "--scenario-file"),
+])
+def test_old_flag_names_say_the_new_one(argv, new, capsys):
+    """Issue 14: one vocabulary; an old name is one line naming its successor, exit 2."""
+    with pytest.raises(SystemExit) as done:
+        main(argv)
+    assert done.value.code == 2
+    assert f"{argv[-2] if argv[-1].endswith(('.yaml', '.json')) else argv[-1]} is now {new}" \
+        in capsys.readouterr().err
+
+
+def test_launch_counts_and_set_come_from_the_scenario_and_the_command_line(tmp_path):
+    """`launch --scenario scalability` ran 5 robots while eval ran 12, and a scenario file's
+    `num_robots` was ignored: counts left out are the scenario's, and `--set` applies last."""
+    from hrmr_nodes.cli import build_parser
+    from hrmr_nodes.commands.launch import config_from_args
+
+    def ran(*argv):
+        args = build_parser().parse_args(["launch", "--policy", "p.pt", *argv])
+        return config_from_args(args).resolved_scenario()
+
+    assert ran("--scenario", "scalability").num_robots == 12
+    assert ran().num_robots == 3  # square_crossing's own
+    (tmp_path / "two.yaml").write_text("num_robots: 2\nmax_steps: 90\n")
+    from_file = ran("--scenario-file", str(tmp_path / "two.yaml"))
+    assert (from_file.num_robots, from_file.max_steps) == (2, 90)
+    both = ran("--scenario-file", str(tmp_path / "two.yaml"), "--robots", "4",
+               "--set", "max_steps=70", "--set", "reward.alpha=0.3")
+    assert (both.num_robots, both.max_steps, both.reward.alpha) == (4, 70, 0.3)
+    run_args = build_parser().parse_args(["run"])
+    assert run_args.robots == 5  # `make run`'s job stays 5 robots
 
 
 def test_hrmr_plot_of_one_episode_keeps_the_default_picture(tmp_path):

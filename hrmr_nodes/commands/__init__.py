@@ -16,6 +16,24 @@ class CommandError(Exception):
     """A user-facing failure: the CLI prints the message (no traceback) and exits with status 2."""
 
 
+class _Renamed(argparse.Action):
+    """An old flag name: a one-line error naming the new one (exit 2), not a silent alias,
+    so that every subcommand keeps one vocabulary (issue 14)."""
+
+    def __init__(self, option_strings, dest, new: str = "", **kwargs):
+        self.new = new
+        super().__init__(option_strings, dest, nargs="?", help=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        parser.error(f"{option_string} is now {self.new}")
+
+
+def renamed_flag(parser: argparse.ArgumentParser, old: str, new: str) -> None:
+    """Refuse `old` with "OLD is now NEW" (hidden from --help)."""
+    parser.add_argument(old, action=_Renamed, new=new, dest=f"_renamed_{old.strip('-')}",
+                        default=argparse.SUPPRESS)
+
+
 def not_implemented(issue: int):
     """Handler for a subcommand whose issue has not landed yet: says so plainly, exits non-zero."""
 

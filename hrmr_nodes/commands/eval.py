@@ -7,7 +7,7 @@ import json
 import time
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError
+from hrmr_nodes.commands import CommandError, renamed_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -49,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "spinning threads cost ~100x when another process uses the cores)",
     )
     add_scenario_arguments(parser)
+    renamed_flag(parser, "--params", "--scenario-file")
     parser.set_defaults(handler=run)
 
 

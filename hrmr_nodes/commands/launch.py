@@ -5,19 +5,23 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError
+from hrmr_nodes.commands import CommandError, renamed_flag
 
 DEFAULT_POLICY_NAMES = ("hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
 
 
-def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> None:
-    """The flags of `hrmr launch` (shared with `hrmr run`)."""
+def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,
+                         robots: int = -1) -> None:
+    """The flags of `hrmr launch` (shared with `hrmr run`, whose main job is 5 robots)."""
     parser.add_argument("--policy", type=Path, default=None,
                         help="policy checkpoint (default: the shipped one in "
                         "policies/checkpoints/)")
-    parser.add_argument("--robots", type=int, default=5, help="number of robots N (5)")
+    parser.add_argument("--robots", type=int, default=robots,
+                        help="number of robots N (default: " + (
+                            "the scenario's)" if robots < 0 else f"{robots})"))
     parser.add_argument("--obstacles", type=int, default=-1,
-                        help="moving obstacles M (default: the scenario's, M = N)")
+                        help="moving obstacles M (default: the scenario's; square_crossing "
+                        "has as many as robots)")
     parser.add_argument("--static-obstacles", type=int, default=-1,
                         help="static obstacles (default: the scenario's)")
     parser.add_argument("--scenario", default="square_crossing",
@@ -25,6 +29,10 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
                         "scalability)")
     parser.add_argument("--scenario-file", type=Path, default=None,
                         help="YAML of scenario parameters applied on top of --scenario")
+    parser.add_argument("--set", dest="scn_set", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="any scenario parameter, dotted for nested ones (e.g. "
+                        "reward.alpha=0.3); repeatable; over --scenario-file and the counts")
     parser.add_argument("--episodes", type=int, default=episodes,
                         help=f"episodes to run ({episodes})")
     parser.add_argument("--seed", type=int, default=0,
@@ -47,8 +55,9 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
     parser.add_argument("--force-domain", action="store_true",
                         help="use --domain-id even when it is in use (e.g. to join your own "
                         "viewer or probe started on it first)")
-    parser.add_argument("--params", type=Path, default=None,
-                        help="ROS 2 parameters YAML passed to every node (--params-file)")
+    parser.add_argument("--ros-params", type=Path, default=None,
+                        help="ROS 2 parameters YAML passed to every node (--params-file); the "
+                        "flags above win over it, in both process modes")
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep (default) or fixed-rate real time")
     parser.add_argument("--step-deadline", type=float, default=2.0,
@@ -57,9 +66,13 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3) -> 
                         help="seconds a robot waits for its neighbours' messages per hop")
     parser.add_argument("--stochastic", action="store_true",
                         help="sample actions instead of taking the most likely ones")
-    parser.add_argument("--results", type=Path, default=None,
+    parser.add_argument("--json", type=Path, default=None,
                         help="write metrics and episode records to this JSON file")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    for old, new in (("--params", "--ros-params (a ROS 2 parameters YAML) or --scenario-file "
+                                  "(scenario YAML)"),
+                     ("--results", "--json"), ("--quiet", "--no-progress")):
+        renamed_flag(parser, old, new)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -115,10 +128,21 @@ def config_from_args(args: argparse.Namespace):
         first_episode=args.first_episode, record=args.record,
         single_process=args.single_process, domain_id=args.domain_id,
         force_domain=args.force_domain, insecure=args.insecure, keyring=args.keyring,
-        params_file=args.params, mode=args.mode, step_deadline=args.step_deadline,
-        hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.quiet,
+        scenario_overrides=_overrides(args.scn_set),
+        params_file=args.ros_params, mode=args.mode, step_deadline=args.step_deadline,
+        hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.no_progress,
         **_train_options(args),
     )
+
+
+def _overrides(items: list[str]) -> dict:
+    """--set KEY=VALUE items as a nested mapping (checked when the scenario is built)."""
+    from sim_node.config import ConfigError, set_items_to_dict
+
+    try:
+        return set_items_to_dict(items)
+    except ConfigError as err:
+        raise CommandError(str(err)) from None
 
 
 def _train_options(args: argparse.Namespace) -> dict:
@@ -142,7 +166,9 @@ def launch_and_report(cfg, results_path: Path | None):
     for line in result.node_reports:
         print(line)
     metrics = metrics_of(result.records) if result.records else {}
-    metrics.update(scenario=cfg.scenario, robots=cfg.robots, seed=cfg.seed)
+    ran = cfg.resolved_scenario()
+    metrics.update(scenario=ran.scenario, robots=ran.num_robots, obstacles=ran.n_obstacles,
+                   seed=cfg.seed)
     mode = "one process" if cfg.single_process else "one process per node"
     print(format_table(metrics, title=f"ROS 2 run ({mode}, domain {result.domain_id}, "
                                       f"{result.wall_s:.1f} s)"))
@@ -165,5 +191,5 @@ def launch_and_report(cfg, results_path: Path | None):
 
 
 def run(args: argparse.Namespace) -> int:
-    result = launch_and_report(config_from_args(args), args.results)
+    result = launch_and_report(config_from_args(args), args.json)
     return result.exit_code

@@ -17,7 +17,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(5 robots, shipped policy) for a few seeded episodes, recorded to runs/latest.mcap; "
         "prints the metrics and draws the first episode to runs/latest.png from the bag.",
     )
-    add_launch_arguments(parser, episodes=3)
+    add_launch_arguments(parser, episodes=3, robots=5)
     parser.set_defaults(handler=run, record=None)
     parser.add_argument("--out-dir", type=Path, default=Path("runs"),
                         help="where latest.mcap, latest.json and latest.png go (runs/)")
@@ -31,11 +31,12 @@ def run(args: argparse.Namespace) -> int:
     args.record = bag
     cfg = config_from_args(args)
     print(f"policy: {cfg.policy}")
-    result = launch_and_report(cfg, args.results or args.out_dir / "latest.json")
+    result = launch_and_report(cfg, args.json or args.out_dir / "latest.json")
     episodes = episodes_from_bag(bag) if bag.is_file() else []
     if not episodes:
         raise CommandError(f"{bag} holds no recorded episode to draw")
     picture = args.out_dir / "latest.png"
-    plot_episode(episodes[0], picture, title=f"{bag.name}: {cfg.robots} robots")
+    robots = cfg.resolved_scenario().num_robots
+    plot_episode(episodes[0], picture, title=f"{bag.name}: {robots} robots")
     print(f"wrote {picture}")
     return result.exit_code

@@ -7,7 +7,7 @@ import json
 import os
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError
+from hrmr_nodes.commands import CommandError, renamed_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     from sim_node.config import add_scenario_arguments
 
     add_scenario_arguments(parser)
+    renamed_flag(parser, "--params", "--scenario-file")
     g = parser.add_argument_group("training")
     g.add_argument("--algo", choices=("meppo", "ppo2"), default="meppo")
     g.add_argument(
@@ -80,7 +81,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="also keep OUT_u<update>.pt every this many updates, to pick one afterwards on a "
         "validation seed (0 = none)",
     )
-    g.add_argument("--threads", type=int, default=0, help="torch threads (0 = machine cores)")
+    g.add_argument("--threads", type=int, default=1,
+                   help="torch threads, as in every subcommand (1: the model's small batched "
+                   "ops gain little from more; 0 = the machine's cores)")
     g.add_argument(
         "--update-chunk", type=int, default=480, metavar="ENV_STEPS",
         help="env-steps per forward/backward pass of the update, gradients accumulated over a "
@@ -131,6 +134,8 @@ def _handler(args: argparse.Namespace) -> int:
     from policies.trainer import Trainer
     from sim_node.config import ConfigError, scenario_from_args
 
+    if args.threads < 0:
+        raise CommandError(f"--threads must be >= 0, got {args.threads}")
     threads = args.threads or os.cpu_count() or 1
     torch.set_num_threads(threads)
     if args.total_steps < 1:
