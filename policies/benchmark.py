@@ -166,16 +166,20 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
 
 def chunk_comparison(args: argparse.Namespace) -> dict:
     """One update epoch at 5/5 and training size, whole minibatches (the old path) against
-    chunks of `--update-chunk`, interleaved twice from the same weights and generator: best
-    wall time, system time and page faults of each, the largest parameter difference between
-    the two results, and the iteration's overall rate (rollout + every epoch) on each path."""
-    import copy
-    import resource
+    chunks of `--update-chunk`, each in a fresh process as a training run is (the allocator's
+    state depends on what the process did before: in this one, after the larger sizes, the old
+    path's page faults vanish), from the same weights, Adam state and generator; the two
+    paths alternate twice.  Per path the best wall time, with its system time and page
+    faults; the largest parameter difference between the two results; and the iteration's
+    overall rate (this rollout + every epoch) on each path."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
 
     import torch
 
-    from policies.config import MEPPOConfig, ModelConfig, RunConfig
-    from policies.meppo import update
+    from policies.config import MEPPOConfig, ModelConfig, RunConfig, to_dict
     from policies.trainer import Trainer, collect_rollout
     from sim_node import ScenarioConfig
 
@@ -183,30 +187,32 @@ def chunk_comparison(args: argparse.Namespace) -> dict:
     run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.compare_steps, seed=0,
                         threads=args.threads)
     epochs = MEPPOConfig().epochs
-    trainer = Trainer(scenario, ModelConfig(max_observed=args.max_observed),
-                      MEPPOConfig(epochs=1), run_cfg)
+    model_cfg = ModelConfig(max_observed=args.max_observed)
+    trainer = Trainer(scenario, model_cfg, MEPPOConfig(epochs=1), run_cfg)
     env = trainer._env_for(trainer.counts_at(0))
     start = time.perf_counter()
     data = collect_rollout(env, trainer.model, env.reset(seed=1), args.compare_steps,
                            trainer._max_turn, trainer.generator, trainer.meppo_config.gamma)[0]
     rollout_s = time.perf_counter() - start
-    weights = copy.deepcopy(trainer.model.state_dict())
-    adam = copy.deepcopy(trainer.optimizer.state_dict())
-    paths = {0: [], args.update_chunk: []}
+    fields = {k: v for k, v in data.__dict__.items() if k != "obs" and v is not None}
+    paths: dict[int, list] = {0: [], args.update_chunk: []}
     params = {}
-    for _ in range(2):
-        for chunk in paths:
-            trainer.model.load_state_dict(weights)
-            trainer.optimizer.load_state_dict(adam)
-            before = resource.getrusage(resource.RUSAGE_SELF)
-            start = time.perf_counter()
-            update(trainer.model, trainer.optimizer, data, trainer.meppo_config, 0.01,
-                   torch.Generator().manual_seed(0), chunk=chunk)
-            wall = time.perf_counter() - start
-            after = resource.getrusage(resource.RUSAGE_SELF)
-            paths[chunk].append((wall, after.ru_stime - before.ru_stime,
-                                 after.ru_minflt - before.ru_minflt))
-            params[chunk] = torch.cat([p.detach().flatten() for p in trainer.model.parameters()])
+    with tempfile.TemporaryDirectory() as tmp:
+        job = Path(tmp) / "job.pt"
+        torch.save({"model_config": to_dict(model_cfg), "weights": trainer.model.state_dict(),
+                    "adam": trainer.optimizer.state_dict(), "obs": data.obs.__dict__,
+                    "rollout": fields, "threads": args.threads}, job)
+        for _ in range(2):
+            for chunk in paths:
+                out = Path(tmp) / f"params_{chunk}.pt"
+                done = subprocess.run(
+                    [sys.executable, "-m", "policies.benchmark", "--update-worker", str(job),
+                     str(chunk), str(out)], capture_output=True, text=True, timeout=3600)
+                if done.returncode != 0:
+                    raise RuntimeError(f"update worker (chunk {chunk}) failed:\n"
+                                       f"{done.stderr[-2000:]}")
+                paths[chunk].append(tuple(float(x) for x in done.stdout.split()[-3:]))
+                params[chunk] = torch.load(out, weights_only=True)
     steps = run_cfg.batch_steps
     result = {"robots": 5, "obstacles": 5, "num_envs": args.num_envs,
               "steps_per_update": args.compare_steps, "rollout_s": rollout_s, "epochs": epochs,
@@ -214,9 +220,40 @@ def chunk_comparison(args: argparse.Namespace) -> dict:
     for chunk, runs in paths.items():
         wall, sys_s, faults = min(runs)
         result["old_path" if chunk == 0 else "chunked"] = {
-            "chunk": chunk, "epoch_s": wall, "sys_s": sys_s, "page_faults": faults,
+            "chunk": chunk, "epoch_s": wall, "sys_s": sys_s, "page_faults": int(faults),
             "env_steps_per_s": steps / (rollout_s + epochs * wall)}
     return result
+
+
+def _update_worker(job_path: str, chunk: int, out_path: str) -> None:
+    """A fresh process: the saved update, twice from the same state (the second is what a
+    training run's later iterations see); prints wall s, system s and page faults of the
+    second and saves the parameters it ends with."""
+    import resource
+
+    import torch
+
+    from policies.config import MEPPOConfig, ModelConfig, from_dict
+    from policies.meppo import Rollout, update
+    from policies.model import HRMRNavi, TorchObs
+
+    job = torch.load(job_path, weights_only=True)
+    torch.set_num_threads(int(job["threads"]))
+    model = HRMRNavi(from_dict(ModelConfig, job["model_config"]))
+    optimizer = torch.optim.Adam(model.parameters())
+    rollout = Rollout(obs=TorchObs(**job["obs"]), **job["rollout"])
+    cfg = MEPPOConfig(epochs=1)
+    for _ in range(2):
+        model.load_state_dict(job["weights"])
+        optimizer.load_state_dict(job["adam"])
+        before = resource.getrusage(resource.RUSAGE_SELF)
+        start = time.perf_counter()
+        update(model, optimizer, rollout, cfg, 0.01, torch.Generator().manual_seed(0),
+               chunk=chunk)
+        wall = time.perf_counter() - start
+        after = resource.getrusage(resource.RUSAGE_SELF)
+    torch.save(torch.cat([p.detach().flatten() for p in model.parameters()]), out_path)
+    print(wall, after.ru_stime - before.ru_stime, after.ru_minflt - before.ru_minflt)
 
 
 def _print_chunk_comparison(c: dict) -> None:
@@ -227,9 +264,10 @@ def _print_chunk_comparison(c: dict) -> None:
                 f"faults)")
 
     print(f"update at training size (5/5, {c['num_envs']} envs x {c['steps_per_update']} "
-          f"steps, one epoch, best of 2): whole minibatches (old path) {path(old)}; chunks of "
-          f"{new['chunk']} {path(new)}: {old['epoch_s'] / new['epoch_s']:.2f}x; parameters "
-          f"afterwards differ by at most {c['max_param_diff']:.1e}")
+          f"steps, one epoch, fresh processes, best of 2): whole minibatches (old path) "
+          f"{path(old)}; chunks of {new['chunk']} {path(new)}: "
+          f"{old['epoch_s'] / new['epoch_s']:.2f}x; parameters afterwards differ by at most "
+          f"{c['max_param_diff']:.1e}")
     gain = new["env_steps_per_s"] / old["env_steps_per_s"]
     print(f"one training iteration at that size (rollout {c['rollout_s']:.1f} s + "
           f"{c['epochs']} epochs): {old['env_steps_per_s']:.0f} env-steps/s old path, "
@@ -297,3 +335,12 @@ def run(args: argparse.Namespace) -> dict:
             "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],
             "decision_latency_us": latency, "sizes": rows,
             "machine": machine_info()}
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) == 5 and sys.argv[1] == "--update-worker":
+        _update_worker(sys.argv[2], int(sys.argv[3]), sys.argv[4])
+    else:
+        raise SystemExit("usage: hrmr bench train (this module's main is its update worker)")
