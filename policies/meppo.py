@@ -15,12 +15,15 @@ import numpy as np
 import torch
 
 from policies.config import MEPPOConfig
+from policies.distributed import Workers
 from policies.model import HRMRNavi, TorchObs, batched_forward
+
+SINGLE = Workers()
 
 
 def augment_rewards(
     reward_ex: torch.Tensor, entropy: torch.Tensor, alpha: float, algo: str,
-    valid: torch.Tensor | None = None,
+    valid: torch.Tensor | None = None, workers: Workers = SINGLE,
 ) -> torch.Tensor:
     """Eq. 17: r = r_ex + alpha * H(pi(.|s_t)) for MEPPO; PPO2 keeps r_ex.
 
@@ -34,7 +37,8 @@ def augment_rewards(
         return reward_ex
     if valid is not None:
         w = valid.to(entropy.dtype)
-        entropy = entropy - (entropy * w).sum() / w.sum().clamp(min=1.0)
+        mean = workers.total((entropy * w).sum()) / max(workers.total(w.sum()), 1.0)
+        entropy = entropy - mean
     return reward_ex + alpha * entropy
 
 
@@ -121,13 +125,14 @@ def update_log_alpha(log_alpha: float, entropy: float, target: float, lr: float)
     return log_alpha - lr * float(np.exp(log_alpha)) * (entropy - target)
 
 
-def normalize(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Standardise `x` over its valid entries (invalid entries are left as they come out)."""
+def normalize(x: torch.Tensor, valid: torch.Tensor, workers: Workers = SINGLE) -> torch.Tensor:
+    """Standardise `x` over its valid entries (invalid entries are left as they come out),
+    over every worker's share of the minibatch."""
     w = valid.to(x.dtype)
-    count = w.sum().clamp(min=1.0)
-    mean = (x * w).sum() / count
-    var = (((x - mean) * w) ** 2).sum() / count
-    return (x - mean) / (var.sqrt() + 1e-8)
+    count = max(workers.total(w.sum()), 1.0)
+    mean = workers.total((x * w).sum()) / count
+    var = workers.total((((x - mean) * w) ** 2).sum()) / count
+    return (x - mean) / (var**0.5 + 1e-8)
 
 
 @dataclass
@@ -166,6 +171,7 @@ def update(
     alpha: float,
     generator: torch.Generator,
     chunk: int = 0,
+    workers: Workers = SINGLE,
 ) -> dict[str, float]:
     """GAE on the (augmented) rewards, then `cfg.epochs` x `cfg.minibatches` Adam steps.
 
@@ -175,10 +181,12 @@ def update(
     activations small enough for the allocator to reuse (a training minibatch's are ~60 MB
     each, beyond glibc's mmap threshold, so every one was a fresh mmap and a quarter of the
     update went to page faults; measured by `hrmr bench train --update-chunk`).
+    With `workers`, this process holds one worker's share of the rollout (every worker the
+    same number of env-steps); the update is that of the union (`policies.distributed`).
     Returns the mean of each loss part over the minibatches plus the mean reward terms.
     """
     rewards = augment_rewards(rollout.reward, rollout.entropy, alpha, cfg.algo,
-                              rollout.valid if cfg.center_entropy_bonus else None)
+                              rollout.valid if cfg.center_entropy_bonus else None, workers)
     if rollout.bootstrap is not None:
         rewards = rewards + rollout.bootstrap
     adv, ret = compute_gae(
@@ -205,8 +213,8 @@ def update(
             mb_valid = b_valid[idx]
             mb_adv = b_adv[idx]
             if cfg.normalize_advantages:
-                mb_adv = normalize(mb_adv, mb_valid)
-            mb_count = float(mb_valid.sum().clamp(min=1))
+                mb_adv = normalize(mb_adv, mb_valid, workers)
+            mb_count = max(workers.total(mb_valid.sum()), 1.0)
             optimizer.zero_grad()
             mb_parts: dict[str, float] = {}
             for c in range(0, mb_size, step):
@@ -232,14 +240,20 @@ def update(
                 (parts["loss"] * weight).backward()
                 for k, v in parts.items():
                     mb_parts[k] = mb_parts.get(k, 0.0) + weight * float(v.detach())
+            workers.sum_gradients(model.parameters())
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
-            for k in ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl"):
+            for k in _PARTS:
                 sums[k] = sums.get(k, 0.0) + mb_parts.get(k, 0.0)
             count += 1
     model.eval()
-    stats = {k: v / max(count, 1) for k, v in sums.items()}
-    w = rollout.valid.float()
-    stats["reward_ex"] = float((rollout.reward * w).sum() / w.sum().clamp(min=1.0))
-    stats["rollout_entropy"] = float((rollout.entropy * w).sum() / w.sum().clamp(min=1.0))
+    totals = workers.sum_(torch.tensor([sums.get(k, 0.0) for k in _PARTS], dtype=torch.float64))
+    stats = {k: float(v) / max(count, 1) for k, v in zip(_PARTS, totals, strict=True)}
+    w = rollout.valid.double()
+    valid_count = max(workers.total(w.sum()), 1.0)
+    stats["reward_ex"] = workers.total((rollout.reward * w).sum()) / valid_count
+    stats["rollout_entropy"] = workers.total((rollout.entropy * w).sum()) / valid_count
     return stats
+
+
+_PARTS = ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl")

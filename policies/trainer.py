@@ -22,7 +22,8 @@ import torch
 
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, to_dict
-from policies.meppo import Rollout, stack_obs, update, update_log_alpha
+from policies.distributed import Workers
+from policies.meppo import SINGLE, Rollout, stack_obs, update, update_log_alpha
 from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
 
 CSV_FIELDS = (
@@ -48,6 +49,10 @@ CSV_FIELDS = (
 )
 
 
+_RANK_SEED = 7919
+"""offset of worker k's seeds (environments, episodes, sampling) from worker 0's"""
+
+
 def make_env(scenario, num_envs: int, seed: int):
     """The batched simulator (sim_node, issue 3)."""
     from sim_node import BatchedNavEnv
@@ -71,6 +76,17 @@ class EpisodeStats:
     returns: list = field(default_factory=list)
     outcomes: list = field(default_factory=list)
 
+    def across(self, workers: Workers) -> EpisodeStats:
+        """Every worker's episodes (their counts and sums, one collective); a single
+        process's own."""
+        if workers.world == 1:
+            return self
+        totals = workers.sum_(torch.tensor(
+            [len(self.outcomes), float(np.sum(self.returns)) if self.returns else 0.0]
+            + [self.outcomes.count(o) for o in ("success", "collision", "timeout")],
+            dtype=torch.float64))
+        return _SummedStats(*(float(x) for x in totals))
+
     def summary(self) -> dict:
         n = len(self.outcomes)
 
@@ -84,6 +100,27 @@ class EpisodeStats:
             "collision_rate": rate("collision"),
             "timeout_rate": rate("timeout"),
         }
+
+
+@dataclass
+class _SummedStats:
+    """EpisodeStats of several workers, as counts."""
+
+    episodes: float
+    return_sum: float
+    success: float
+    collision: float
+    timeout: float
+
+    def summary(self) -> dict:
+        n = int(self.episodes)
+
+        def rate(count):
+            return count / n if n else math.nan
+
+        return {"episodes": n, "mean_episode_reward": self.return_sum / n if n else math.nan,
+                "success_rate": rate(self.success), "collision_rate": rate(self.collision),
+                "timeout_rate": rate(self.timeout)}
 
 
 def collect_rollout(
@@ -144,8 +181,10 @@ class Trainer:
         meppo_config: MEPPOConfig | None = None,
         run_config: RunConfig | None = None,
         env_factory=make_env,
+        workers: Workers = SINGLE,
     ):
         self.scenario = scenario
+        self.workers = workers
         self.model_config = model_config or ModelConfig()
         self.meppo_config = meppo_config or MEPPOConfig()
         self.run_config = run_config or RunConfig()
@@ -155,7 +194,13 @@ class Trainer:
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=self.meppo_config.learning_rate
         )
-        self.generator = torch.Generator().manual_seed(self.run_config.seed + 1)
+        if self.run_config.num_envs % workers.world:
+            raise ValueError(f"num_envs {self.run_config.num_envs} does not split over "
+                             f"{workers.world} workers")
+        self.generator = torch.Generator().manual_seed(
+            self.run_config.seed + 1 + _RANK_SEED * workers.rank)
+        self.worker_generators: list[torch.Tensor] = []
+        """every worker's generator state, when resumed from a multi-worker checkpoint"""
         self.update_index = 0
         self.global_step = 0
         self.log_alpha = math.log(self.meppo_config.alpha)
@@ -179,7 +224,8 @@ class Trainer:
                 "log_alpha": self.log_alpha,
                 "wall_s": self.wall_s,
             },
-            "rng": {"generator": self.generator.get_state()},
+            "rng": {"generator": self.generator.get_state(),
+                    **({"workers": self.worker_generators} if self.worker_generators else {})},
         }
 
     def save(self, path: str | Path) -> None:
@@ -187,7 +233,7 @@ class Trainer:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, env_factory=make_env, weights_only_ok=False,
-                        **overrides) -> Trainer:
+                        workers: Workers = SINGLE, **overrides) -> Trainer:
         """Rebuild a trainer exactly as it was saved; `overrides` replace run_config fields
         (e.g. total_steps, threads).  `weights_only_ok`: a shipped checkpoint (weights and
         counters, no optimiser or generator state) starts a fresh Adam and generator instead
@@ -202,13 +248,18 @@ class Trainer:
             run_cfg = from_dict(RunConfig, {**data["run_config"], **overrides})
         except (TypeError, ValueError) as exc:
             raise CheckpointError(f"{path}: bad configuration in checkpoint: {exc}") from exc
-        trainer = cls(scenario, model_cfg, meppo_cfg, run_cfg, env_factory)
+        trainer = cls(scenario, model_cfg, meppo_cfg, run_cfg, env_factory, workers)
         load_model_state(path, trainer.model, data["model"])
         trainer.fresh_optimizer = weights_only_ok and ("optimizer" not in data or "rng" not in data)
         try:
             if not trainer.fresh_optimizer:
                 trainer.optimizer.load_state_dict(data["optimizer"])
-                trainer.generator.set_state(data["rng"]["generator"])
+                states = list(data["rng"].get("workers", []))
+                if len(states) == workers.world:  # the same workers: each continues its own
+                    trainer.generator.set_state(states[workers.rank])
+                    trainer.worker_generators = states
+                elif workers.main:  # else the others start fresh streams
+                    trainer.generator.set_state(data["rng"]["generator"])
             counters = data["counters"]
             trainer.update_index = int(counters["update"])
             trainer.global_step = int(counters["global_step"])
@@ -234,7 +285,8 @@ class Trainer:
                 scenario = scenario.replace(
                     num_robots=counts[0], num_targets=None, num_obstacles=counts[1]
                 )
-            self._env = self.env_factory(scenario, self.run_config.num_envs, self.run_config.seed)
+            self._env = self.env_factory(scenario, self.run_config.num_envs // self.workers.world,
+                                         self.run_config.seed + _RANK_SEED * self.workers.rank)
             self._env_counts = counts
             self._max_turn = scenario.max_turn
         return self._env
@@ -245,7 +297,7 @@ class Trainer:
         cfg = self.meppo_config
         alpha = math.exp(self.log_alpha)
         parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator,
-                       chunk=self.run_config.update_chunk)
+                       chunk=self.run_config.update_chunk, workers=self.workers)
         if cfg.auto_alpha:
             self.log_alpha = update_log_alpha(
                 self.log_alpha, parts["rollout_entropy"], cfg.target_entropy, cfg.alpha_lr
@@ -260,10 +312,12 @@ class Trainer:
         start = time.perf_counter()
         counts = self.counts_at(self.global_step)
         env = self._env_for(counts)
-        obs = env.reset(seed=run.seed * 1_000_003 + self.update_index)
+        obs = env.reset(seed=run.seed * 1_000_003 + self.update_index
+                        + _RANK_SEED * 1_000_003 * self.workers.rank)
         rollout, stats, _ = collect_rollout(
             env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma
         )
+        stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)
         elapsed = time.perf_counter() - start
         self.wall_s += elapsed
@@ -293,6 +347,10 @@ class Trainer:
         rows: list[dict] = []
         writer = None
         csv_file = None
+        main = self.workers.main
+        if not main:  # only the main worker writes and shows anything
+            out = log_csv = None
+            progress = False
         if log_csv is not None:
             log_csv = Path(log_csv)
             log_csv.parent.mkdir(parents=True, exist_ok=True)
@@ -312,6 +370,7 @@ class Trainer:
             dynamic_ncols=True,
         )
         last_save = time.monotonic()
+        saved_at = -1
         success_ema = math.nan
         try:
             while self.global_step < run.total_steps:
@@ -334,19 +393,45 @@ class Trainer:
                     sps=f"{row['steps_per_s']:.0f}",
                     refresh=False,
                 )
-                if (out is not None and run.snapshot_every > 0
-                        and self.update_index % run.snapshot_every == 0):
+                snapshot = run.snapshot_every > 0 and self.update_index % run.snapshot_every == 0
+                due = self.workers.agree(time.monotonic() - last_save >= run.checkpoint_every_s
+                                         or self.global_step >= run.total_steps)
+                if (snapshot or due) and self.workers.world > 1:  # every worker takes part
+                    self.worker_generators = self.workers.gather_generators(self.generator)
+                if out is not None and snapshot:
                     self.save(snapshot_path(out, self.update_index))
-                if out is not None and time.monotonic() - last_save >= run.checkpoint_every_s:
+                if out is not None and due:
                     self.save(out)
                     last_save = time.monotonic()
+                    saved_at = self.update_index
         finally:
             bar.close()
             if csv_file is not None:
                 csv_file.close()
-            if out is not None:
+            if out is not None and saved_at != self.update_index:
+                self.worker_generators = []  # interrupted: the other workers restart fresh
                 self.save(out)
         return rows
+
+
+def run_worker(rank: int, world: int, port: int, start: str, threads: int) -> None:
+    """Worker `rank` of a data-parallel `hrmr train --workers`: the main worker's trainer
+    (from the checkpoint `start` it wrote), its own share of the envs, no files, no output.
+    Ctrl-C is the main worker's to handle; when it goes, this one ends."""
+    import signal
+
+    from policies.distributed import join, leave
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(threads)
+    trainer = Trainer.from_checkpoint(start, workers=Workers(rank, world))
+    workers = join(rank, world, port)
+    try:
+        trainer.run(out=None, log_csv=None, progress=False)
+    except RuntimeError:  # the main worker ended (interrupted or failed): nothing to add
+        pass
+    finally:
+        leave(workers)
 
 
 def snapshot_path(out: str | Path, update: int) -> Path:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -85,6 +86,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="torch threads, as in every subcommand (1: the model's small batched "
                    "ops gain little from more; 0 = the machine's cores)")
     g.add_argument(
+        "--workers", type=int, default=1,
+        help="data-parallel training processes on this machine, each stepping num-envs / W "
+        "environments; gradients are summed, so an update is that of one process over all "
+        "of them (use one per core, with --threads 1; also applies with --resume)",
+    )
+    g.add_argument(
         "--update-chunk", type=int, default=480, metavar="ENV_STEPS",
         help="env-steps per forward/backward pass of the update, gradients accumulated over a "
         "minibatch: speed only, the update is the same (0 = whole minibatch; also applies "
@@ -126,6 +133,42 @@ def _curriculum(text: str | None) -> list:
     return stages
 
 
+@contextlib.contextmanager
+def _other_workers(trainer, world: int, threads: int):
+    """Workers 1..W-1 in their own processes, started from this trainer's state, joined to
+    this process (worker 0) for the duration; ended whatever happens."""
+    if world == 1:
+        yield
+        return
+    import multiprocessing
+    import tempfile
+
+    from policies.distributed import free_port, join, leave
+    from policies.trainer import run_worker
+
+    port = free_port()
+    context = multiprocessing.get_context("spawn")
+    with tempfile.TemporaryDirectory() as tmp:
+        start = Path(tmp) / "start.pt"
+        trainer.save(start)
+        procs = [context.Process(target=run_worker, args=(rank, world, port, str(start), threads),
+                                 daemon=True) for rank in range(1, world)]
+        for proc in procs:
+            proc.start()
+        try:
+            workers = join(0, world, port)
+            try:
+                yield
+            finally:
+                leave(workers)
+        finally:
+            for proc in procs:
+                proc.join(timeout=30)
+                if proc.is_alive():
+                    proc.terminate()
+                    proc.join(timeout=10)
+
+
 def _handler(args: argparse.Namespace) -> int:
     import torch
 
@@ -142,6 +185,11 @@ def _handler(args: argparse.Namespace) -> int:
         raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
     if args.update_chunk < 0:
         raise CommandError(f"--update-chunk must be >= 0, got {args.update_chunk}")
+    if args.workers < 1:
+        raise CommandError(f"--workers must be >= 1, got {args.workers}")
+    from policies.distributed import Workers
+
+    workers = Workers(0, args.workers)
     if args.out is None:
         args.out = args.resume or Path("runs/policy.pt")
     log = args.log or args.out.with_suffix(".csv")
@@ -149,7 +197,7 @@ def _handler(args: argparse.Namespace) -> int:
         if args.resume is not None:
             trainer = Trainer.from_checkpoint(
                 args.resume, total_steps=args.total_steps, threads=threads,
-                update_chunk=args.update_chunk,
+                update_chunk=args.update_chunk, workers=workers,
             )
         else:
             curriculum = _curriculum(args.curriculum)
@@ -178,6 +226,7 @@ def _handler(args: argparse.Namespace) -> int:
                     snapshot_every=args.snapshot_every,
                     update_chunk=args.update_chunk,
                 ),
+                workers=workers,
             )
         if args.init_from is not None:
             if args.resume is not None:
@@ -196,14 +245,17 @@ def _handler(args: argparse.Namespace) -> int:
     except (CheckpointError, ConfigError, ValueError) as exc:
         raise CommandError(str(exc)) from exc
     sc = trainer.scenario
+    workers = f" x {args.workers} workers" if args.workers > 1 else ""
     print(
         f"training {trainer.model_config.model_name} ({trainer.meppo_config.algo}) on "
         f"{sc.scenario}: {sc.num_robots} robots, {sc.n_obstacles} obstacles, "
         f"{trainer.run_config.num_envs} envs x {trainer.run_config.steps_per_update} steps, "
-        f"{threads} threads; from step {trainer.global_step}; checkpoint {args.out}, log {log}",
+        f"{threads} threads{workers}; from step {trainer.global_step}; checkpoint {args.out}, "
+        f"log {log}",
         flush=True,
     )
-    rows = trainer.run(out=args.out, log_csv=log, progress=not args.no_progress)
+    with _other_workers(trainer, args.workers, threads):
+        rows = trainer.run(out=args.out, log_csv=log, progress=not args.no_progress)
     if rows:
         last = rows[-1]
         print(
