@@ -39,6 +39,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",
                         help="env-steps per forward/backward pass of the update, >= 1 (as "
                              "`hrmr train --update-chunk`; the old path is a whole minibatch)")
+    parser.add_argument("--compare-training", action="store_true",
+                        help="also time `hrmr train` itself at 5/5 (24 envs x 640 steps, two "
+                             "updates each, the second counts): the old path (one process, "
+                             "whole minibatches) beside today's (chunks, one worker per core); "
+                             "about 5 minutes, with the cores otherwise idle")
     parser.add_argument("--compare-steps", type=int, default=640, metavar="T",
                         help="steps per env of the old-vs-chunked update comparison at 5/5 "
                              "(640, as training; 0 = skip it)")
@@ -256,6 +261,40 @@ def _update_worker(job_path: str, chunk: int, out_path: str) -> None:
     print(wall, after.ru_stime - before.ru_stime, after.ru_minflt - before.ru_minflt)
 
 
+def training_comparison(args: argparse.Namespace) -> dict:
+    """`hrmr train` at 5/5 for two updates, old path then today's, each in its own process
+    tree: env-steps/s of each one's second update (its CSV), and their ratio."""
+    import csv
+    import os
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    workers = max(1, os.cpu_count() or 1)
+    paths = {"old path (1 process, whole minibatches)": ["--update-chunk", "0"],
+             f"chunks of {args.update_chunk}, {workers} workers":
+                 ["--update-chunk", str(args.update_chunk), "--workers", str(workers)]}
+    rates = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, flags in paths.items():
+            out = Path(tmp) / f"{len(rates)}.pt"
+            done = subprocess.run(
+                [sys.executable, "-m", "hrmr_nodes.cli", "train", "--robots", "5",
+                 "--obstacles", "5", "--intents", "--total-steps", str(2 * 24 * 640),
+                 "--threads", str(args.threads), "--no-progress", "--out", str(out), *flags],
+                capture_output=True, text=True, timeout=3600)
+            if done.returncode != 0:
+                raise RuntimeError(f"hrmr train ({name}) failed:\n{done.stderr[-2000:]}")
+            with open(out.with_suffix(".csv")) as f:
+                rates[name] = float(list(csv.DictReader(f))[-1]["steps_per_s"])
+    (old, old_rate), (new, new_rate) = rates.items()
+    print(f"hrmr train at 5/5 (24 envs x 640 steps, second update): {old} {old_rate:.0f} "
+          f"env-steps/s; {new} {new_rate:.0f}: {new_rate / old_rate:.2f}x (issue 11's goal: "
+          ">= 2x)", flush=True)
+    return {"env_steps_per_s": rates, "speedup": new_rate / old_rate, "workers": workers}
+
+
 def _print_chunk_comparison(c: dict) -> None:
     old, new = c["old_path"], c["chunked"]
 
@@ -329,7 +368,8 @@ def run(args: argparse.Namespace) -> dict:
     comparison = chunk_comparison(args) if args.compare_steps else None
     if comparison:
         _print_chunk_comparison(comparison)
-    return {"benchmark": "train", "chunk_comparison": comparison,
+    training = training_comparison(args) if args.compare_training else None
+    return {"benchmark": "train", "chunk_comparison": comparison, "training": training,
             "update_chunk": args.update_chunk, "threads": args.threads, "num_envs": args.num_envs,
             "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
             "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],
