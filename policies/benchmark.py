@@ -32,8 +32,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps-per-update", type=int, default=64,
                         help="steps T per env and iteration (64; training uses 640: the rates "
                              "are per step, a longer rollout only takes longer)")
-    parser.add_argument("--max-observed", type=int, default=0, metavar="K",
-                        help="model option: encode at most K robots and K obstacles (0: all)")
+    parser.add_argument("--max-observed", type=int, default=8, metavar="K",
+                        help="model option: encode at most K robots and K obstacles (8, the "
+                             "model's default; 0: all in range, the old path)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
     parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",
@@ -238,13 +239,13 @@ def _update_worker(job_path: str, chunk: int, out_path: str) -> None:
 
     import torch
 
-    from policies.config import MEPPOConfig, ModelConfig, from_dict
+    from policies.config import MEPPOConfig, model_config_of
     from policies.meppo import Rollout, update
     from policies.model import HRMRNavi, TorchObs
 
     job = torch.load(job_path, weights_only=True)
     torch.set_num_threads(int(job["threads"]))
-    model = HRMRNavi(from_dict(ModelConfig, job["model_config"]))
+    model = HRMRNavi(model_config_of(job["model_config"]))
     optimizer = torch.optim.Adam(model.parameters())
     rollout = Rollout(obs=TorchObs(**job["obs"]), **job["rollout"])
     cfg = MEPPOConfig(epochs=1)

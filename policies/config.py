@@ -33,10 +33,13 @@ class ModelConfig:
     """upper clamp of the Gaussian's log standard deviation (pre-squash)."""
     mask_claimed_targets: bool = True
     """the target choice never picks a target flagged as claimed (unless all are)."""
-    max_observed: int = 0
+    max_observed: int = 8
     """k: each robot encodes at most its k nearest observed robots and k nearest obstacles
     (the observation's rows are nearest first), so a decision's cost does not grow with the
-    crowd; 0 = everything within detection range."""
+    crowd; 0 = everything within detection range.  8 by measurement (docs/results.md,
+    "Bounded observation"): nothing is cut at 5 robots / 5 obstacles, 0.2% of decisions at
+    12/10 (p99: 8 robots in range), 9.6% at 20/10; a 20/10 decision then costs 3.96 MFLOP
+    instead of 5.96."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -135,6 +138,16 @@ class RunConfig:
     def batch_steps(self) -> int:
         """environment steps per update."""
         return self.num_envs * self.steps_per_update
+
+
+LEGACY_MODEL_FIELDS = {"max_observed": 0, "intents": False}
+"""what a checkpoint saved before a ModelConfig field existed was trained with (so a new
+default never changes an old policy)"""
+
+
+def model_config_of(data: dict) -> ModelConfig:
+    """A checkpoint's ModelConfig, strictly; fields it predates take their legacy values."""
+    return from_dict(ModelConfig, {**LEGACY_MODEL_FIELDS, **data})
 
 
 def to_dict(config) -> dict:

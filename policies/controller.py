@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state
-from policies.config import ModelConfig, from_dict
+from policies.config import model_config_of
 from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
 from sim_node.observation import LocalObservation
 
@@ -61,7 +61,7 @@ def load_model(path: str | Path) -> tuple[HRMRNavi, dict]:
     """The model of a checkpoint and the checkpoint dict; CheckpointError if unusable."""
     data = load_checkpoint(path)
     try:
-        config = from_dict(ModelConfig, data["model_config"])
+        config = model_config_of(data["model_config"])
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: bad model_config: {exc}") from exc
     model = HRMRNavi(config)

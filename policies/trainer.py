@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
-from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, to_dict
+from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, model_config_of, to_dict
 from policies.distributed import Workers
 from policies.meppo import SINGLE, Rollout, stack_obs, update, update_log_alpha
 from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
@@ -243,7 +243,7 @@ class Trainer:
         data = load_checkpoint(path)
         try:
             scenario = ScenarioConfig.from_dict(data["scenario"])
-            model_cfg = from_dict(ModelConfig, data["model_config"])
+            model_cfg = model_config_of(data["model_config"])
             meppo_cfg = from_dict(MEPPOConfig, data["meppo_config"])
             run_cfg = from_dict(RunConfig, {**data["run_config"], **overrides})
         except (TypeError, ValueError) as exc:

@@ -15,7 +15,7 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     done = subprocess.run(
         [sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes", "2/1", "6/3",
          "--num-envs", "2", "--steps-per-update", "4", "--latency-repeats", "5",
-         "--compare-steps", "8", "--update-chunk", "1",
+         "--compare-steps", "8", "--update-chunk", "1", "--max-observed", "0",
          "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     figures = json.loads(out.read_text())

@@ -266,3 +266,17 @@ def test_max_observed_bounds_the_rows_and_agrees_when_fewer_are_in_range():
     assert not torch.allclose(a.raw[~few_in_range], b.raw[~few_in_range])
     with pytest.raises(ValueError, match="max_observed"):
         ModelConfig(max_observed=-1)
+
+
+def test_a_new_default_never_changes_an_old_checkpoint():
+    """Checkpoints saved before `max_observed` and `intents` existed load with what they were
+    trained with (everything in range, no intent columns), not with today's defaults."""
+    from policies.config import model_config_of, to_dict
+
+    old = {k: v for k, v in to_dict(ModelConfig()).items()
+           if k not in ("max_observed", "intents")}
+    assert ModelConfig().max_observed == 8
+    assert (model_config_of(old).max_observed, model_config_of(old).intents) == (0, False)
+    assert model_config_of(to_dict(ModelConfig(max_observed=5))).max_observed == 5
+    with pytest.raises(ValueError, match="unknown"):
+        model_config_of({**old, "hiden": 3})
