@@ -118,6 +118,23 @@ def decision_latency_us(model, obs, repeats: int) -> float:
     return float(np.median(times) * 1e6)
 
 
+def _in_range(data, k: int) -> dict:
+    """Over the rollout's active robot-steps: robots and obstacles within detection range
+    (mean, p99) and the share of decisions that k leaves something out of (what k = 8, the
+    model's default, was chosen by)."""
+    import numpy as np
+
+    active = data.obs.active.numpy()
+    robots = data.obs.robots_mask.numpy().sum(-1)[active]
+    obstacles = data.obs.obstacles_mask.numpy().sum(-1)[active]
+    cut = float(np.mean((robots > k) | (obstacles > k))) if k and robots.size else 0.0
+    return {"robots_in_range_mean": float(robots.mean()) if robots.size else 0.0,
+            "robots_in_range_p99": float(np.percentile(robots, 99)) if robots.size else 0.0,
+            "obstacles_in_range_p99": (float(np.percentile(obstacles, 99))
+                                       if obstacles.size else 0.0),
+            "share_cut_at_k": cut}
+
+
 def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
     """Rollout and update of one iteration at this size, timed apart; FLOPs of both."""
     import torch
@@ -152,6 +169,7 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
     with FlopCounterMode(display=False) as counter:  # the same work again, counted
         trainer.apply_update(data, run_cfg.batch_steps)
     update_flops = int(counter.get_total_flops())
+    in_range = _in_range(data, args.max_observed)
     obs = env.reset(seed=1)
     steps = run_cfg.batch_steps
     torch.set_num_threads(args.threads)
@@ -166,6 +184,7 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
         "decision_flops": decision_flops(trainer.model, obs),
         "update_flops": update_flops,
         "update_gflops_per_s": update_flops / update_s / 1e9,
+        **in_range,
         "_model": trainer.model, "_obs": obs,
     }
 
@@ -344,7 +363,10 @@ def run(args: argparse.Namespace) -> dict:
         print(f"{robots:>6}/{obstacles:<4} {row['rollout_env_steps_per_s']:>9.0f} "
               f"{row['update_env_steps_per_s']:>9.0f} {row['env_steps_per_s']:>9.0f} "
               f"{row['robot_steps_per_s']:>9.0f} {row['decision_flops'] / 1e6:>10.2f} "
-              f"{row['update_gflops_per_s']:>8.1f} {100 * share:>7.0f}%",
+              f"{row['update_gflops_per_s']:>8.1f} {100 * share:>7.0f}%  in range: robots "
+              f"mean {row['robots_in_range_mean']:.1f} p99 {row['robots_in_range_p99']:.0f}, "
+              f"obstacles p99 {row['obstacles_in_range_p99']:.0f}; decisions cut at k = "
+              f"{args.max_observed or 'all'}: {100 * row['share_cut_at_k']:.1f}%",
               flush=True)
     peak_after = matmul_peak_gflops(args.threads)
     peak = max(peak_before, peak_after)
