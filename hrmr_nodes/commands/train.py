@@ -33,9 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--gcn-layers", type=int, default=2, help="relational GCN layers L")
     g.add_argument(
-        "--max-observed", type=int, default=0, metavar="K",
+        "--max-observed", type=int, default=8, metavar="K",
         help="encode at most the K nearest observed robots and K nearest obstacles (the "
-        "per-decision cost then does not grow with the crowd); 0 = all in range (default)",
+        "per-decision cost then does not grow with the crowd); 0 = all in range",
     )
     g.add_argument(
         "--intents", action="store_true",
