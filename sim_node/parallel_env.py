@@ -4,6 +4,9 @@ Observation per agent: a dict of the robot's rows of LocalObservation (own frame
 masks as 0/1 int8).  Action per agent: {"move": [speed, heading_change], "target": int}
 (a flat [speed, heading_change, target] sequence is accepted too).  A robot leaves `agents`
 when it arrives, collides, or the episode ends; `terminated` unless the step limit ended it.
+`state()` is the global state, in `state_space`.  `make_parallel_env(..., flat=True)` gives
+Box spaces only (flattened observation, [speed, heading_change, target] action), for
+libraries that take no Dict spaces (SB3-style, CleanRL's MAPPO).
 """
 
 from __future__ import annotations
@@ -19,14 +22,17 @@ from sim_node.env import BatchedNavEnv
 from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM
 
 
-def make_parallel_env(config: ScenarioConfig | None = None, **params) -> HrmrParallelEnv:
+def make_parallel_env(config: ScenarioConfig | None = None, flat: bool = False,
+                      **params) -> ParallelEnv:
     """`make_parallel_env(num_robots=3, scenario="hybrid", ...)`: keyword arguments are
-    ScenarioConfig parameters (strict), applied over `config` or the named scenario."""
+    ScenarioConfig parameters (strict), applied over `config` or the named scenario; `flat`:
+    Box observation and action spaces (`FlatSpaces`)."""
     if config is None:
         config = ScenarioConfig.from_dict(params)
     elif params:
         config = ScenarioConfig.from_dict(params, base=config)
-    return HrmrParallelEnv(config)
+    env = HrmrParallelEnv(config)
+    return FlatSpaces(env) if flat else env
 
 
 class HrmrParallelEnv(ParallelEnv):
@@ -54,6 +60,8 @@ class HrmrParallelEnv(ParallelEnv):
                 "comm_mask": _mask_space(N),
             }
         )
+        n_state = 5 * N + 5 * config.n_obstacles + 5 * config.num_static_obstacles
+        self.state_space = spaces.Box(-np.inf, np.inf, (n_state,), f32)
         self._act_space = spaces.Dict(
             {
                 "move": spaces.Box(
@@ -136,6 +144,65 @@ class HrmrParallelEnv(ParallelEnv):
             [ws["obstacle_pos"][0], ws["obstacle_vel"][0], ws["obstacle_radius"][0][:, None]],
             axis=1)
         return np.concatenate([robots.ravel(), obstacles.ravel()]).astype(np.float32)
+
+
+class FlatSpaces(ParallelEnv):
+    """The same env with Box spaces: each agent's observation flattened in the order of its
+    Dict space (`gymnasium.spaces.flatten`), and its action a Box [speed, heading_change,
+    target] whose last entry is rounded to the nearest target index."""
+
+    metadata = HrmrParallelEnv.metadata
+
+    def __init__(self, env: HrmrParallelEnv):
+        self.env = env
+        self.possible_agents = env.possible_agents
+        self.render_mode = None
+        self.state_space = env.state_space
+        config = env.config
+        self._dict_obs = env.observation_space(env.possible_agents[0])
+        self._obs_space = spaces.flatten_space(self._dict_obs)
+        n_targets = config.n_targets
+        self._act_space = spaces.Box(
+            np.array([0.0, -config.max_turn, 0.0], np.float32),
+            np.array([config.v_pref, config.max_turn, max(n_targets - 1, 0)], np.float32),
+            dtype=np.float32)
+
+    @property
+    def agents(self) -> list[str]:
+        return self.env.agents
+
+    @functools.cache  # noqa: B019 - one space object per agent, as required
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_space
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_space
+
+    def _flat(self, obs: dict) -> dict:
+        return {a: spaces.flatten(self._dict_obs, o).astype(np.float32) for a, o in obs.items()}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.env.reset(seed, options)
+        return self._flat(obs), infos
+
+    def step(self, actions: dict):
+        high = self._act_space.high
+        moves = {}
+        for agent, action in actions.items():
+            a = np.clip(np.asarray(action, dtype=np.float64), self._act_space.low, high)
+            moves[agent] = {"move": a[:2], "target": int(np.rint(a[2]))}
+        obs, rewards, terminated, truncated, infos = self.env.step(moves)
+        return self._flat(obs), rewards, terminated, truncated, infos
+
+    def state(self) -> np.ndarray:
+        return self.env.state()
+
+    def render(self):
+        return None
+
+    def close(self):
+        self.env.close()
 
 
 def _mask_space(size: int):

@@ -74,10 +74,53 @@ def test_pettingzoo_parallel_api_any_counts(robots, obstacles):
     (gymnasium's MultiBinary(0))."""
     from pettingzoo.test import parallel_api_test
 
-    env = make_parallel_env(num_robots=robots, num_obstacles=obstacles, max_steps=20)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        parallel_api_test(env, num_cycles=20)
+    for flat in (False, True):
+        env = make_parallel_env(num_robots=robots, num_obstacles=obstacles, max_steps=20,
+                                flat=flat)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            parallel_api_test(env, num_cycles=20)
+        env.reset(seed=1)
+        assert env.state_space.contains(env.state())
+
+
+def test_a_generic_learner_trains_on_the_flat_pettingzoo_env():
+    """Issue 14: an RL library that knows only Box spaces and the ParallelEnv API (here a
+    few lines of REINFORCE with a shared linear Gaussian policy, as CleanRL would write it)
+    can train on the env: observations, actions, rewards and episode ends line up, and a
+    step on the policy changes what it does."""
+    import torch
+
+    env = make_parallel_env(num_robots=3, max_steps=30, flat=True)
+    agent = env.possible_agents[0]
+    obs_dim = env.observation_space(agent).shape[0]
+    space = env.action_space(agent)
+    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
+    policy = torch.nn.Linear(obs_dim, 3)
+    log_std = torch.zeros(3, requires_grad=True)
+    optimizer = torch.optim.Adam([*policy.parameters(), log_std], lr=1e-2)
+    torch.manual_seed(0)
+    before = policy.weight.detach().clone()
+    for episode in range(2):
+        obs, _ = env.reset(seed=episode)
+        log_probs, rewards = [], []
+        while env.agents:
+            batch = torch.as_tensor(np.stack([obs[a] for a in env.agents]))
+            dist = torch.distributions.Normal(policy(batch), log_std.exp())
+            sample = dist.sample()
+            log_probs.append(dist.log_prob(sample).sum(-1))
+            action = low + (high - low) * torch.sigmoid(sample)
+            obs, reward, terminated, truncated, _ = env.step(
+                {a: action[i].numpy() for i, a in enumerate(env.agents)})
+            rewards.append(torch.tensor([reward[a] for a in reward], dtype=torch.float32))
+            assert set(terminated) == set(reward) == set(truncated)
+        returns = torch.cat([r.sum().expand(len(r)) for r in rewards])
+        loss = -(torch.cat(log_probs) * (returns - returns.mean())).mean()
+        assert torch.isfinite(loss)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert not torch.equal(policy.weight, before)
 
 
 def test_hrmr_plot_from_an_episode_record(tmp_path):
