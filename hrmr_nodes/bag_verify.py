@@ -10,6 +10,9 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+NOBODY = "addressed to nobody"
+"""a radio message of a robot with no neighbours in range: no tag, and no node accepts it"""
+
 
 def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
     """Per topic: how many messages verified ('ok') and how many were refused, by reason."""
@@ -23,7 +26,8 @@ def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
     classes: dict[int, type | None] = {}
     counts: dict[str, Counter] = {}
     with open(bag, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        # file order = the order received: log times are sim time, shared by a whole step
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
             if channel.id not in classes:
                 classes[channel.id] = (message_class(schema.name)
                                        if schema.name.startswith("hrmr_msgs/") else None)
@@ -35,5 +39,7 @@ def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
             if allowed is None:
                 continue
             reason = verifier.check(msg, message.data, allowed, channel.topic)
+            if reason == "not addressed here":  # (every tag is checked here): tagged for nobody
+                reason = NOBODY
             counts.setdefault(channel.topic, Counter())[reason or "ok"] += 1
     return counts

@@ -2,7 +2,10 @@
 
 It discovers topics as they appear (every `discovery_period_s`), subscribes to each in raw
 mode (CDR bytes, no decode) with a QoS compatible with its publishers, and stores the
-publishers' QoS in the channel metadata as rosbag2 does.  Run it as its own process:
+publishers' QoS in the channel metadata as rosbag2 does.  Log times are sim time, the latest
+/clock received (as `ros2 bag record --use-sim-time`; 0 before the first), so that a bag plays
+back at the simulation's pace; `--wall-clock` logs wall time instead.  Run it as its own
+process:
 
     python -m hrmr_nodes.recorder --output runs/latest.mcap [--ros-args -p ...]
 """
@@ -27,9 +30,19 @@ IGNORED_TOPICS = frozenset({"/parameter_events"})
 
 
 class RecorderNode(Node):
-    def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None):
+    def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None,
+                 sim_time: bool = True):
         super().__init__("recorder", context=context)
         self.bag = BagWriter(output)
+        self.sim_time = sim_time
+        self._clock_ns = 0
+        if sim_time:
+            from rosgraph_msgs.msg import Clock
+
+            from hrmr_msgs_py import topics
+            from hrmr_msgs_py.qos import CLOCK_QOS
+
+            self.create_subscription(Clock, topics.CLOCK, self._on_clock, CLOCK_QOS)
         self._recorded: dict[str, object] = {}
         self.create_timer(discovery_period_s, self.discover)
         self.create_timer(0.1, self.bag.flush_if_due)  # idle topics still reach the disk
@@ -56,9 +69,12 @@ class RecorderNode(Node):
             )
             self.get_logger().debug(f"recording {topic} [{types[0]}]")
 
+    def _on_clock(self, msg) -> None:
+        self._clock_ns = max(self._clock_ns, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+
     def _write(self, topic: str, cdr: bytes) -> None:
         now = time.time_ns()
-        self.bag.write(topic, cdr, now, now)
+        self.bag.write(topic, cdr, self._clock_ns if self.sim_time else now, now)
 
     def close(self) -> None:
         self.bag.close()
@@ -80,9 +96,11 @@ def main(argv: list[str] | None = None) -> int:
     args_without_ros = rclpy.utilities.remove_ros_args(argv)[1:]
     parser = argparse.ArgumentParser(prog="python -m hrmr_nodes.recorder", description=__doc__)
     parser.add_argument("--output", type=Path, required=True, help="MCAP file to write")
+    parser.add_argument("--wall-clock", action="store_true",
+                        help="log wall time instead of sim time (/clock)")
     args = parser.parse_args(args_without_ros)
     rclpy.init(args=argv)
-    node = RecorderNode(args.output)
+    node = RecorderNode(args.output, sim_time=not args.wall_clock)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     try:

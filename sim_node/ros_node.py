@@ -143,6 +143,7 @@ class SimulatorNode(Node):
         self._phase = "starting"
         self._started_at = time.monotonic()
         self._episode_index = 0
+        self._clock_offset_ns = 0  # sim time at which the current episode started
         self._expected: set[int] = set()
         self._commands: dict[int, tuple[float, float, int]] = {}
         self._outcome: dict | None = None  # reward/done of the last step, for the observations
@@ -286,7 +287,7 @@ class SimulatorNode(Node):
             final = self._frame()
             self.frames.append(final)
             episode, step = self._current_key()
-            stamp_ns = stamp_ns_from_seconds(float(final["time"]))
+            stamp_ns = self._stamp(float(final["time"]))
             self.pub_world.publish(self.auth.sign(to_msg(WorldState, world_state_data(
                 final, self.config, episode, step, stamp_ns)), LAUNCHER))
             self._publish_standard(final, stamp_ns)
@@ -303,7 +304,7 @@ class SimulatorNode(Node):
         arrival = np.nan_to_num(result.arrival_time[0], nan=-1.0)
         extra = result.extra_time[0]
         msg = to_msg(EpisodeResult, {
-            "stamp_ns": stamp_ns_from_seconds(float(self.env.t[0] * self.config.dt)),
+            "stamp_ns": self._stamp(float(self.env.t[0] * self.config.dt)),
             "episode": record["episode_id"],
             "outcome": OUTCOME_CODES[record["outcome"]],
             "steps": record["steps"],
@@ -313,6 +314,8 @@ class SimulatorNode(Node):
             "mean_reward": record["episode_reward"],
         })
         self.pub_result.publish(self.auth.sign(msg, LAUNCHER))
+        # the next episode's time 0 is one step after this one's end: /clock never goes back
+        self._clock_offset_ns += stamp_ns_from_seconds((float(self.env.t[0]) + 1) * self.config.dt)
         self.get_logger().info(
             f"episode {record['episode_id']}: {record['outcome']} after {record['steps']} steps"
         )
@@ -325,6 +328,11 @@ class SimulatorNode(Node):
             self._start_episode()
 
     # ---- publishing --------------------------------------------------------------------------
+    def _stamp(self, episode_time_s: float) -> int:
+        """The run's sim time in ns of a moment of the current episode: the episodes follow
+        each other on one monotonic timeline (/clock, every stamp), as ROS tools expect."""
+        return self._clock_offset_ns + stamp_ns_from_seconds(episode_time_s)
+
     def _frame(self) -> dict:
         world = self.env.world_state()
         return {key: np.asarray(value)[0] if np.ndim(value) else value
@@ -333,8 +341,7 @@ class SimulatorNode(Node):
     def _publish_step(self) -> None:
         frame = self._frame()
         self.frames.append(frame)
-        sim_time = float(frame["time"])
-        stamp_ns = stamp_ns_from_seconds(sim_time)
+        stamp_ns = self._stamp(float(frame["time"]))
         clock = ClockMsg()
         clock.clock.sec, clock.clock.nanosec = divmod(stamp_ns, 1_000_000_000)
         self.pub_clock.publish(clock)
@@ -365,7 +372,7 @@ class SimulatorNode(Node):
             return
         frame = frame if frame is not None else self.frames[-1]
         episode, step = self._current_key()
-        stamp_ns = stamp_ns_from_seconds(float(frame["time"]))
+        stamp_ns = self._stamp(float(frame["time"]))
         observations = observation_data(frame, self.config, episode, step, stamp_ns,
                                         self._outcome, robots=robots)
         for robot, data in observations.items():

@@ -4,6 +4,7 @@ that forgeries from inside the domain do not change."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import time
@@ -306,11 +307,12 @@ def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
     profiles = tmp_path / "profiles"  # (and each node profiles itself when asked to)
     out = subprocess.run(HRMR + [
         "launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
-        "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 20)), "--episodes", "1",
+        "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 20)), "--episodes", "2",
         "--domain-id", str(ros_domain), "--no-progress", "--record", str(bag)],
         capture_output=True, text=True, timeout=180,
         env={**os.environ, "HRMR_PROFILE_DIR": str(profiles)})
     assert out.returncode == 0, out.stdout + out.stderr
+    _assert_one_sim_timeline(bag)
     for node in ("simulator", "robot_0", "robot_1"):
         calls = pstats.Stats(str(profiles / f"{node}.prof")).stats
         assert any("spin_once" in name for (_f, _l, name) in calls), node
@@ -319,11 +321,32 @@ def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
                         capture_output=True, text=True, timeout=60)
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "every signed message verified" in ok.stdout
-    assert "/robot_0/command: ok " in ok.stdout and "/comm: ok " in ok.stdout
+    assert "/robot_0/command: ok " in ok.stdout
+    assert re.search(r"^/comm: (addressed to nobody \d+, )?ok \d+$", ok.stdout, re.M), ok.stdout
     other = create_keyring(tmp_path / "other", ["simulator", "robot_0", "robot_1"])
     bad = subprocess.run(HRMR + ["bag", "verify", str(bag), "--keyring", str(other)],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 1 and "bad tag" in bad.stdout
+
+
+def _assert_one_sim_timeline(bag) -> None:
+    """Issue 14: /clock went back to 0 at every episode and log times were wall time (a bag
+    played back 6x too fast).  Now /clock grows across episodes and log times are sim time."""
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    clocks, log_times, episodes = [], [], set()
+    with open(bag, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            log_times.append(message.log_time)
+            if channel.topic == "/clock":
+                clocks.append(decoded.clock.sec * 1_000_000_000 + decoded.clock.nanosec)
+            elif channel.topic == "/world_state":
+                episodes.add(decoded.episode)
+    assert len(episodes) == 2 and len(clocks) > 20
+    assert all(b > a for a, b in zip(clocks, clocks[1:], strict=False)), "clock went back"
+    assert max(log_times) <= clocks[-1] and max(log_times) >= clocks[len(clocks) // 2]
 
 
 def test_every_message_type_is_tagged_and_checked_as_sent(tmp_path):

@@ -53,7 +53,7 @@ def _recover(args: argparse.Namespace) -> int:
 
 def _verify(args: argparse.Namespace) -> int:
     from hrmr_msgs_py.auth import KeyringError
-    from hrmr_nodes.bag_verify import verify_bag
+    from hrmr_nodes.bag_verify import NOBODY, verify_bag
 
     if not args.bag.is_file():
         raise CommandError(f"bag: no such file {args.bag}")
@@ -65,7 +65,7 @@ def _verify(args: argparse.Namespace) -> int:
     for topic in sorted(counts):
         parts = ", ".join(f"{reason} {n}" for reason, n in sorted(counts[topic].items()))
         print(f"{topic}: {parts}")
-        refused += sum(n for reason, n in counts[topic].items() if reason != "ok")
+        refused += sum(n for reason, n in counts[topic].items() if reason not in ("ok", NOBODY))
     print("every signed message verified" if not refused and counts
           else f"{refused} message(s) refused" if refused else "no tagged message in the bag")
     return 1 if refused or not counts else 0
