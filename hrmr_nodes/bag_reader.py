@@ -37,7 +37,9 @@ def iter_messages(
             )
         return channel.topic, message.log_time, decoders[message.channel_id](message.data)
 
-    with Path(path).open("rb") as stream:
+    from hrmr_nodes.bag_writer import bag_file
+
+    with bag_file(path).open("rb") as stream:
         records = StreamReader(stream, skip_magic=False).records
         while True:
             try:

@@ -25,7 +25,9 @@ def verify_bag(bag: Path, keyring: Path) -> dict[str, Counter]:
     verifier = Verifier(Keyring.load(keyring), run_id=None)  # the bag's run, checked by tag
     classes: dict[int, type | None] = {}
     counts: dict[str, Counter] = {}
-    with open(bag, "rb") as f:
+    from hrmr_nodes.bag_writer import bag_file
+
+    with open(bag_file(bag), "rb") as f:
         # file order = the order received: log times are sim time, shared by a whole step
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
             if channel.id not in classes:

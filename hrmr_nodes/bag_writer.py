@@ -19,10 +19,30 @@ from hrmr_msgs_py.schemas import schema_text
 LIBRARY = "hrmr-navi recorder"
 
 
-class BagWriter:
-    """Write CDR messages of named ROS types to one MCAP file."""
+def bag_file(path: Path) -> Path:
+    """The MCAP file of a recording: `path` itself, or the file a rosbag2 folder's
+    `metadata.yaml` names (else its only `.mcap`)."""
+    path = Path(path)
+    if not path.is_dir():
+        return path
+    import yaml
 
-    def __init__(self, path: Path, flush_every_s: float = 0.25, chunk_size: int = 256 * 1024):
+    try:
+        info = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+        return path / Path(info["relative_file_paths"][0]).name
+    except (OSError, KeyError, IndexError, TypeError, yaml.YAMLError):
+        files = sorted(path.glob("*.mcap"))
+        return files[0] if len(files) == 1 else path / "metadata.yaml"
+
+
+class BagWriter:
+    """Write CDR messages of named ROS types to one MCAP file; with `folder`, that file is
+    inside a rosbag2 folder whose `metadata.yaml` is written when the bag closes (what
+    `ros2 bag info/play` and rosbags' reader expect)."""
+
+    def __init__(self, path: Path, flush_every_s: float = 0.25, chunk_size: int = 256 * 1024,
+                 folder: Path | None = None):
+        self.folder = None if folder is None else Path(folder)
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream: BinaryIO = self.path.open("wb")
@@ -31,6 +51,8 @@ class BagWriter:
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._sequence: dict[str, int] = {}
+        self._topics: dict[str, tuple[str, str]] = {}  # topic -> (type, offered QoS YAML)
+        self._times: list[int] = []  # first and last log time
         self._flush_every_s = flush_every_s
         self._last_flush = time.monotonic()
         self.messages_written = 0
@@ -50,6 +72,7 @@ class BagWriter:
             metadata=metadata,
         )
         self._sequence[topic] = 0
+        self._topics[topic] = (type_name, qos_yaml)
 
     def has_channel(self, topic: str) -> bool:
         return topic in self._channels
@@ -65,6 +88,9 @@ class BagWriter:
         )
         self._sequence[topic] += 1
         self.messages_written += 1
+        if not self._times:
+            self._times = [log_time_ns, log_time_ns]
+        self._times = [min(self._times[0], log_time_ns), max(self._times[1], log_time_ns)]
         self.flush_if_due()
 
     def flush_if_due(self) -> None:
@@ -81,3 +107,31 @@ class BagWriter:
         self._closed = True
         self._writer.finish()
         self._stream.close()
+        if self.folder is not None:
+            self._write_metadata()
+
+    def _write_metadata(self) -> None:
+        """rosbag2's `metadata.yaml` (version 8: QoS as a YAML string, as in the channels),
+        written atomically."""
+        import yaml
+
+        start, end = self._times or [0, 0]
+        span = {"starting_time": {"nanoseconds_since_epoch": start},
+                "duration": {"nanoseconds": end - start}}
+        info = {
+            "version": 8, "storage_identifier": "mcap", **span,
+            "message_count": self.messages_written,
+            "topics_with_message_count": [
+                {"topic_metadata": {"name": topic, "type": kind, "serialization_format": "cdr",
+                                    "offered_qos_profiles": qos, "type_description_hash": ""},
+                 "message_count": self._sequence[topic]}
+                for topic, (kind, qos) in self._topics.items()],
+            "compression_format": "", "compression_mode": "",
+            "relative_file_paths": [self.path.name],
+            "files": [{"path": self.path.name, **span, "message_count": self.messages_written}],
+            "custom_data": {}, "ros_distro": "jazzy",
+        }
+        target = self.folder / "metadata.yaml"
+        tmp = target.with_name(target.name + ".tmp")
+        tmp.write_text(yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False))
+        tmp.replace(target)

@@ -7,7 +7,7 @@ publishers' QoS in the channel metadata as rosbag2 does.  Log times are sim time
 back at the simulation's pace; `--wall-clock` logs wall time instead.  Run it as its own
 process:
 
-    python -m hrmr_nodes.recorder --output runs/latest.mcap [--ros-args -p ...]
+    python -m hrmr_nodes.recorder --output runs/latest [--ros-args -p ...]
 """
 
 from __future__ import annotations
@@ -33,7 +33,12 @@ class RecorderNode(Node):
     def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None,
                  sim_time: bool = True):
         super().__init__("recorder", context=context)
-        self.bag = BagWriter(output)
+        output = Path(output)
+        if output.suffix == ".mcap":  # a bare MCAP file
+            self.bag = BagWriter(output)
+        else:  # a rosbag2 folder: OUTPUT/OUTPUT_0.mcap + metadata.yaml
+            output.mkdir(parents=True, exist_ok=True)
+            self.bag = BagWriter(output / f"{output.name}_0.mcap", folder=output)
         self.sim_time = sim_time
         self._clock_ns = 0
         if sim_time:
@@ -95,7 +100,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     args_without_ros = rclpy.utilities.remove_ros_args(argv)[1:]
     parser = argparse.ArgumentParser(prog="python -m hrmr_nodes.recorder", description=__doc__)
-    parser.add_argument("--output", type=Path, required=True, help="MCAP file to write")
+    parser.add_argument("--output", type=Path, required=True,
+                        help="rosbag2 folder to write (metadata.yaml + MCAP), or a bare FILE.mcap")
     parser.add_argument("--wall-clock", action="store_true",
                         help="log wall time instead of sim time (/clock)")
     args = parser.parse_args(args_without_ros)

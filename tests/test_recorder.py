@@ -55,10 +55,13 @@ def _start_recorder(path: Path) -> subprocess.Popen:
 
 
 def test_recorder_writes_decodable_bag(tmp_path: Path, ros_domain: int) -> None:
+    """A rosbag2 folder (issue 14): metadata.yaml that rosbags' rosbag2 reader (the format's
+    independent implementation) opens, and the MCAP inside it."""
     import rclpy
 
-    path = tmp_path / "run.mcap"
-    recorder = _start_recorder(path)
+    folder = tmp_path / "run"
+    recorder = _start_recorder(folder)
+    path = folder / "run_0.mcap"
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=ros_domain)
     try:
@@ -87,6 +90,16 @@ def test_recorder_writes_decodable_bag(tmp_path: Path, ros_domain: int) -> None:
     with AnyReader([path]) as bag:
         topics = {c.topic for c in bag.connections}
         assert "/robot_0/observation" in topics
+    from rosbags.rosbag2 import Reader
+
+    with Reader(folder) as bag:
+        counts = {c.topic: c.msgcount for c in bag.connections}
+        assert counts["/robot_0/observation"] == len(sent) == sum(
+            1 for c, _, _ in bag.messages() if c.topic == "/robot_0/observation")
+        assert bag.message_count == summary.statistics.message_count
+    from hrmr_nodes.bag_reader import iter_messages  # our own readers take the folder too
+
+    assert sum(1 for t, _, _ in iter_messages(folder) if t == "/robot_0/observation") == len(sent)
 
 
 def _killed_recording(tmp_path: Path, ros_domain: int) -> Path:

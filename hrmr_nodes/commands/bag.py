@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "before it to OUT, with summary, index and footer, so `mcap`, rosbags and Foxglove "
         "read it (like `ros2 bag reindex`).",
     )
-    recover.add_argument("input", type=Path, help="the damaged .mcap")
+    recover.add_argument("input", type=Path, help="the damaged .mcap (or its rosbag2 folder)")
     recover.add_argument("output", type=Path, help="the complete .mcap to write")
     recover.set_defaults(handler=_recover)
     verify = tools.add_parser(
@@ -31,7 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "Needs the keyring's master.key. Prints the counts per topic; exit 1 if anything is "
         "refused.",
     )
-    verify.add_argument("bag", type=Path, help="the recorded .mcap")
+    verify.add_argument("bag", type=Path, help="the recording: rosbag2 folder or .mcap")
     verify.add_argument("--keyring", type=Path, required=True,
                         help="the run's keyring folder (RUN_logs/keyring by default)")
     verify.set_defaults(handler=_verify)
@@ -39,11 +39,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def _recover(args: argparse.Namespace) -> int:
     from hrmr_nodes.bag_recover import recover_bag
+    from hrmr_nodes.bag_writer import bag_file
 
-    if not args.input.is_file():
-        raise CommandError(f"input: no such file {args.input}")
+    source = bag_file(args.input)
+    if not source.is_file():
+        raise CommandError(f"input: no such file {source}")
     try:
-        report = recover_bag(args.input, args.output)
+        report = recover_bag(source, args.output)
     except (OSError, ValueError) as err:
         raise CommandError(str(err)) from err
     print(f"wrote {args.output}: {report.messages} messages on {report.channels} channels "
@@ -54,9 +56,10 @@ def _recover(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace) -> int:
     from hrmr_msgs_py.auth import KeyringError
     from hrmr_nodes.bag_verify import NOBODY, verify_bag
+    from hrmr_nodes.bag_writer import bag_file
 
-    if not args.bag.is_file():
-        raise CommandError(f"bag: no such file {args.bag}")
+    if not bag_file(args.bag).is_file():
+        raise CommandError(f"bag: no such file {bag_file(args.bag)}")
     try:
         counts = verify_bag(args.bag, args.keyring)
     except KeyringError as err:

@@ -38,7 +38,9 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,
     parser.add_argument("--seed", type=int, default=0,
                         help="evaluation seed: episode k is episode k of `hrmr eval --seed`")
     parser.add_argument("--first-episode", type=int, default=0, help="first episode id (0)")
-    parser.add_argument("--record", type=Path, default=None, help="record everything to MCAP")
+    parser.add_argument("--record", type=Path, default=None,
+                        help="record everything: a rosbag2 folder (metadata.yaml + MCAP), or "
+                        "a bare FILE.mcap")
     parser.add_argument("--single-process", action="store_true",
                         help="all nodes in this process on one executor")
     parser.add_argument("--domain-id", type=int, default=None,

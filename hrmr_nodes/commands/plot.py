@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _records(path: Path) -> list[dict]:
-    if path.suffix == ".mcap":
+    if path.suffix == ".mcap" or path.is_dir():  # a bag: MCAP file or rosbag2 folder
         from hrmr_nodes.bag_episodes import episodes_from_bag
 
         try:
