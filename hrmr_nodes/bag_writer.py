@@ -116,10 +116,12 @@ class BagWriter:
         import yaml
 
         start, end = self._times or [0, 0]
-        span = {"starting_time": {"nanoseconds_since_epoch": start},
-                "duration": {"nanoseconds": end - start}}
+        def span() -> dict:  # a fresh dict each time: no YAML anchors in the file
+            return {"starting_time": {"nanoseconds_since_epoch": start},
+                    "duration": {"nanoseconds": end - start}}
+
         info = {
-            "version": 8, "storage_identifier": "mcap", **span,
+            "version": 8, "storage_identifier": "mcap", **span(),
             "message_count": self.messages_written,
             "topics_with_message_count": [
                 {"topic_metadata": {"name": topic, "type": kind, "serialization_format": "cdr",
@@ -128,7 +130,7 @@ class BagWriter:
                 for topic, (kind, qos) in self._topics.items()],
             "compression_format": "", "compression_mode": "",
             "relative_file_paths": [self.path.name],
-            "files": [{"path": self.path.name, **span, "message_count": self.messages_written}],
+            "files": [{"path": self.path.name, **span(), "message_count": self.messages_written}],
             "custom_data": {}, "ros_distro": "jazzy",
         }
         target = self.folder / "metadata.yaml"
