@@ -1,7 +1,8 @@
 """Trajectory pictures in the paper's Fig. 8 style, from an episode record.
 
-Robots are circles with time labels every few seconds, one colour per robot; moving obstacles
-are squares (grey, fading in time); static obstacles filled grey circles; targets stars.
+Robots are circles with time labels (seconds) every few seconds, one colour per robot; moving
+obstacles are squares (grey, fading in time); static obstacles filled grey circles; targets
+stars; a robot that collided ends in a red cross.
 """
 
 from __future__ import annotations
@@ -53,7 +54,15 @@ def plot_episode(record: dict, path: str | Path, title: str = "", label_every_s:
                 label=f"robot {i}")
         ax.add_patch(Circle(rpos[-1, i], r, color=colours(i % 10), alpha=0.9, zorder=4))
     for j in range(M):
-        ax.plot(opos[:, j, 0], opos[:, j, 1], color="0.5", lw=0.6, ls="--", zorder=1)
+        ax.plot(opos[:, j, 0], opos[:, j, 1], color="0.5", lw=0.6, ls="--", zorder=1,
+                label="moving obstacles" if j == 0 else None)
+    if opos.shape[1] > M:
+        ax.scatter([], [], s=60, c="0.55", label="static obstacles")
+    collided = np.asarray(traj.get("collided", [False] * N), dtype=bool)
+    if collided.any():
+        ends = rpos[-1, collided]
+        ax.scatter(ends[:, 0], ends[:, 1], marker="x", s=120, c="red", linewidths=2.5,
+                   zorder=7, label="collision")
     ax.scatter(targets[:, 0], targets[:, 1], marker="*", s=220, c="gold", edgecolors="k",
                zorder=6, label="targets")
     ax.set_xlim(-half, half)
@@ -63,8 +72,9 @@ def plot_episode(record: dict, path: str | Path, title: str = "", label_every_s:
     ax.set_ylabel("y (m)")
     outcome = record.get("outcome", "")
     ax.set_title(" ".join(x for x in [title, f"episode {record.get('episode_id', '')}",
-                                       outcome] if x))
-    ax.legend(loc="upper right", fontsize=7)
+                                       outcome] if x), fontsize=10, wrap=True)
+    ax.legend(loc="upper right", fontsize=7, title="labels: time [s]", title_fontsize=7,
+              framealpha=0.8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
