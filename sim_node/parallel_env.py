@@ -35,7 +35,22 @@ def make_parallel_env(config: ScenarioConfig | None = None, flat: bool = False,
     return FlatSpaces(env) if flat else env
 
 
-class HrmrParallelEnv(ParallelEnv):
+class _SharedSpaces(ParallelEnv):
+    """Every agent has the same observation and action space: one object each."""
+
+    _obs_space: spaces.Space
+    _act_space: spaces.Space
+
+    @functools.cache  # noqa: B019 - one space object per agent, as required
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_space
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_space
+
+
+class HrmrParallelEnv(_SharedSpaces):
     metadata = {"name": "hrmr_navi_v0", "render_modes": []}
 
     def __init__(self, config: ScenarioConfig, seed: int = 0):
@@ -72,14 +87,6 @@ class HrmrParallelEnv(ParallelEnv):
                 "target": spaces.Discrete(T),
             }
         )
-
-    @functools.cache  # noqa: B019 - one space object per agent, as required
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self._obs_space
-
-    @functools.cache  # noqa: B019
-    def action_space(self, agent: str) -> spaces.Space:
-        return self._act_space
 
     def _agent_obs(self, agent: str) -> dict:
         i, o = self._index[agent], self._obs
@@ -146,7 +153,7 @@ class HrmrParallelEnv(ParallelEnv):
         return np.concatenate([robots.ravel(), obstacles.ravel()]).astype(np.float32)
 
 
-class FlatSpaces(ParallelEnv):
+class FlatSpaces(_SharedSpaces):
     """The same env with Box spaces: each agent's observation flattened in the order of its
     Dict space (`gymnasium.spaces.flatten`), and its action a Box [speed, heading_change,
     target] whose last entry is rounded to the nearest target index."""
@@ -170,14 +177,6 @@ class FlatSpaces(ParallelEnv):
     @property
     def agents(self) -> list[str]:
         return self.env.agents
-
-    @functools.cache  # noqa: B019 - one space object per agent, as required
-    def observation_space(self, agent: str) -> spaces.Space:
-        return self._obs_space
-
-    @functools.cache  # noqa: B019
-    def action_space(self, agent: str) -> spaces.Space:
-        return self._act_space
 
     def _flat(self, obs: dict) -> dict:
         return {a: spaces.flatten(self._dict_obs, o).astype(np.float32) for a, o in obs.items()}
