@@ -113,6 +113,22 @@ class LaunchConfig:
 
         return scenario_from_parameters(self.simulator_parameters())
 
+    def launcher_sets(self) -> dict[str, set[str]]:
+        """Per node, the parameters this launch passes itself (a parameters file may set
+        only the others)."""
+        return {"simulator": set(self.simulator_parameters()),
+                "robot_0/robot": set(self.robot_parameters(0, 0.0)),
+                "trainer": set(self.trainer_parameters(1))}
+
+    def file_values(self, node: str) -> dict:
+        """What `--ros-params` sets for `node` (single-process mode applies it as
+        overrides; processes get the file itself)."""
+        if self.params_file is None:
+            return {}
+        from hrmr_nodes.params_file import values_for
+
+        return values_for(self.params_file, node)
+
     def keyring_param(self) -> str:
         return "" if self.insecure or self.keyring is None else str(self.keyring)
 
@@ -294,7 +310,7 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
     if cfg.params_file is not None:  # before anything starts: one line, not a node's traceback
         from hrmr_nodes.params_file import validate_params_file
 
-        validate_params_file(cfg.params_file)
+        validate_params_file(cfg.params_file, cfg.launcher_sets())
     from policies.checkpoint import CheckpointError
     from policies.controller import load_model
 
@@ -564,17 +580,18 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
             recorder = RecorderNode(cfg.record, context=context)
             nodes.append(recorder)
         sim = SimulatorNode(
-            [Parameter(k, value=v) for k, v in cfg.simulator_parameters().items()],
+            [Parameter(k, value=v) for k, v in {**cfg.file_values("simulator"),
+                                                **cfg.simulator_parameters()}.items()],
             context=context,
         )
         if cfg.train:
             from hrmr_nodes.trainer_node import TrainerNode
 
-            nodes.append(TrainerNode([Parameter(k, value=v) for k, v in
-                                      cfg.trainer_parameters(sim.config.num_robots).items()],
-                                     context=context))
+            nodes.append(TrainerNode([Parameter(k, value=v) for k, v in {
+                **cfg.file_values("trainer"),
+                **cfg.trainer_parameters(sim.config.num_robots)}.items()], context=context))
         for i in range(sim.config.num_robots):
-            params = cfg.robot_parameters(i, comm_range)
+            params = {**cfg.file_values(f"robot_{i}/robot"), **cfg.robot_parameters(i, comm_range)}
             params.pop("robot_id")
             nodes.append(RobotNode(
                 robot_id=i, model=model, context=context,

@@ -59,19 +59,49 @@ def _fits(default: object, value: object) -> bool:
     return type(value) is type(default)
 
 
-def validate_params_file(path: Path) -> None:
-    """Raise ParamsFileError for the first problem of `path`; return None if it is sound."""
+LAUNCH_FLAGS = ("scenario", "scenario_file", "robots", "obstacles", "static_obstacles", "seed",
+                "first_episode", "episodes", "mode", "step_deadline", "hop_deadline")
+"""node parameters that are `hrmr launch` flags (`--` + the name, dashed)"""
+
+
+def _load(path: Path) -> dict:
     import yaml
 
-    path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        return yaml.safe_load(Path(path).read_text())
     except OSError as err:
         raise ParamsFileError(f"--ros-params {path}: cannot read it ({err.strerror})") from None
     except yaml.YAMLError as err:
         where = getattr(err, "problem_mark", None)
         line = f" at line {where.line + 1}" if where is not None else ""
         raise ParamsFileError(f"--ros-params {path}: not valid YAML{line}") from None
+
+
+def values_for(path: Path, node: str) -> dict[str, object]:
+    """What a (validated) parameters file sets for the node `node` (`simulator`,
+    `robot_3/robot`, `trainer`), its matching sections applied in file order, as rcl does."""
+    values: dict[str, object] = {}
+    for key, section in _load(path).items():
+        if _pattern(str(key)).match(node):
+            values.update(_flatten(section["ros__parameters"]))
+    kind = "robot_0/robot" if node.endswith("/robot") else node
+    declared = _node_parameters().get(kind, {})
+    for name, value in values.items():  # rcl reads `1` as an integer; the node declares 1.0
+        if name in declared and isinstance(declared[name][0], float) and isinstance(value, int):
+            values[name] = float(value)
+    return values
+
+
+def validate_params_file(path: Path, launcher_sets: dict[str, set[str]] | None = None) -> None:
+    """Raise ParamsFileError for the first problem of `path`; return None if it is sound.
+
+    `launcher_sets`: per node, the parameters the launcher passes itself (flags and their
+    defaults, and its own wiring).  A file may not set those: one rule in both process modes,
+    the command line over the file, and the run summary shows what ran."""
+    launcher_sets = launcher_sets or {}
+
+    path = Path(path)
+    data = _load(path)
     if not isinstance(data, dict) or not data:
         raise ParamsFileError(f"--ros-params {path}: expected a mapping of node names to "
                               "`ros__parameters`")
@@ -95,6 +125,12 @@ def validate_params_file(path: Path) -> None:
                 raise ParamsFileError(
                     f"{where}: unknown parameter {name!r} for {', '.join(matched)}")
             for node, (default, _) in known.items():
+                if name in launcher_sets.get(node, ()):
+                    how = (f"its flag --{name.replace('_', '-')}" if name in LAUNCH_FLAGS
+                           else "the launcher itself")
+                    raise ParamsFileError(
+                        f"{where}: parameter {name!r} of {node} is set by {how}, which wins; "
+                        "leave it out of the file")
                 if not _fits(default, value):
                     raise ParamsFileError(
                         f"{where}: parameter {name!r} of {node} expects {_type_name(default)}, "

@@ -635,11 +635,15 @@ def test_early_message_flood_keeps_the_inbox_bounded(tmp_path, ros_context):
     ("/simulator: [unclosed\n", "not valid YAML"),
     ("/simulator:\n  ros__parameters:\n    step_dedline: 0.3\n",
      "unknown parameter 'step_dedline'"),
-    ("/simulator:\n  ros__parameters:\n    episodes: many\n",
-     "parameter 'episodes' of simulator expects integer, got 'many'"),
-    ("/**:\n  ros__parameters:\n    hop_deadline: true\n",
-     "parameter 'hop_deadline' of robot_0/robot expects double, got True"),
+    ("/simulator:\n  ros__parameters:\n    startup_timeout: soon\n",
+     "parameter 'startup_timeout' of simulator expects double, got 'soon'"),
+    ("/**:\n  ros__parameters:\n    future_steps_kept: true\n",
+     "parameter 'future_steps_kept' of robot_0/robot expects integer, got True"),
     ("/planner:\n  ros__parameters:\n    x: 1\n", "matches none of the run's nodes"),
+    ("/simulator:\n  ros__parameters:\n    seed: 7\n",
+     "parameter 'seed' of simulator is set by its flag --seed, which wins"),
+    ("/**:\n  ros__parameters:\n    keyring: /tmp/k\n",
+     "parameter 'keyring' of simulator is set by the launcher itself"),
 ])
 def test_params_file_checked_before_anything_starts(tmp_path, text, message):
     params = tmp_path / "params.yaml"
@@ -655,6 +659,27 @@ def test_params_file_checked_before_anything_starts(tmp_path, text, message):
     assert len(lines) == 1 and message in lines[0] and str(params) in lines[0], out.stderr
     assert "Traceback" not in out.stderr
     assert time.monotonic() - start < 30  # refused before any node was started
+
+
+@pytest.mark.slow
+def test_params_file_applies_in_one_process_too(tmp_path, ros_domain):
+    """With --single-process the file was ignored; now that mode passes each node what the
+    file sets for it (matched as rcl matches node names, integers for doubles converted as rcl
+    does), and the run starts with them."""
+    params = tmp_path / "params.yaml"
+    params.write_text("/**/robot:\n  ros__parameters:\n    future_steps_kept: 3\n"
+                      "/simulator:\n  ros__parameters:\n    startup_timeout: 45\n")
+    from hrmr_nodes.launcher import LaunchConfig
+
+    cfg = LaunchConfig(policy=write_policy(tmp_path / "p.pt"), params_file=params)
+    assert cfg.file_values("robot_1/robot") == {"future_steps_kept": 3}
+    assert cfg.file_values("simulator") == {"startup_timeout": 45.0}  # declared a double
+    out = subprocess.run(HRMR + ["launch", "--policy", str(cfg.policy), "--robots", "2",
+                                 "--obstacles", "1", "--episodes", "1", "--single-process",
+                                 "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 8)),
+                                 "--ros-params", str(params), "--domain-id", str(ros_domain),
+                                 "--no-progress"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
 
 
 def test_sound_params_file_passes_the_check(tmp_path):
@@ -800,7 +825,7 @@ def test_killed_simulator_ends_the_run_and_nothing_is_left(tmp_path, ros_domain)
 def test_launch_stops_at_once_when_its_trainer_cannot_start(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt")
     params = tmp_path / "params.yaml"  # well-typed, so only the trainer itself refuses it
-    params.write_text("/trainer:\n  ros__parameters:\n    steps_per_update: 0\n")
+    params.write_text("/trainer:\n  ros__parameters:\n    keep_versions: 0\n")
     start = time.monotonic()
     out = subprocess.run(HRMR + ["launch", "--policy", str(policy), "--robots", "2",
                                  "--episodes", "2", "--train", "--ros-params", str(params),
@@ -809,7 +834,7 @@ def test_launch_stops_at_once_when_its_trainer_cannot_start(tmp_path, ros_domain
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "the trainer could not start" in out.stdout + out.stderr
-    assert "steps_per_update" in out.stdout + out.stderr  # its log's last lines are shown
+    assert "keep_versions" in out.stdout + out.stderr  # its log's last lines are shown
     assert time.monotonic() - start < 60
 
 
