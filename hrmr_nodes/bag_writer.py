@@ -41,8 +41,9 @@ class BagWriter:
     `ros2 bag info/play` and rosbags' reader expect)."""
 
     def __init__(self, path: Path, flush_every_s: float = 0.25, chunk_size: int = 256 * 1024,
-                 folder: Path | None = None):
+                 folder: Path | None = None, custom_data: dict[str, str] | None = None):
         self.folder = None if folder is None else Path(folder)
+        self.custom_data = dict(custom_data or {})
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._stream: BinaryIO = self.path.open("wb")
@@ -131,7 +132,7 @@ class BagWriter:
             "compression_format": "", "compression_mode": "",
             "relative_file_paths": [self.path.name],
             "files": [{"path": self.path.name, **span(), "message_count": self.messages_written}],
-            "custom_data": {}, "ros_distro": "jazzy",
+            "custom_data": self.custom_data, "ros_distro": "jazzy",
         }
         target = self.folder / "metadata.yaml"
         tmp = target.with_name(target.name + ".tmp")

@@ -113,6 +113,18 @@ class LaunchConfig:
 
         return scenario_from_parameters(self.simulator_parameters())
 
+    def recording_description(self) -> dict[str, str]:
+        """What a rosbag2 folder's metadata says about the run (its `custom_data`)."""
+        import hashlib
+
+        scenario = self.resolved_scenario()
+        return {"scenario": scenario.scenario, "robots": str(scenario.num_robots),
+                "obstacles": str(scenario.n_obstacles), "seed": str(self.seed),
+                "first_episode": str(self.first_episode), "episodes": str(self.episodes),
+                "policy": Path(self.policy).name,
+                "policy_sha256": hashlib.sha256(Path(self.policy).read_bytes()).hexdigest(),
+                "secure": str(not self.insecure).lower()}
+
     def launcher_sets(self) -> dict[str, set[str]]:
         """Per node, the parameters this launch passes itself (a parameters file may set
         only the others)."""
@@ -356,7 +368,8 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     go = Path(handshake.name) / "start"
     try:
         if cfg.record is not None:
-            start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record)])
+            start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record),
+                               "--describe", json.dumps(cfg.recording_description())])
         if cfg.train and not _start_trainer_process(cfg, n, start, children, listener, result):
             tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / "trainer.log"))
             listener.bar.write(f"launcher: the trainer could not start; stopping. Last lines "
@@ -577,7 +590,8 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
     try:
         recorder = None
         if cfg.record is not None:
-            recorder = RecorderNode(cfg.record, context=context)
+            recorder = RecorderNode(cfg.record, context=context,
+                                    description=cfg.recording_description())
             nodes.append(recorder)
         sim = SimulatorNode(
             [Parameter(k, value=v) for k, v in {**cfg.file_values("simulator"),

@@ -31,14 +31,15 @@ IGNORED_TOPICS = frozenset({"/parameter_events"})
 
 class RecorderNode(Node):
     def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None,
-                 sim_time: bool = True):
+                 sim_time: bool = True, description: dict[str, str] | None = None):
         super().__init__("recorder", context=context)
         output = Path(output)
         if output.suffix == ".mcap":  # a bare MCAP file
             self.bag = BagWriter(output)
         else:  # a rosbag2 folder: OUTPUT/OUTPUT_0.mcap + metadata.yaml
             output.mkdir(parents=True, exist_ok=True)
-            self.bag = BagWriter(output / f"{output.name}_0.mcap", folder=output)
+            self.bag = BagWriter(output / f"{output.name}_0.mcap", folder=output,
+                                 custom_data=description)
         self.sim_time = sim_time
         self._clock_ns = 0
         if sim_time:
@@ -102,11 +103,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hrmr_nodes.recorder", description=__doc__)
     parser.add_argument("--output", type=Path, required=True,
                         help="rosbag2 folder to write (metadata.yaml + MCAP), or a bare FILE.mcap")
+    parser.add_argument("--describe", default="{}", metavar="JSON",
+                        help="string pairs for the rosbag2 metadata's custom_data (the run)")
     parser.add_argument("--wall-clock", action="store_true",
                         help="log wall time instead of sim time (/clock)")
     args = parser.parse_args(args_without_ros)
     rclpy.init(args=argv)
-    node = RecorderNode(args.output, sim_time=not args.wall_clock)
+    import json
+
+    description = {str(k): str(v) for k, v in json.loads(args.describe).items()}
+    node = RecorderNode(args.output, sim_time=not args.wall_clock, description=description)
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     try:

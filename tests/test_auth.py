@@ -3,6 +3,7 @@ that forgeries from inside the domain do not change."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 import subprocess
@@ -303,7 +304,7 @@ def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
     from tests.test_ros_robustness import _scenario_file, write_policy
 
     policy = write_policy(tmp_path / "p.pt", hops=1)
-    bag = tmp_path / "run.mcap"
+    bag = tmp_path / "run"  # a rosbag2 folder
     profiles = tmp_path / "profiles"  # (and each node profiles itself when asked to)
     out = subprocess.run(HRMR + [
         "launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
@@ -312,7 +313,14 @@ def test_recorded_bag_verifies_against_its_keyring_only(tmp_path, ros_domain):
         capture_output=True, text=True, timeout=180,
         env={**os.environ, "HRMR_PROFILE_DIR": str(profiles)})
     assert out.returncode == 0, out.stdout + out.stderr
-    _assert_one_sim_timeline(bag)
+    _assert_one_sim_timeline(bag / "run_0.mcap")
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:  # the metadata names the run
+        custom = reader.storage.metadata.custom
+        assert reader.ros_distro == "jazzy"
+    assert custom["seed"] == "0" and custom["robots"] == "2" and custom["episodes"] == "2"
+    assert custom["policy_sha256"] == hashlib.sha256(policy.read_bytes()).hexdigest()
     for node in ("simulator", "robot_0", "robot_1"):
         calls = pstats.Stats(str(profiles / f"{node}.prof")).stats
         assert any("spin_once" in name for (_f, _l, name) in calls), node

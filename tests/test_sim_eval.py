@@ -68,7 +68,8 @@ def test_pettingzoo_parallel_api():
     assert env.observation_space("robot_0").contains(obs["robot_0"])
 
 
-@pytest.mark.parametrize("robots, obstacles", [(1, 1), (1, 0), (2, 0), (5, 5)])
+@pytest.mark.parametrize("robots, obstacles",
+                         [(n, m) for n in range(1, 6) for m in range(0, 6)])
 def test_pettingzoo_parallel_api_any_counts(robots, obstacles):
     """One robot observes no other robot, a scenario may have no obstacle: both crashed
     (gymnasium's MultiBinary(0))."""
@@ -79,7 +80,7 @@ def test_pettingzoo_parallel_api_any_counts(robots, obstacles):
                                 flat=flat)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            parallel_api_test(env, num_cycles=20)
+            parallel_api_test(env, num_cycles=10)
         env.reset(seed=1)
         assert env.state_space.contains(env.state())
 
