@@ -339,8 +339,10 @@ class Trainer:
         out: str | Path | None = None,
         log_csv: str | Path | None = None,
         progress: bool = True,
+        stop_requested=None,
     ) -> list[dict]:
-        """Train until run_config.total_steps; checkpoint every few minutes and at the end."""
+        """Train until run_config.total_steps, or until `stop_requested()` (checked between
+        updates, e.g. after a SIGTERM) is true; checkpoint every few minutes and at the end."""
         from tqdm import tqdm
 
         run = self.run_config
@@ -374,6 +376,13 @@ class Trainer:
         success_ema = math.nan
         try:
             while self.global_step < run.total_steps:
+                if self.workers.agree(stop_requested is not None and stop_requested()):
+                    if self.workers.world > 1:  # every worker is between updates: gather
+                        self.worker_generators = self.workers.gather_generators(self.generator)
+                    if out is not None:
+                        self.save(out)
+                        saved_at = self.update_index
+                    break
                 row = self.train_update()
                 rows.append(row)
                 if writer is not None:

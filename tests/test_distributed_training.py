@@ -128,3 +128,37 @@ def test_hrmr_train_with_two_workers_checkpoints_and_resumes(tmp_path: Path) -> 
                                  str(tmp_path / "q.pt")], capture_output=True, text=True,
                          timeout=120)
     assert bad.returncode == 2 and "does not split over 2 workers" in bad.stderr
+
+
+@pytest.mark.slow
+def test_sigterm_stops_training_between_updates_with_a_checkpoint(tmp_path: Path) -> None:
+    """`kill PID` (a run in the background, where Ctrl-C is ignored) lost the update in
+    progress and left the workers running: now every worker stops after the current update
+    and the checkpoint holds exactly the updates in the CSV."""
+    import signal
+    import time
+
+    out = tmp_path / "p.pt"
+    train = subprocess.Popen(
+        [sys.executable, "-m", "hrmr_nodes.cli", "train", "--no-progress", "--workers", "2",
+         "--robots", "2", "--obstacles", "1", "--num-envs", "4", "--steps-per-update", "40",
+         "--total-steps", "1000000", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        end = time.monotonic() + 120
+        log = out.with_suffix(".csv")
+        while not (log.is_file() and len(log.read_text().splitlines()) >= 3):
+            assert time.monotonic() < end and train.poll() is None, "no update logged"
+            time.sleep(0.2)
+        train.send_signal(signal.SIGTERM)
+        output, _ = train.communicate(timeout=60)
+    finally:
+        if train.poll() is None:
+            train.kill()
+    assert train.returncode == 0, output
+    assert "stopped (SIGTERM) after update" in output
+    state = torch.load(out, weights_only=True)
+    with open(log) as f:
+        rows = list(csv.DictReader(f))
+    assert int(rows[-1]["update"]) == state["counters"]["update"] >= 2
+    assert len(state["rng"]["workers"]) == 2

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import json
 import os
+import signal
 from pathlib import Path
 
 from hrmr_nodes.commands import CommandError, renamed_flag
@@ -162,8 +163,8 @@ def _other_workers(trainer, world: int, threads: int):
             finally:
                 leave(workers)
         finally:
-            for proc in procs:
-                proc.join(timeout=30)
+            for proc in procs:  # done with the same update as this one, or cut off by it
+                proc.join(timeout=10)
                 if proc.is_alive():
                     proc.terminate()
                     proc.join(timeout=10)
@@ -254,8 +255,18 @@ def _handler(args: argparse.Namespace) -> int:
         f"log {log}",
         flush=True,
     )
-    with _other_workers(trainer, args.workers, threads):
-        rows = trainer.run(out=args.out, log_csv=log, progress=not args.no_progress)
+    stop: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    try:
+        with _other_workers(trainer, args.workers, threads):
+            rows = trainer.run(out=args.out, log_csv=log, progress=not args.no_progress,
+                               stop_requested=lambda: bool(stop))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stop:
+        print(f"stopped (SIGTERM) after update {trainer.update_index}, {trainer.global_step} "
+              f"steps; wrote {args.out}; continue with --resume {args.out}", flush=True)
+        return 0
     if rows:
         last = rows[-1]
         print(
