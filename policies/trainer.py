@@ -340,9 +340,11 @@ class Trainer:
         log_csv: str | Path | None = None,
         progress: bool = True,
         stop_requested=None,
+        tensorboard: str | Path | None = None,
     ) -> list[dict]:
         """Train until run_config.total_steps, or until `stop_requested()` (checked between
-        updates, e.g. after a SIGTERM) is true; checkpoint every few minutes and at the end."""
+        updates, e.g. after a SIGTERM) is true; checkpoint every few minutes and at the end.
+        `tensorboard`: also write every CSV column as a TensorBoard scalar there (x: steps)."""
         from tqdm import tqdm
 
         run = self.run_config
@@ -351,8 +353,13 @@ class Trainer:
         csv_file = None
         main = self.workers.main
         if not main:  # only the main worker writes and shows anything
-            out = log_csv = None
+            out = log_csv = tensorboard = None
             progress = False
+        board = None
+        if tensorboard is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            board = SummaryWriter(log_dir=str(tensorboard), purge_step=self.global_step + 1)
         if log_csv is not None:
             log_csv = Path(log_csv)
             log_csv.parent.mkdir(parents=True, exist_ok=True)
@@ -388,6 +395,12 @@ class Trainer:
                 if writer is not None:
                     writer.writerow(row)
                     csv_file.flush()
+                if board is not None:
+                    for key in CSV_FIELDS[3:]:
+                        value = row.get(key)
+                        if isinstance(value, int | float) and math.isfinite(value):
+                            board.add_scalar(f"train/{key}", value, row["steps"])
+                    board.flush()
                 if not math.isnan(row["success_rate"]):
                     success_ema = (
                         row["success_rate"]
@@ -417,6 +430,8 @@ class Trainer:
             bar.close()
             if csv_file is not None:
                 csv_file.close()
+            if board is not None:
+                board.close()
             if out is not None and saved_at != self.update_index:
                 self.worker_generators = []  # interrupted: the other workers restart fresh
                 self.save(out)

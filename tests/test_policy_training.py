@@ -68,6 +68,26 @@ def test_run_writes_csv_and_checkpoint(tmp_path):
         assert [int(r["update"]) for r in csv.DictReader(f)] == [1, 2, 3, 4]
 
 
+def test_tensorboard_events_beside_the_csv(tmp_path):
+    """Issue 14: training curves in TensorBoard too (read back with its own reader), the
+    same numbers as the CSV, and a resumed run continues the curve."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = tmp_path / "tb"
+    _tiny().run(out=tmp_path / "p.pt", log_csv=tmp_path / "p.csv", progress=False,
+                tensorboard=board)
+    Trainer.from_checkpoint(tmp_path / "p.pt", total_steps=96).run(
+        out=tmp_path / "p.pt", log_csv=tmp_path / "p.csv", progress=False, tensorboard=board)
+    events = EventAccumulator(str(board))
+    events.Reload()
+    assert {"train/loss", "train/reward_ex", "train/alpha"} <= set(events.Tags()["scalars"])
+    loss = events.Scalars("train/loss")
+    assert [e.step for e in loss] == [24, 48, 72, 96]
+    with open(tmp_path / "p.csv") as f:
+        logged = [float(r["loss"]) for r in csv.DictReader(f)]
+    assert [e.value for e in loss] == pytest.approx(logged, rel=1e-5)
+
+
 def test_snapshots_keep_the_checkpoint_of_every_kth_update(tmp_path):
     trainer = _tiny(total_steps=72, snapshot_every=2)
     trainer.run(out=tmp_path / "p.pt", progress=False)

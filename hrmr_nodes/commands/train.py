@@ -71,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", type=Path, default=None, help="checkpoint (default: --resume or runs/policy.pt)"
     )
     g.add_argument("--log", type=Path, default=None, help="CSV log (default: OUT.csv)")
+    g.add_argument("--tensorboard", type=Path, default=None, metavar="DIR",
+                   help="also write the CSV's columns as TensorBoard scalars to DIR "
+                   "(`tensorboard --logdir DIR`)")
     g.add_argument("--resume", type=Path, default=None, help="continue this checkpoint exactly")
     g.add_argument(
         "--init-from", type=Path, default=None,
@@ -260,7 +263,7 @@ def _handler(args: argparse.Namespace) -> int:
     try:
         with _other_workers(trainer, args.workers, threads):
             rows = trainer.run(out=args.out, log_csv=log, progress=not args.no_progress,
-                               stop_requested=lambda: bool(stop))
+                               stop_requested=lambda: bool(stop), tensorboard=args.tensorboard)
     finally:
         signal.signal(signal.SIGTERM, previous)
     if stop:
