@@ -211,3 +211,38 @@ def test_every_help_shows_the_defaults(command, shown, capsys):
     text = " ".join(capsys.readouterr().out.split())  # the wrapping is the terminal's
     for expected in shown:
         assert " ".join(expected.split()) in text, expected
+
+
+def _readme_commands() -> list[str]:
+    """Every `hrmr ...` command of the README's bash blocks (continuations joined, comments
+    and `...` placeholders dropped, `a && b` split)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", text, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            for part in line.split("#")[0].split("&&"):
+                part = part.replace("...", " ").strip()
+                if part.startswith("hrmr "):
+                    commands.append(part)
+    return commands
+
+
+def test_every_readme_example_parses(capsys):
+    """Issue 14: the README's examples use today's flags (a renamed flag, say `--params`,
+    would make argparse exit 2 here)."""
+    import shlex
+
+    from hrmr_nodes.cli import build_parser
+
+    commands = _readme_commands()
+    assert len(commands) >= 20
+    parser = build_parser()
+    for command in commands:
+        try:
+            parser.parse_args(shlex.split(command)[1:])
+        except SystemExit as done:
+            pytest.fail(f"README example does not parse ({done.code}): {command}\n"
+                        f"{capsys.readouterr().err}")
