@@ -302,12 +302,12 @@ class TreeSampler(threading.Thread):
                     argv = f.read().split(b"\0")
             except OSError:
                 argv = []
-            role = "launcher"
-            if b"hrmr_nodes.node_main" in argv:
-                at = argv.index(b"hrmr_nodes.node_main") + 1
-                role = argv[at].decode() if at < len(argv) else role
-                role = "robots" if role == "robot" else role
-            self._roles[pid] = role
+            if b"hrmr_nodes.node_main" not in argv:
+                # not cached: a child read between fork and exec shows its parent's command
+                return "launcher"
+            at = argv.index(b"hrmr_nodes.node_main") + 1
+            role = argv[at].decode() if at < len(argv) else "launcher"
+            self._roles[pid] = "robots" if role == "robot" else role
         return self._roles[pid]
 
     def sample(self, with_pss: bool = False) -> None:
