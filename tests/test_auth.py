@@ -238,6 +238,10 @@ def test_forgeries_and_replays_change_nothing(tmp_path, ros_domain):
 
     policy = write_policy(tmp_path / "p.pt", hops=1)
     scenario = _scenario_file(tmp_path / "s.yaml", 60)
+    # every robot a radio neighbour of every other at every step: a forgery for the current
+    # step then passes the cheap routing filter (which drops, as "sender not a neighbour",
+    # what comes from a robot out of range) and must be refused by the tag check itself
+    scenario.write_text(scenario.read_text() + "comm_range: 10.0\n")
     ring = create_keyring(tmp_path / "ring", keyring_identities(3))
     insider = Signer(Keyring.load(ring, "robot_2"))
 
