@@ -78,6 +78,9 @@ class LaunchConfig:
     run_id: int = 0
     """this launch's id in every Auth block (0: the keyring's); a fresh one per launch, so
     messages recorded in an earlier launch with the same keyring are refused"""
+    foxglove_port: int | None = None
+    """serve the run to Foxglove over WebSocket on this port (None: no live view)"""
+    foxglove_host: str = "127.0.0.1"
 
     def resolved_log_dir(self) -> Path:
         if self.log_dir is not None:
@@ -370,6 +373,10 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
         if cfg.record is not None:
             start("recorder", ["hrmr_nodes.recorder", "--output", str(cfg.record),
                                "--describe", json.dumps(cfg.recording_description())])
+        if cfg.foxglove_port is not None:
+            start("foxglove", ["hrmr_nodes.foxglove_view", "--host", cfg.foxglove_host,
+                               "--port", str(cfg.foxglove_port)])
+            listener.bar.write(foxglove_line(cfg.foxglove_host, cfg.foxglove_port))
         if cfg.train and not _start_trainer_process(cfg, n, start, children, listener, result):
             tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / "trainer.log"))
             listener.bar.write(f"launcher: the trainer could not start; stopping. Last lines "
@@ -507,6 +514,11 @@ def attach_line(domain_id: int) -> str:
             "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (e.g. `ros2 topic echo /robot_0/odom`)")
 
 
+def foxglove_line(host: str, port: int) -> str:
+    return (f"Foxglove live view: ws://{host}:{port} (in Foxglove: Open connection, "
+            "Foxglove WebSocket)")
+
+
 def _expected_first(cfg: LaunchConfig) -> int | None:
     """The first episode id the simulator runs, when the launcher knows it for sure (a
     parameters file may set the simulator's `first_episode` itself)."""
@@ -521,7 +533,7 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
     import os
 
     order = [n for n in children if n.startswith("robot_")] + [
-        n for n in ("trainer", "simulator", "recorder") if n in children]
+        n for n in ("trainer", "simulator", "recorder", "foxglove") if n in children]
     for name in order:
         if children[name].poll() is None:
             children[name].send_signal(signal.SIGINT)
@@ -593,6 +605,12 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
             recorder = RecorderNode(cfg.record, context=context,
                                     description=cfg.recording_description())
             nodes.append(recorder)
+        if cfg.foxglove_port is not None:
+            from hrmr_nodes.foxglove_view import FoxgloveViewNode
+
+            view = FoxgloveViewNode(cfg.foxglove_host, cfg.foxglove_port, context=context)
+            nodes.append(view)
+            listener.bar.write(foxglove_line(cfg.foxglove_host, view.port))
         sim = SimulatorNode(
             [Parameter(k, value=v) for k, v in {**cfg.file_values("simulator"),
                                                 **cfg.simulator_parameters()}.items()],

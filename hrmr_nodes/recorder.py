@@ -1,11 +1,10 @@
 """The recorder node: every topic of the running system into one MCAP file (a ROS 2 bag).
 
-It discovers topics as they appear (every `discovery_period_s`), subscribes to each in raw
-mode (CDR bytes, no decode) with a QoS compatible with its publishers, and stores the
-publishers' QoS in the channel metadata as rosbag2 does.  Log times are sim time, the latest
-/clock received (as `ros2 bag record --use-sim-time`; 0 before the first), so that a bag plays
-back at the simulation's pace; `--wall-clock` logs wall time instead.  Run it as its own
-process:
+It taps every topic as it appears (`TopicTap`: raw CDR, a QoS compatible with the
+publishers) and stores the publishers' QoS in the channel metadata as rosbag2 does.  Log
+times are sim time, the latest /clock received (as `ros2 bag record --use-sim-time`; 0
+before the first), so that a bag plays back at the simulation's pace; `--wall-clock` logs
+wall time instead.  Run it as its own process:
 
     python -m hrmr_nodes.recorder --output runs/latest [--ros-args -p ...]
 """
@@ -29,10 +28,64 @@ from hrmr_nodes.bag_writer import BagWriter
 IGNORED_TOPICS = frozenset({"/parameter_events"})
 
 
-class RecorderNode(Node):
+class TopicTap(Node):
+    """Every topic of the running system, raw, as it appears: the recorder's and the live
+    view's common part.
+
+    It discovers topics (every `discovery_period_s`), subscribes to each in raw mode (CDR
+    bytes, no decode) with a QoS compatible with its publishers, and tracks sim time (the
+    latest /clock; 0 before the first).  Subclasses say which topics they want
+    (`open_topic`) and what to do with each message (`on_message`)."""
+
+    def __init__(self, name: str, discovery_period_s: float = 0.25, context=None):
+        super().__init__(name, context=context)
+        from rosgraph_msgs.msg import Clock
+
+        from hrmr_msgs_py import topics
+        from hrmr_msgs_py.qos import CLOCK_QOS
+
+        self.clock_ns = 0
+        self.create_subscription(Clock, topics.CLOCK, self._on_clock, CLOCK_QOS)
+        self._tapped: dict[str, object] = {}
+        self.create_timer(discovery_period_s, self.discover)
+
+    def discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._tapped or topic in IGNORED_TOPICS or len(types) != 1:
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue
+            try:
+                msg_class = message_class(types[0])
+            except (ImportError, AttributeError, ValueError):
+                self.get_logger().warning(f"not tapping {topic}: unknown type {types[0]}")
+                self._tapped[topic] = None
+                continue
+            offered = [info.qos_profile for info in publishers]
+            if not self.open_topic(topic, types[0], offered):
+                self._tapped[topic] = None
+                continue
+            self._tapped[topic] = self.create_subscription(
+                msg_class, topic, lambda cdr, topic=topic: self.on_message(topic, cdr),
+                _compatible_qos(offered), raw=True,
+            )
+            self.get_logger().debug(f"tapping {topic} [{types[0]}]")
+
+    def _on_clock(self, msg) -> None:
+        self.clock_ns = max(self.clock_ns, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
+
+    def open_topic(self, topic: str, type_name: str, offered: list[QoSProfile]) -> bool:
+        """Prepare for `topic`; False: leave it alone."""
+        raise NotImplementedError
+
+    def on_message(self, topic: str, cdr: bytes) -> None:
+        raise NotImplementedError
+
+
+class RecorderNode(TopicTap):
     def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None,
                  sim_time: bool = True, description: dict[str, str] | None = None):
-        super().__init__("recorder", context=context)
         output = Path(output)
         if output.suffix == ".mcap":  # a bare MCAP file
             self.bag = BagWriter(output)
@@ -41,46 +94,17 @@ class RecorderNode(Node):
             self.bag = BagWriter(output / f"{output.name}_0.mcap", folder=output,
                                  custom_data=description)
         self.sim_time = sim_time
-        self._clock_ns = 0
-        if sim_time:
-            from rosgraph_msgs.msg import Clock
-
-            from hrmr_msgs_py import topics
-            from hrmr_msgs_py.qos import CLOCK_QOS
-
-            self.create_subscription(Clock, topics.CLOCK, self._on_clock, CLOCK_QOS)
-        self._recorded: dict[str, object] = {}
-        self.create_timer(discovery_period_s, self.discover)
+        super().__init__("recorder", discovery_period_s, context)
         self.create_timer(0.1, self.bag.flush_if_due)  # idle topics still reach the disk
         self.discover()
 
-    def discover(self) -> None:
-        for topic, types in self.get_topic_names_and_types():
-            if topic in self._recorded or topic in IGNORED_TOPICS or len(types) != 1:
-                continue
-            publishers = self.get_publishers_info_by_topic(topic)
-            if not publishers:
-                continue
-            try:
-                msg_class = message_class(types[0])
-            except (ImportError, AttributeError, ValueError):
-                self.get_logger().warning(f"not recording {topic}: unknown type {types[0]}")
-                self._recorded[topic] = None
-                continue
-            offered = [info.qos_profile for info in publishers]
-            self.bag.add_channel(topic, types[0], "".join(rosbag2_qos_yaml(q) for q in offered))
-            self._recorded[topic] = self.create_subscription(
-                msg_class, topic, lambda cdr, topic=topic: self._write(topic, cdr),
-                _compatible_qos(offered), raw=True,
-            )
-            self.get_logger().debug(f"recording {topic} [{types[0]}]")
+    def open_topic(self, topic: str, type_name: str, offered: list[QoSProfile]) -> bool:
+        self.bag.add_channel(topic, type_name, "".join(rosbag2_qos_yaml(q) for q in offered))
+        return True
 
-    def _on_clock(self, msg) -> None:
-        self._clock_ns = max(self._clock_ns, msg.clock.sec * 1_000_000_000 + msg.clock.nanosec)
-
-    def _write(self, topic: str, cdr: bytes) -> None:
+    def on_message(self, topic: str, cdr: bytes) -> None:
         now = time.time_ns()
-        self.bag.write(topic, cdr, self._clock_ns if self.sim_time else now, now)
+        self.bag.write(topic, cdr, self.clock_ns if self.sim_time else now, now)
 
     def close(self) -> None:
         self.bag.close()

@@ -41,6 +41,14 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,
     parser.add_argument("--record", type=Path, default=None,
                         help="record everything: a rosbag2 folder (metadata.yaml + MCAP), or "
                         "a bare FILE.mcap")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                        metavar="PORT",
+                        help="serve the run live to the Foxglove app over WebSocket (markers, "
+                        "odometry, obstacles, clock) on PORT (default when given: 8765, "
+                        "Foxglove's own)")
+    parser.add_argument("--foxglove-host", default="127.0.0.1",
+                        help="address the live view listens on (%(default)s; 0.0.0.0 to be "
+                        "reached from other machines)")
     parser.add_argument("--single-process", action="store_true",
                         help="all nodes in this process on one executor")
     parser.add_argument("--domain-id", type=int, default=None,
@@ -118,6 +126,8 @@ def config_from_args(args: argparse.Namespace):
 
     if args.episodes < 1:
         raise CommandError("--episodes must be >= 1")
+    if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
+        raise CommandError(f"--foxglove must be a port in 1..65535, got {args.foxglove}")
     for flag, value, least in (("--robots", args.robots, 1), ("--obstacles", args.obstacles, -1),
                                ("--static-obstacles", args.static_obstacles, -1)):
         if value < least and value != -1:
@@ -133,6 +143,7 @@ def config_from_args(args: argparse.Namespace):
         scenario_overrides=_overrides(args.scn_set),
         params_file=args.ros_params, mode=args.mode, step_deadline=args.step_deadline,
         hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.no_progress,
+        foxglove_port=args.foxglove, foxglove_host=args.foxglove_host,
         **_train_options(args),
     )
 

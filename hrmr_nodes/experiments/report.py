@@ -159,36 +159,49 @@ def plot_against_n(table: Table, results: dict, path: Path, extra_time: bool) ->
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
     panels = 2 if extra_time else 1
     fig, axes = plt.subplots(1, panels, figsize=(6.0 * panels, 4.2), squeeze=False)
     counts = [c.scenario["num_robots"] for c in table.columns]
     colours = plt.get_cmap("tab10")
+    handles = []  # one entry per method (its colour); the line style says ours / the paper's
+    any_paper = False
     for i, key in enumerate(table.methods):
         row = results.get(key)
         if row is None:
             continue
         colour = colours(i % 10)
         label = METHODS[key].label
-        axes[0][0].plot(counts, [m["success_rate"] for m in row], "o-", color=colour, label=label)
+        axes[0][0].plot(counts, [m["success_rate"] for m in row], "o-", color=colour)
+        handles.append(Line2D([], [], color=colour, marker="o", label=label))
         paper_row = table.paper_success.get(key)
         if paper_row and all(v is not None for v in paper_row):
-            axes[0][0].plot(counts, paper_row, "x--", color=colour, alpha=0.6,
-                            label=f"{label}, paper")
+            axes[0][0].plot(counts, paper_row, "x--", color=colour, alpha=0.6)
+            any_paper = True
         if extra_time:
             means = [m["extra_time_mean"] if m["extra_time_mean"] is not None else float("nan")
                      for m in row]
-            axes[0][1].plot(counts, means, "o-", color=colour, label=label)
+            axes[0][1].plot(counts, means, "o-", color=colour)
     axes[0][0].set_ylabel("success rate")
-    axes[0][0].legend(fontsize=7)
+    if any_paper:
+        axes[0][0].legend(handles=[
+            Line2D([], [], color="0.3", marker="o",
+                   label=f"ours ({table.episodes} episodes per point)"),
+            Line2D([], [], color="0.3", marker="x", ls="--", alpha=0.6, label="paper")],
+            fontsize=7, loc="lower left")
     if extra_time:
         axes[0][1].set_ylabel("extra time [s], SPEC formula")
+        axes[0][1].set_yscale("symlog", linthresh=2.0)  # one slow method must not flatten the rest
     for ax in axes[0]:
         ax.set_xticks(counts)
         ax.set_xlabel("robots N")
         ax.grid(alpha=0.3)
+    ncol = min(len(handles), 4 if panels == 2 else 2)
+    fig.legend(handles=handles, loc="lower center", ncol=max(ncol, 1), fontsize=8, frameon=False)
+    rows = -(-len(handles) // max(ncol, 1))
     fig.suptitle(table.title, fontsize=9)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.045 * rows, 1, 1))  # room below the panels for the legend
     out = _save(fig, path)
     plt.close(fig)
     return out
