@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 from hrmr_nodes.commands import CommandError
 
@@ -67,9 +68,9 @@ def run(args: argparse.Namespace) -> int:
         if name.startswith("table"):
             _table(name, args)
         elif name == "fig4":
-            _fig4()
+            _fig4(to_docs=args.episodes is None)
         else:
-            _trajectories(name)
+            _trajectories(name, to_docs=args.episodes is None)
         print(f"{name}: done in {time.perf_counter() - start:.0f} s", flush=True)
     return 0
 
@@ -125,7 +126,16 @@ def _table(name: str, args: argparse.Namespace) -> None:
     print(f"wrote docs/results/{name}.json and the {name} section of {report.RESULTS_MD}")
 
 
-def _fig4() -> None:
+def _quick_look_figures() -> Path:
+    """Where figures go when `--episodes` asks for a quick look: docs/ stays as it is."""
+    from hrmr_nodes.experiments.specs import REPO
+
+    folder = REPO / "runs" / "experiments" / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _fig4(to_docs: bool = True) -> None:
     from hrmr_nodes.experiments import report
     from hrmr_nodes.experiments.specs import CHECKPOINTS, CURVE_BUDGET, CURVES, METHODS
     from policies.curves import plot_curves
@@ -140,7 +150,11 @@ def _fig4() -> None:
             absent.append(f"{METHODS[key].label} ({path} not shipped)")
     if not paths:
         raise CommandError("fig4: no training log is shipped under policies/checkpoints/")
-    out = plot_curves(paths, report.FIGURES / "fig4.png", labels=labels, max_steps=CURVE_BUDGET)
+    figures = report.FIGURES if to_docs else _quick_look_figures()
+    out = plot_curves(paths, figures / "fig4.png", labels=labels, max_steps=CURVE_BUDGET)
+    if not to_docs:
+        print(f"wrote {out} (docs/ unchanged)")
+        return
     body = [
         "### Fig. 4: mean episode reward during training", "",
         "![training curves](figures/fig4.png)", "",
@@ -156,13 +170,14 @@ def _fig4() -> None:
     print(f"wrote {out}")
 
 
-def _trajectories(name: str) -> None:
+def _trajectories(name: str, to_docs: bool = True) -> None:
     from hrmr_nodes.experiments import report
     from hrmr_nodes.experiments.specs import METHODS, REPO, TRAJECTORIES
     from hrmr_nodes.experiments.trajectories import in_process_episode, ros_episode
     from sim_node.plotting import plot_episode
 
     lines, pictures = [], []
+    figures = report.FIGURES if to_docs else _quick_look_figures()
     for key, robots in TRAJECTORIES[name]:
         method = METHODS[key]
         if method.path is not None and not method.path.is_file():
@@ -177,12 +192,15 @@ def _trajectories(name: str) -> None:
         else:
             episode = in_process_episode(key, robots)
             source = "in-process evaluation"
-        png = report.FIGURES / f"{stem}.png"
+        png = figures / f"{stem}.png"
         plot_episode(episode, png, title=f"{method.label}: {robots} robots, seed 123")
         pictures.append(f"![{method.label}, {robots} robots](figures/{png.name})")
         lines.append(f"- {method.label} (`{method.policy}`), {robots} robots, {robots} obstacles: "
                      f"outcome {episode.get('outcome', '?')}; from the {source}")
         print(f"wrote {png}")
+    if not to_docs:
+        print(f"{name}: docs/ unchanged (a quick look: --episodes)")
+        return
     title = {"fig8": "Fig. 8: HRMR-Navi trajectories with 3, 4 and 5 robots",
              "fig9": "Fig. 9: trajectories with L = 0 and L = 2 GCN layers (3 robots)"}[name]
     body = [f"### {title}", "", " ".join(pictures), "", *lines, "",

@@ -1,0 +1,119 @@
+"""Issue 14: every `hrmr` example of the README runs as written, at small sizes.
+
+Each command is taken from the README (`tests.test_sim_eval._readme_commands`), shrunk by the
+rules below (fewer episodes, steps and repeats, shorter episodes; the flags and paths are the
+README's), and run in a scratch folder whose `policies/` is the repository's, in README
+order, so that what one example writes (a bag, a trained policy) is there for the next.
+A rule that no longer matches an example fails the test: a new README example needs one."""
+
+from __future__ import annotations
+
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.test_sim_eval import _readme_commands
+
+REPO = Path(__file__).parents[1]
+SHORT_EPISODES = ["--set", "max_steps=12"]
+TRAIN_SMALL = ["--num-envs", "2", "--steps-per-update", "16", "--epochs", "1", "--no-progress"]
+
+# (command prefix, {flag: small value}, extra arguments); first matching prefix wins
+SMALL: list[tuple[str, dict[str, str], list[str]]] = [
+    ("hrmr launch", {"--episodes": "1"}, ["--episodes", "1", *SHORT_EPISODES, "--no-progress"]),
+    ("hrmr eval", {"--episodes": "2"}, ["--episodes", "2"]),
+    ("hrmr train --resume", {"--total-steps": "128"}, ["--no-progress"]),
+    ("hrmr train --robots", {"--total-steps": "64"}, TRAIN_SMALL),
+    ("hrmr train", {}, ["--out", "runs/tb_policy.pt", "--total-steps", "64", *TRAIN_SMALL]),
+    ("hrmr experiments --list", {}, []),
+    ("hrmr experiments", {"--episodes": "1"}, ["--episodes", "1"]),
+    ("hrmr bench msgs", {}, ["--pings", "20", "--stream", "200"]),
+    ("hrmr bench env", {"--envs": "8"}, ["--steps", "2", "--no-vmas"]),
+    ("hrmr bench train", {}, ["--sizes", "2/1", "--num-envs", "2", "--steps-per-update", "8",
+                              "--latency-repeats", "5"]),
+    ("hrmr bench ros", {"--repeat": "1"}, ["--steps", "3"]),
+    ("hrmr bench auth", {}, ["--repeats", "10"]),
+    ("hrmr plot", {}, []),
+    ("hrmr bag", {}, []),
+]
+
+
+def shrink(command: str) -> list[str]:
+    """The README command with the small sizes: a flag's value replaced where the rule names
+    it (and the flag is there), the rule's extra arguments added at the end (argparse keeps
+    the last value of a repeated flag)."""
+    argv = shlex.split(command)
+    rule = next((r for r in SMALL if command.startswith(r[0])), None)
+    if rule is None:
+        pytest.fail(f"no size rule for the README example: {command}")
+    prefix, values, extra = rule
+    out = []
+    i = 0
+    while i < len(argv):
+        out.append(argv[i])
+        if argv[i] in values:
+            out.append(values[argv[i]])
+            i += 2
+            continue
+        if argv[i] == "--robots" and prefix == "hrmr bench ros":  # 5 10 20 -> 2
+            out.append("2")
+            i += 1
+            while i < len(argv) and not argv[i].startswith("--"):
+                i += 1
+            continue
+        i += 1
+    return out + extra
+
+
+def _prepare(folder: Path) -> None:
+    """What the README assumes is there: the repository's policies, a ROS parameters file,
+    a recording `make run` would have made, and a bag whose recorder died."""
+    (folder / "policies").symlink_to(REPO / "policies")
+    (folder / "my_params.yaml").write_text(
+        "/**:\n  ros__parameters:\n    future_steps_kept: 3\n")
+
+
+@pytest.mark.slow
+def test_every_readme_example_runs_at_small_sizes(tmp_path, ros_domain):
+    _prepare(tmp_path)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    hrmr = [sys.executable, "-m", "hrmr_nodes.cli"]
+
+    def run(argv: list[str], timeout: float = 300) -> str:
+        done = subprocess.run(hrmr + argv, cwd=tmp_path, env=env, capture_output=True,
+                              text=True, timeout=timeout)
+        assert done.returncode == 0, (" ".join(["hrmr", *argv]), done.stdout[-3000:],
+                                      done.stderr[-3000:])
+        return done.stdout
+
+    # what `make run` leaves (the plot and bag examples read it)
+    run(["launch", "--robots", "2", "--episodes", "3", "--record", "runs/latest",
+         *SHORT_EPISODES, "--no-progress"])
+    commands = _readme_commands()
+    # the training example first: the evaluation and plotting examples read what it writes
+    order = sorted(commands, key=lambda c: not c.startswith("hrmr train --robots"))
+    ran = []
+    for command in order:
+        argv = shrink(command)[1:]
+        if argv[:2] == ["bag", "recover"]:  # a recording cut short, as a killed recorder leaves
+            bag = tmp_path / "runs" / "five.mcap"
+            data = bag.read_bytes()
+            (tmp_path / "runs" / "killed.mcap").write_bytes(data[: len(data) * 2 // 3])
+        run(argv)
+        ran.append(command)
+    assert sorted(ran) == sorted(commands)
+    for written in ("runs/five.mcap", "runs/episode0.png", "runs/latest_episode2.png",
+                    "runs/fixed.mcap", "runs/orca3.json", "runs/r3o3/policy.pt",
+                    "runs/r3o3/curve.png", "runs/bench_msgs.json"):
+        assert (tmp_path / written).is_file(), written
+    assert any((tmp_path / "runs" / "tb").iterdir())  # TensorBoard event files
+    assert any((tmp_path / "runs" / "plots").iterdir())
+
+
+def test_every_readme_example_has_a_size_rule():
+    for command in _readme_commands():
+        assert shrink(command)[0] == "hrmr"
