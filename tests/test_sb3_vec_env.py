@@ -59,6 +59,7 @@ def test_sb3_ppo_trains_a_few_updates_through_pettingzoo(n, m):
     assert model._n_updates == 3 * 2  # three rollouts, two epochs each
     for key in ("train/value_loss", "train/approx_kl", "train/entropy_loss"):
         assert np.isfinite(model.logger.name_to_value[key]), key
-    assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(), strict=True))
+    after = list(model.policy.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
     action, _ = model.predict(venv.reset(), deterministic=True)
     assert action.shape == (n, 3)
