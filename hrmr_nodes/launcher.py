@@ -649,6 +649,9 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
     finally:
         from hrmr_nodes.node_main import report_line
 
+        for node in nodes:
+            if hasattr(node, "finish"):  # the trainer: its running update ends, is counted
+                node.finish()
         result.node_reports = [line for node in nodes if (line := report_line(node))]
         result.node_reports += [node.summary_line() for node in nodes
                                 if hasattr(node, "summary_line")] + listener.report()

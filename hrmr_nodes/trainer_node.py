@@ -24,12 +24,14 @@ so received == used + dropped + pending; the summary line says it.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import signal
 import sys
 import time
 from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,7 +58,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "steps_per_update": (64, "ready scenes (all robots of one step) per MEPPO update"),
     "groups": ([-1], "simulator groups to read (topics /env_<k>/...); -1: the default group"),
     "robots": (0, "robots per group (0: the starting checkpoint's scenario's)"),
-    "max_version_lag": (0, "accept transitions at most this many versions old (0: on-policy)"),
+    "max_version_lag": (1, "accept transitions at most this many versions old (0: on-policy; "
+                        "1 keeps what arrives while an update runs, the PPO ratio corrects it)"),
+    "update_in_thread": (True, "run each update in a thread of its own, so that transitions "
+                         "keep arriving (and, in one process, robots keep acting) meanwhile"),
     "inline": (False, "send the checkpoint bytes in the PolicyUpdate (robots on other hosts)"),
     "keep_versions": (3, "announced checkpoint files kept next to `output`"),
     "scene_timeout": (10.0, "wall seconds before a step still missing transitions is dropped"),
@@ -86,6 +91,10 @@ class Accounting:
     used: int = 0
     dropped: Counter = field(default_factory=Counter)
     by_version: Counter = field(default_factory=Counter)
+    by_lag: Counter = field(default_factory=Counter)
+    """accepted transitions by policy lag (the trainer's version minus theirs, when used)"""
+    during_update: int = 0
+    """transitions received while an update ran (kept for the next within the lag)"""
     updates: int = 0
     scenes_used: int = 0
     update_wall_s: list[float] = field(default_factory=list)
@@ -129,6 +138,11 @@ class TrainerNode(Node):
         self.scenes: dict[tuple, Scene] = {}
         self.closed: dict[tuple, str] = {}  # finished scene key -> "used" or the drop reason
         self.last_parts: dict = {}
+        self._pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="trainer-update")
+                      if p["update_in_thread"] else None)
+        self._inflight: tuple[Future, list[tuple], list[tuple]] | None = None
+        """the update running in the pool, its scenes and their successors (reserved)"""
+        self._reserved: set[tuple] = set()
         self.pub_update = self.create_publisher(PolicyUpdate, topics.POLICY_UPDATE, POLICY_QOS)
         for group in self.groups:
             g = None if group < 0 else group
@@ -138,7 +152,7 @@ class TrainerNode(Node):
                     lambda msg, group=group, i=i: self._on_transition(group, i, msg),
                     EXPERIENCE_QOS,
                 )
-        self.create_timer(1.0, self._on_timer)
+        self.create_timer(0.1, self._on_timer)  # also: an update that ended is announced
         self.get_logger().info(
             f"training from {p['policy']} (version {self.version}), "
             f"{p['steps_per_update']} steps per update, groups {self.groups}, "
@@ -170,6 +184,7 @@ class TrainerNode(Node):
                            f"{self.version}")
             return
         acc.by_version[int(data["policy_version"])] += 1
+        acc.during_update += self._inflight is not None
         key = (group, int(obs["episode"]), int(obs["step"]), bool(obs["terminal"]))
         if key in self.closed:
             reason = self.closed[key]
@@ -206,6 +221,10 @@ class TrainerNode(Node):
 
     # ---- scenes -> updates -------------------------------------------------------------------
     def _progress(self) -> None:
+        if self._inflight is not None:
+            if not self._inflight[0].done():
+                return  # transitions are buffered; scenes are judged once the version is known
+            self._finish_update()
         now = time.monotonic()
         oldest_ok = self.version - int(self.params["max_version_lag"])
         newest_complete: dict[int, tuple[int, int]] = {}
@@ -215,6 +234,8 @@ class TrainerNode(Node):
         for key in sorted(self.scenes):
             scene = self.scenes[key]
             g, e, t, terminal = key
+            if key in self._reserved:
+                continue
             if not terminal and scene.min_version < oldest_ok:
                 self._close(key, "stale version")
             elif not scene.complete and (
@@ -246,7 +267,7 @@ class TrainerNode(Node):
         blocked: set[tuple[int, int]] = set()
         for key in sorted(self.scenes):
             g, e, t, terminal = key
-            if terminal or (g, e) in blocked:
+            if terminal or (g, e) in blocked or key in self._reserved:
                 continue
             scene = self.scenes[key]
             if not scene.complete:
@@ -274,7 +295,8 @@ class TrainerNode(Node):
         return ready
 
     def _update(self, keys: list[tuple]) -> None:
-        started = time.perf_counter()
+        """Start an update on `keys` (in the pool, or here when `update_in_thread` is off);
+        `_finish_update` closes its scenes and announces the new version."""
         keys = sorted(keys)
         chosen = set(keys)
         successors = []
@@ -283,20 +305,41 @@ class TrainerNode(Node):
                 succ = (g, e, t + 1, term)
                 if succ not in chosen and succ in self.scenes and self.scenes[succ].complete:
                     successors.append(succ)
-        rollout = build_rollout(
-            [self.scenes[k] for k in keys], keys,
-            {k: self.scenes[k] for k in successors},
-            self.trainer.model, self.gamma,
-        )
+        # copies: transitions that arrive meanwhile go to the node's scenes, not to these
+        scenes = [_copy_scene(self.scenes[k]) for k in keys]
+        after = {k: _copy_scene(self.scenes[k]) for k in successors}
+        self._reserved = chosen | set(successors)
+        work = (self._apply, scenes, keys, after)
+        if self._pool is None:
+            future: Future = Future()
+            future.set_result(work[0](*work[1:]))
+        else:
+            future = self._pool.submit(*work)
+        self._inflight = (future, keys, successors)
+        if self._pool is None:
+            self._finish_update()
+
+    def _apply(self, scenes: list[Scene], keys: list[tuple], after: dict) -> tuple:
+        """The update itself (in the pool thread): rollout, MEPPO, checkpoint file."""
+        started = time.perf_counter()
+        rollout = build_rollout(scenes, keys, after, self.trainer.model, self.gamma)
         parts, alpha = self.trainer.apply_update(rollout, len(keys))
+        self.trainer.save(self.output)
+        return parts, alpha, time.perf_counter() - started
+
+    def _finish_update(self) -> None:
+        future, keys, successors = self._inflight
+        self._inflight, self._reserved = None, set()
+        parts, alpha, wall = future.result()  # an exception in the update surfaces here
         for key in keys:
+            for data in self.scenes[key].transitions.values():
+                self.accounting.by_lag[self.version - int(data["policy_version"])] += 1
             self._close(key, "used")
         for key in successors:  # terminal scenes served their purpose
-            if key[3]:
+            if key[3] and key in self.scenes:
                 self._close(key, "used")
         self.version = int(self.trainer.update_index)
         sha, nbytes = self._write_and_announce()
-        wall = time.perf_counter() - started
         acc = self.accounting
         acc.updates += 1
         acc.scenes_used += len(keys)
@@ -309,9 +352,21 @@ class TrainerNode(Node):
             f"sha256 {sha[:12]} ({nbytes} bytes); {self.accounting_text()}"
         )
 
+    def finish(self, timeout_s: float = 120.0) -> None:
+        """At shutdown: let a running update end (its checkpoint complete) and account it."""
+        if self._inflight is not None:
+            with contextlib.suppress(Exception):  # e.g. the context is already shut down
+                self._inflight[0].result(timeout=timeout_s)
+                self._finish_update()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+
+    def close(self) -> None:
+        self.finish()
+
     def _write_and_announce(self) -> tuple[str, int]:
-        """Checkpoint to `output` and to the announced per-version file, atomically; publish."""
-        self.trainer.save(self.output)
+        """The checkpoint `_apply` wrote to `output`, copied to the announced per-version file
+        atomically; publish."""
         blob = self.output.read_bytes()
         sha = hashlib.sha256(blob).hexdigest()
         announced = version_path(self.output, self.version)
@@ -347,8 +402,15 @@ class TrainerNode(Node):
         mean_ms = 1e3 * float(np.mean(acc.update_wall_s)) if acc.update_wall_s else 0.0
         return (f"trainer: {acc.updates} updates, version {self.version}, {acc.scenes_used} "
                 f"steps; transitions {self.accounting_text()}; by policy version "
-                f"{dict(sorted(acc.by_version.items()))}; {acc.received / max(wall, 1e-9):.1f} "
-                f"transitions/s over {wall:.1f} s, {mean_ms:.0f} ms per update")
+                f"{dict(sorted(acc.by_version.items()))}; used by policy lag "
+                f"{dict(sorted(acc.by_lag.items()))}; {acc.during_update} received during "
+                f"updates; {acc.received / max(wall, 1e-9):.1f} transitions/s over {wall:.1f} s, "
+                f"{mean_ms:.0f} ms per update")
+
+
+def _copy_scene(scene: Scene) -> Scene:
+    return Scene(dict(scene.transitions), set(scene.present), scene.first_seen,
+                 scene.min_version)
 
 
 def version_path(output: Path, version: int) -> Path:
@@ -473,6 +535,7 @@ def main(argv: list[str] | None = None) -> int:
     except ExternalShutdownException:
         pass
     finally:
+        node.finish()
         print(node.summary_line(), flush=True)
         node.destroy_node()
         rclpy.try_shutdown()

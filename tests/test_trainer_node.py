@@ -267,3 +267,35 @@ def test_trainer_starts_from_a_shipped_policy_and_resumes_its_own_versions(tmp_p
         again.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_an_update_does_not_stop_the_run(ros_domain, tiny_policy, short_episodes, tmp_path):
+    """Issue 15: in one process the update runs in its own thread, so the simulator and the
+    robots go on stepping meanwhile; what arrives during an update is used by the next one
+    (policy lag 1, the PPO ratio corrects it), where max_version_lag 0 drops it as stale.
+    The accounting adds up either way."""
+    from hrmr_nodes.launcher import LaunchConfig, launch
+
+    figures = {}
+    for lag in (0, 1):
+        params = tmp_path / f"trainer{lag}.yaml"
+        params.write_text(f"/trainer:\n  ros__parameters:\n    max_version_lag: {lag}\n")
+        cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
+                           scenario_file=short_episodes, episodes=3, train=True,
+                           steps_per_update=8, train_output=tmp_path / f"t{lag}.pt",
+                           domain_id=ros_domain, quiet=True, timeout_s=90,
+                           single_process=True, params_file=params)
+        result = launch(cfg)
+        assert result.exit_code == 0, (result.failures, result.node_reports)
+        line = next(r for r in result.node_reports if r.startswith("trainer:"))
+        assert "(adds up)" in line, line
+        assert int(re.search(r"trainer: (\d+) updates", line).group(1)) >= 2, line
+        during = int(re.search(r"(\d+) received during updates", line).group(1))
+        assert during > 0, line  # the run went on while the trainer updated
+        by_lag = eval(re.search(r"used by policy lag (\{[^}]*\})", line).group(1))
+        dropped = eval(re.search(r"dropped \d+ (\{[^}]*\})", line).group(1))
+        received = int(re.search(r"received (\d+)", line).group(1))
+        figures[lag] = (by_lag, dropped.get("stale version", 0) / received, line)
+    assert set(figures[0][0]) == {0} and figures[0][1] > 0, figures[0][2]
+    assert figures[1][0].get(1, 0) > 0, figures[1][2]
+    assert figures[1][1] < figures[0][1], (figures[0][2], figures[1][2])
