@@ -78,6 +78,9 @@ class LaunchConfig:
     run_id: int = 0
     """this launch's id in every Auth block (0: the keyring's); a fresh one per launch, so
     messages recorded in an earlier launch with the same keyring are refused"""
+    groups: int = 1
+    """simulator groups (each a simulator and its robots, topics under /env_<k>) feeding one
+    trainer; group k runs episodes first_episode + k * episodes onwards"""
     foxglove_port: int | None = None
     """serve the run to Foxglove over WebSocket on this port (None: no live view)"""
     foxglove_host: str = "127.0.0.1"
@@ -89,7 +92,14 @@ class LaunchConfig:
             return Path(self.record).with_name(Path(self.record).stem + "_logs")
         return Path("runs") / "logs" / time.strftime("%Y%m%d-%H%M%S")
 
-    def simulator_parameters(self) -> dict:
+    def group_ids(self) -> list[int]:
+        """-1 (no /env_<k> prefix) for one group, else 0..groups-1."""
+        return [-1] if self.groups == 1 else list(range(self.groups))
+
+    def total_episodes(self) -> int:
+        return self.episodes * self.groups
+
+    def simulator_parameters(self, group: int = -1) -> dict:
         return {
             "scenario": self.scenario,
             "scenario_file": str(self.scenario_file or ""),
@@ -98,8 +108,9 @@ class LaunchConfig:
             "obstacles": self.obstacles,
             "static_obstacles": self.static_obstacles,
             "seed": self.seed,
-            "first_episode": self.first_episode,
+            "first_episode": self.first_episode + max(group, 0) * self.episodes,
             "episodes": self.episodes,
+            "group": group,
             "mode": self.mode,
             "step_deadline": self.step_deadline,
             "wait_for_recorder": self.record is not None,
@@ -147,9 +158,10 @@ class LaunchConfig:
     def keyring_param(self) -> str:
         return "" if self.insecure or self.keyring is None else str(self.keyring)
 
-    def robot_parameters(self, robot_id: int, comm_range: float) -> dict:
+    def robot_parameters(self, robot_id: int, comm_range: float, group: int = -1) -> dict:
         return {
             "robot_id": robot_id,
+            "group": group,
             "policy": str(self.policy),
             "deterministic": not (self.stochastic or self.train),
             "hop_deadline": self.hop_deadline,
@@ -168,6 +180,7 @@ class LaunchConfig:
             "output": str(self.train_output),
             "steps_per_update": self.steps_per_update,
             "robots": robots,
+            "groups": self.group_ids(),
             "keyring": self.keyring_param(),
             "run_id": self.run_id,
         }
@@ -225,7 +238,8 @@ class _ResultListener:
     """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
 
     def __init__(self, context, episodes: int, quiet: bool, events: bool = False,
-                 first_episode: int | None = None, keyring: str = "", run_id: int = 0):
+                 first_episode: int | None = None, keyring: str = "", run_id: int = 0,
+                 groups: list[int] | None = None):
         import rclpy
         from hrmr_msgs.msg import EpisodeResult
 
@@ -244,12 +258,15 @@ class _ResultListener:
         if keyring:  # results are accepted from the run's simulator only
             self.auth = Authenticator(None, Verifier(Keyring.load(Path(keyring), "launcher"),
                                                      run_id))
+        groups = groups or [-1]
         self.expected: set[int] | None = (
             None if first_episode is None else set(range(first_episode, first_episode + episodes)))
-        self.auth.subscribe(
-            self.node, EpisodeResult, topics.group_topic(topics.EPISODE_RESULT), self._on_result,
-            RESULT_QOS,
-        )
+        for group in groups:
+            self.auth.subscribe(
+                self.node, EpisodeResult,
+                topics.group_topic(topics.EPISODE_RESULT, None if group < 0 else group),
+                self._on_result, RESULT_QOS,
+            )
         from tqdm import tqdm
 
         self.bar = tqdm(total=episodes, desc="episodes", unit="ep", disable=quiet,
@@ -333,6 +350,10 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
         load_model(cfg.policy)  # a bad checkpoint fails here, once, naming the parameter
     except CheckpointError as err:
         raise CheckpointError(f"policy: {err}") from err
+    if cfg.groups < 1:
+        raise ValueError(f"groups must be >= 1, got {cfg.groups}")
+    if cfg.groups > 1 and cfg.single_process:
+        raise ValueError("groups > 1 run one process per node (leave out --single-process)")
     scenario = cfg.resolved_scenario()  # a bad scenario fails here
     cfg = _with_keyring(cfg, int(scenario.num_robots))
     if cfg.single_process:
@@ -342,6 +363,8 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
 
 def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchResult:
     import rclpy
+
+    from hrmr_msgs_py import topics
 
     domain_id = cfg.domain_id if cfg.domain_id is not None else pick_domain_id()
     env = ros_environment(domain_id)
@@ -363,9 +386,9 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     previous = _stop_on_termination_signals()
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
-    listener = _ResultListener(context, cfg.episodes, cfg.quiet,
+    listener = _ResultListener(context, cfg.total_episodes(), cfg.quiet,
                                first_episode=_expected_first(cfg), keyring=cfg.keyring_param(),
-                               run_id=cfg.run_id)
+                               run_id=cfg.run_id, groups=cfg.group_ids())
     listener.bar.write(attach_line(domain_id))
     handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
     go = Path(handshake.name) / "start"
@@ -382,17 +405,25 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
             listener.bar.write(f"launcher: the trainer could not start; stopping. Last lines "
                                f"of {log_dir / 'trainer.log'}:{tail}")
             return result
-        for i in range(n):
-            ready = ["--ready-file", str(Path(handshake.name) / f"robot_{i}"),
-                     "--comm-readers", str(n)] + (
-                ["--transition-readers", "1"] if cfg.train else [])
-            start(f"robot_{i}", ["hrmr_nodes.node_main", "robot", *ready] + _ros_args(
-                cfg.robot_parameters(i, comm_range), f"/robot_{i}", cfg.params_file))
-        # The simulator process starts (imports) alongside the robots; it creates its node once
+        robot_names = []
+        for group in cfg.group_ids():
+            for i in range(n):
+                name = node_name(f"robot_{i}", group)
+                robot_names.append(name)
+                ready = ["--ready-file", str(Path(handshake.name) / name),
+                         "--comm-readers", str(n)] + (
+                    ["--transition-readers", "1"] if cfg.train else [])
+                start(name, ["hrmr_nodes.node_main", "robot", *ready] + _ros_args(
+                    cfg.robot_parameters(i, comm_range, group),
+                    topics.robot_namespace(i, None if group < 0 else group), cfg.params_file))
+        # A simulator process starts (imports) alongside the robots; it creates its node once
         # every robot's writers are matched (see node_main), so step 0 loses no message.
-        start("simulator", ["hrmr_nodes.node_main", "simulator", "--start-file", str(go)]
-              + _ros_args(cfg.simulator_parameters(), None, cfg.params_file))
-        _wait_for_robots(Path(handshake.name), n, children, listener)
+        for group in cfg.group_ids():
+            start(node_name("simulator", group),
+                  ["hrmr_nodes.node_main", "simulator", "--start-file", str(go)]
+                  + _ros_args(cfg.simulator_parameters(group),
+                              None if group < 0 else f"/env_{group}", cfg.params_file))
+        _wait_for_robots(Path(handshake.name), robot_names, children, listener)
         go.touch()
         while True:
             listener.spin(0.05)
@@ -401,15 +432,16 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
                 if code is not None and code != 0 and not any(name in f for f in
                                                                 result.failures):
                     result.failures.append(f"{name} exited with status {code}")
-                    goes_on = ("the run goes on without it" if name != "simulator"
+                    goes_on = ("the run goes on without it" if _role(name) != "simulator"
                                else "the run ends")
                     tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / f"{name}.log"))
                     listener.bar.write(f"launcher: {name} failed (exit {code}); {goes_on}; "
                                        f"last lines of {log_dir / (name + '.log')}:{tail}")
-            sim_code = children["simulator"].poll()
-            if sim_code is not None:
+            simulators = [c for name, c in children.items() if _role(name) == "simulator"]
+            if any(c.poll() not in (None, 0) for c in simulators) or all(
+                    c.poll() is not None for c in simulators):
                 end = time.monotonic() + 2.0  # results still in flight
-                while len(listener.records) < cfg.episodes and time.monotonic() < end:
+                while len(listener.records) < cfg.total_episodes() and time.monotonic() < end:
                     listener.spin(0.05)
                 break
             if time.monotonic() - started > cfg.timeout_s:
@@ -425,18 +457,27 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
         handshake.cleanup()
         _restore_signals(previous)
         result.wall_s = time.monotonic() - started
-    if len(result.records) < cfg.episodes and not result.interrupted:
+    if len(result.records) < cfg.total_episodes() and not result.interrupted:
         result.failures.append(
-            f"only {len(result.records)} of {cfg.episodes} episode results arrived")
+            f"only {len(result.records)} of {cfg.total_episodes()} episode results arrived")
     return result
 
 
-def _wait_for_robots(folder: Path, n: int, children: dict[str, subprocess.Popen],
+def node_name(base: str, group: int) -> str:
+    """A child's name (its log file): `robot_3`, or `robot_3@env_1` in group 1."""
+    return base if group < 0 else f"{base}@env_{group}"
+
+
+def _role(name: str) -> str:
+    return name.split("@")[0]
+
+
+def _wait_for_robots(folder: Path, names: list[str], children: dict[str, subprocess.Popen],
                      listener: _ResultListener, timeout_s: float = 120.0) -> None:
     """Until every robot process reports its writers matched (its ready file), one exits, or
     `timeout_s` passes (then the run goes on, as the simulator's own start-up timeout does)."""
     deadline = time.monotonic() + timeout_s
-    while not all((folder / f"robot_{i}").exists() for i in range(n)):
+    while not all((folder / name).exists() for name in names):
         if any(child.poll() is not None for child in children.values()):
             return  # the main loop reports it
         if time.monotonic() > deadline:
@@ -532,8 +573,9 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
     children's closing report lines, read from their log files."""
     import os
 
-    order = [n for n in children if n.startswith("robot_")] + [
-        n for n in ("trainer", "simulator", "recorder", "foxglove") if n in children]
+    order = [n for n in children if _role(n).startswith("robot_")] + [
+        n for role in ("trainer", "simulator", "recorder", "foxglove")
+        for n in children if _role(n) == role]
     for name in order:
         if children[name].poll() is None:
             children[name].send_signal(signal.SIGINT)
@@ -548,7 +590,9 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
             child.wait()
             result.failures.append(f"{name} did not stop within 10 s and was killed")
         lines = log_tail(log_dir / f"{name}.log", lines=200)
-        reports += [line for line in lines if line.startswith((f"{name}:", "recorder:"))]
+        role = _role(name)
+        reports += [name + line[len(role):] for line in lines
+                    if line.startswith((f"{role}:", "recorder:"))]
         errors = [line for line in lines if "error" in line.lower() or "Traceback" in line]
         if child.returncode not in (0, -signal.SIGINT) and errors:
             reports.append(f"{name}: " + errors[-1])

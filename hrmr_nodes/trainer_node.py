@@ -99,6 +99,14 @@ class Accounting:
     scenes_used: int = 0
     update_wall_s: list[float] = field(default_factory=list)
     started: float = field(default_factory=time.monotonic)
+    first_at: float = 0.0
+    last_at: float = 0.0
+    """monotonic times of the first and last transition received"""
+    per_group: dict = field(default_factory=dict)
+    """group -> Counter of received, used, dropped (pending: the group's buffered scenes)"""
+
+    def group(self, group: int) -> Counter:
+        return self.per_group.setdefault(group, Counter())
 
 
 class TrainerNode(Node):
@@ -163,24 +171,28 @@ class TrainerNode(Node):
     def _on_transition(self, group: int, robot: int, msg: Transition) -> None:
         acc = self.accounting
         acc.received += 1
+        acc.group(group)["received"] += 1
+        acc.last_at = time.monotonic()
+        acc.first_at = acc.first_at or acc.last_at
         refused = self.auth.check(msg, f"robot_{robot}", f"transition {group} {robot}")
         if refused is not None:
-            self._drop_one("unauthenticated", refused)
+            self._drop_one(group, "unauthenticated", refused)
             return
         try:
             data = from_msg(msg)
         except MessageError as err:
-            self._drop_one("malformed", err)
+            self._drop_one(group, "malformed", err)
             return
         obs = data["observation"]
         if data["robot_id"] != robot or obs["ego"]["id"] != robot:
-            self._drop_one("malformed", f"robot id {data['robot_id']} on robot_{robot}'s topic")
+            self._drop_one(group, "malformed",
+                           f"robot id {data['robot_id']} on robot_{robot}'s topic")
             return
         if not obs["terminal"] and not 0 <= data["target_index"] < len(obs["target_positions"]):
-            self._drop_one("malformed", f"target index {data['target_index']} out of range")
+            self._drop_one(group, "malformed", f"target index {data['target_index']} out of range")
             return
         if int(data["policy_version"]) > self.version:  # no such policy was published
-            self._drop_one("future version", f"version {data['policy_version']} > "
+            self._drop_one(group, "future version", f"version {data['policy_version']} > "
                            f"{self.version}")
             return
         acc.by_version[int(data["policy_version"])] += 1
@@ -188,13 +200,13 @@ class TrainerNode(Node):
         key = (group, int(obs["episode"]), int(obs["step"]), bool(obs["terminal"]))
         if key in self.closed:
             reason = self.closed[key]
-            self._drop_one("late" if reason == "used" else reason)
+            self._drop_one(group, "late" if reason == "used" else reason)
             return
         scene = self.scenes.get(key)
         if scene is None:
             scene = self.scenes[key] = Scene(first_seen=time.monotonic())
         if robot in scene.transitions:
-            self._drop_one("duplicate")
+            self._drop_one(group, "duplicate")
             return
         scene.transitions[robot] = data
         scene.present |= {int(j) for j in obs["present_ids"]} | {robot}
@@ -202,8 +214,9 @@ class TrainerNode(Node):
             scene.min_version = min(scene.min_version, int(data["policy_version"]))
         self._progress()
 
-    def _drop_one(self, reason: str, detail=None) -> None:
+    def _drop_one(self, group: int, reason: str, detail=None) -> None:
         self.accounting.dropped[reason] += 1
+        self.accounting.group(group)["dropped"] += 1
         if detail is not None and self.accounting.dropped[reason] in (1, 10, 100, 1000):
             self.get_logger().warning(f"dropped {self.accounting.dropped[reason]} x {reason}: "
                                       f"{detail}")
@@ -215,6 +228,8 @@ class TrainerNode(Node):
             self.accounting.used += len(scene.transitions)
         else:
             self.accounting.dropped[reason] += len(scene.transitions)
+        self.accounting.group(key[0])["used" if reason == "used" else "dropped"] += len(
+            scene.transitions)
 
     def _on_timer(self) -> None:
         self._progress()
@@ -396,6 +411,17 @@ class TrainerNode(Node):
         return (f"received {acc.received}, used {acc.used}, dropped {sum(dropped.values())} "
                 f"{dropped}, pending {self.pending()} ({check})")
 
+    def group_accounting_text(self) -> str:
+        """Per group: received = used + dropped + pending, checked."""
+        parts = []
+        for g, c in sorted(self.accounting.per_group.items()):
+            pending = sum(len(s.transitions) for k, s in self.scenes.items() if k[0] == g)
+            ok = c["used"] + c["dropped"] + pending == c["received"]
+            parts.append(f"{'default' if g < 0 else f'env_{g}'}: received {c['received']}, "
+                         f"used {c['used']}, dropped {c['dropped']}, pending {pending} "
+                         f"({'adds up' if ok else 'MISMATCH'})")
+        return "; ".join(parts)
+
     def summary_line(self) -> str:
         acc = self.accounting
         wall = time.monotonic() - acc.started
@@ -405,7 +431,9 @@ class TrainerNode(Node):
                 f"{dict(sorted(acc.by_version.items()))}; used by policy lag "
                 f"{dict(sorted(acc.by_lag.items()))}; {acc.during_update} received during "
                 f"updates; {acc.received / max(wall, 1e-9):.1f} transitions/s over {wall:.1f} s, "
-                f"{mean_ms:.0f} ms per update")
+                f"{acc.received / max(acc.last_at - acc.first_at, 1e-9):.1f} while they "
+                f"flowed ({acc.last_at - acc.first_at:.1f} s), {mean_ms:.0f} ms per update; "
+                f"by group [{self.group_accounting_text()}]")
 
 
 def _copy_scene(scene: Scene) -> Scene:

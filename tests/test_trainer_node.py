@@ -299,3 +299,29 @@ def test_an_update_does_not_stop_the_run(ros_domain, tiny_policy, short_episodes
     assert set(figures[0][0]) == {0} and figures[0][1] > 0, figures[0][2]
     assert figures[1][0].get(1, 0) > 0, figures[1][2]
     assert figures[1][1] < figures[0][1], (figures[0][2], figures[1][2])
+
+
+def test_groups_feed_one_trainer(ros_domain, tiny_policy, short_episodes, tmp_path):
+    """Issue 15: two simulator groups (a simulator and two robot processes each, topics under
+    /env_<k>) feed one trainer: each group runs its own episodes, scenes are keyed by group,
+    and the accounting adds up for each group and in total."""
+    from hrmr_nodes.launcher import LaunchConfig, launch
+
+    cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
+                       scenario_file=short_episodes, episodes=2, train=True, groups=2,
+                       steps_per_update=16, train_output=tmp_path / "g.pt",
+                       domain_id=ros_domain, quiet=True, timeout_s=120)
+    result = launch(cfg)
+    assert result.exit_code == 0, (result.failures, result.node_reports)
+    assert [r["episode_id"] for r in result.records] == [0, 1, 2, 3]
+    line = next(r for r in result.node_reports if r.startswith("trainer:"))
+    assert "(adds up); by policy" in line, line
+    groups = re.search(r"by group \[(.*)\]", line).group(1).split("; ")
+    assert [g.split(":")[0] for g in groups] == ["env_0", "env_1"], line
+    for text in groups:
+        received, used = (int(re.search(rf"{w} (\d+)", text).group(1))
+                          for w in ("received", "used"))
+        assert text.endswith("(adds up)") and used > 0, text
+        assert received >= 2 * 2 * 10, text  # both episodes of both robots reached it
+    names = {r.split(":")[0] for r in result.node_reports}
+    assert {"simulator@env_0", "simulator@env_1", "robot_1@env_1"} <= names, names

@@ -103,6 +103,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--train-output", type=Path, default=Path("runs/ros_train.pt"),
                         help="--train: checkpoint written after every update "
                         "(runs/ros_train.pt)")
+    parser.add_argument("--groups", type=int, default=1, metavar="K",
+                        help="--train: K simulator groups (a simulator and its robots each, "
+                        "topics under /env_<k>) feed the one trainer; group k runs episodes "
+                        "k * --episodes onwards (1: no /env_<k> prefix)")
     parser.set_defaults(handler=run)
 
 
@@ -160,11 +164,17 @@ def _overrides(items: list[str]) -> dict:
 
 def _train_options(args: argparse.Namespace) -> dict:
     if not getattr(args, "train", False):
+        if getattr(args, "groups", 1) != 1:
+            raise CommandError("--groups is for --train (simulator groups feeding one trainer)")
         return {}
     if args.steps_per_update < 1:
         raise CommandError("--steps-per-update must be >= 1")
+    if args.groups < 1:
+        raise CommandError(f"--groups must be >= 1, got {args.groups}")
+    if args.groups > 1 and args.single_process:
+        raise CommandError("--groups > 1 runs one process per node: leave out --single-process")
     return {"train": True, "steps_per_update": args.steps_per_update,
-            "train_output": args.train_output}
+            "train_output": args.train_output, "groups": args.groups}
 
 
 def launch_and_report(cfg, results_path: Path | None):
