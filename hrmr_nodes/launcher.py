@@ -261,11 +261,11 @@ class _ResultListener:
         groups = groups or [-1]
         self.expected: set[int] | None = (
             None if first_episode is None else set(range(first_episode, first_episode + episodes)))
-        for group in groups:
+        for group in groups:  # each group's simulator numbers its own messages
             self.auth.subscribe(
                 self.node, EpisodeResult,
                 topics.group_topic(topics.EPISODE_RESULT, None if group < 0 else group),
-                self._on_result, RESULT_QOS,
+                lambda msg, group=group: self._on_result(msg, group), RESULT_QOS,
             )
         from tqdm import tqdm
 
@@ -276,10 +276,10 @@ class _ResultListener:
         """The launcher's own line for the run summary: results it refused, by reason."""
         return [f"launcher: results dropped {dict(self.dropped)}"] if self.dropped else []
 
-    def _on_result(self, msg) -> None:
+    def _on_result(self, msg, group: int = -1) -> None:
         from hrmr_msgs_py.convert import MessageError
 
-        refused = self.auth.check(msg, "simulator", "result")
+        refused = self.auth.check(msg, "simulator", "result" if group < 0 else f"result {group}")
         if refused is not None:
             self.dropped[f"unauthenticated result ({refused})"] += 1
             return

@@ -314,6 +314,8 @@ def test_groups_feed_one_trainer(ros_domain, tiny_policy, short_episodes, tmp_pa
     result = launch(cfg)
     assert result.exit_code == 0, (result.failures, result.node_reports)
     assert [r["episode_id"] for r in result.records] == [0, 1, 2, 3]
+    # the two simulators share an identity but number their results apart: none looks replayed
+    assert not any(r.startswith("launcher: results dropped") for r in result.node_reports)
     line = next(r for r in result.node_reports if r.startswith("trainer:"))
     assert "(adds up); by policy" in line, line
     groups = re.search(r"by group \[(.*)\]", line).group(1).split("; ")

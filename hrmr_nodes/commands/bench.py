@@ -20,6 +20,8 @@ BENCHMARKS = {
     "train": ("policies.benchmark", "training iteration steps/s and one robot's decision latency"),
     "ros": ("hrmr_nodes.bench_ros", "lockstep steps/s and latency of the ROS runtime"),
     "auth": ("hrmr_nodes.bench_auth", "signing and verifying messages (Ed25519) next to HMAC"),
+    "train-ros": ("hrmr_nodes.bench_train_ros",
+                  "distributed training over ROS 2: trainer throughput per simulator-group count"),
 }
 
 
