@@ -81,6 +81,11 @@ class LaunchConfig:
     groups: int = 1
     """simulator groups (each a simulator and its robots, topics under /env_<k>) feeding one
     trainer; group k runs episodes first_episode + k * episodes onwards"""
+    only_group: int | None = None
+    """multi-host training: start group `only_group` of `groups` only (its simulator and
+    robots); the trainer runs elsewhere (`trainer_only` on another host)"""
+    trainer_only: bool = False
+    """multi-host training: start the trainer only (reading every group), nothing else"""
     foxglove_port: int | None = None
     """serve the run to Foxglove over WebSocket on this port (None: no live view)"""
     foxglove_host: str = "127.0.0.1"
@@ -92,12 +97,26 @@ class LaunchConfig:
             return Path(self.record).with_name(Path(self.record).stem + "_logs")
         return Path("runs") / "logs" / time.strftime("%Y%m%d-%H%M%S")
 
+    def all_group_ids(self) -> list[int]:
+        """-1 (no /env_<k> prefix) for one group, else 0..groups-1 (what the trainer reads)."""
+        return [-1] if self.groups == 1 and self.only_group is None else list(
+            range(self.groups))
+
     def group_ids(self) -> list[int]:
-        """-1 (no /env_<k> prefix) for one group, else 0..groups-1."""
-        return [-1] if self.groups == 1 else list(range(self.groups))
+        """The groups this launch starts a simulator and robots for."""
+        if self.trainer_only:
+            return []
+        return [self.only_group] if self.only_group is not None else self.all_group_ids()
+
+    def result_groups(self) -> list[int]:
+        return self.all_group_ids() if self.trainer_only else self.group_ids()
 
     def total_episodes(self) -> int:
-        return self.episodes * self.groups
+        return self.episodes * len(self.result_groups())
+
+    def expected_episodes(self) -> set[int]:
+        return {self.first_episode + max(g, 0) * self.episodes + k
+                for g in self.result_groups() for k in range(self.episodes)}
 
     def simulator_parameters(self, group: int = -1) -> dict:
         return {
@@ -180,7 +199,8 @@ class LaunchConfig:
             "output": str(self.train_output),
             "steps_per_update": self.steps_per_update,
             "robots": robots,
-            "groups": self.group_ids(),
+            "groups": self.all_group_ids(),
+            "inline": self.trainer_only,  # robots on other hosts cannot read its files
             "keyring": self.keyring_param(),
             "run_id": self.run_id,
         }
@@ -238,7 +258,7 @@ class _ResultListener:
     """The launcher's own ROS participant: collects EpisodeResults, drives the progress bar."""
 
     def __init__(self, context, episodes: int, quiet: bool, events: bool = False,
-                 first_episode: int | None = None, keyring: str = "", run_id: int = 0,
+                 expected: set[int] | None = None, keyring: str = "", run_id: int = 0,
                  groups: list[int] | None = None):
         import rclpy
         from hrmr_msgs.msg import EpisodeResult
@@ -259,8 +279,7 @@ class _ResultListener:
             self.auth = Authenticator(None, Verifier(Keyring.load(Path(keyring), "launcher"),
                                                      run_id))
         groups = groups or [-1]
-        self.expected: set[int] | None = (
-            None if first_episode is None else set(range(first_episode, first_episode + episodes)))
+        self.expected: set[int] | None = expected
         for group in groups:  # each group's simulator numbers its own messages
             self.auth.subscribe(
                 self.node, EpisodeResult,
@@ -352,8 +371,12 @@ def launch(cfg: LaunchConfig) -> LaunchResult:
         raise CheckpointError(f"policy: {err}") from err
     if cfg.groups < 1:
         raise ValueError(f"groups must be >= 1, got {cfg.groups}")
-    if cfg.groups > 1 and cfg.single_process:
+    if (cfg.groups > 1 or cfg.only_group is not None or cfg.trainer_only) and cfg.single_process:
         raise ValueError("groups > 1 run one process per node (leave out --single-process)")
+    if cfg.only_group is not None and not 0 <= cfg.only_group < cfg.groups:
+        raise ValueError(f"group {cfg.only_group} is not one of the {cfg.groups} groups")
+    if cfg.trainer_only and (not cfg.train or cfg.only_group is not None):
+        raise ValueError("trainer_only is a --train launch of every group (no single group)")
     scenario = cfg.resolved_scenario()  # a bad scenario fails here
     cfg = _with_keyring(cfg, int(scenario.num_robots))
     if cfg.single_process:
@@ -387,8 +410,8 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id)
     listener = _ResultListener(context, cfg.total_episodes(), cfg.quiet,
-                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param(),
-                               run_id=cfg.run_id, groups=cfg.group_ids())
+                               expected=_expected(cfg), keyring=cfg.keyring_param(),
+                               run_id=cfg.run_id, groups=cfg.result_groups())
     listener.bar.write(attach_line(domain_id))
     handshake = tempfile.TemporaryDirectory(prefix="hrmr_launch_")
     go = Path(handshake.name) / "start"
@@ -400,7 +423,13 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
             start("foxglove", ["hrmr_nodes.foxglove_view", "--host", cfg.foxglove_host,
                                "--port", str(cfg.foxglove_port)])
             listener.bar.write(foxglove_line(cfg.foxglove_host, cfg.foxglove_port))
-        if cfg.train and not _start_trainer_process(cfg, n, start, children, listener, result):
+        if cfg.train and cfg.only_group is not None:  # the trainer runs on another host
+            if not _wait_for_trainer(listener, result, lambda: False, cfg.timeout_s):
+                listener.bar.write("launcher: no trainer on the domain (start `hrmr launch "
+                                   "--train --trainer-only` on its host first); stopping")
+                return result
+        elif cfg.train and not _start_trainer_process(cfg, n, start, children, listener,
+                                                      result):
             tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / "trainer.log"))
             listener.bar.write(f"launcher: the trainer could not start; stopping. Last lines "
                                f"of {log_dir / 'trainer.log'}:{tail}")
@@ -438,7 +467,14 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
                     listener.bar.write(f"launcher: {name} failed (exit {code}); {goes_on}; "
                                        f"last lines of {log_dir / (name + '.log')}:{tail}")
             simulators = [c for name, c in children.items() if _role(name) == "simulator"]
-            if any(c.poll() not in (None, 0) for c in simulators) or all(
+            if not simulators:  # trainer only: until every group's results are in
+                if len(listener.records) >= cfg.total_episodes() or children[
+                        "trainer"].poll() is not None:
+                    end = time.monotonic() + 3.0  # the last transitions, the last update
+                    while time.monotonic() < end:
+                        listener.spin(0.05)
+                    break
+            elif any(c.poll() not in (None, 0) for c in simulators) or all(
                     c.poll() is not None for c in simulators):
                 end = time.monotonic() + 2.0  # results still in flight
                 while len(listener.records) < cfg.total_episodes() and time.monotonic() < end:
@@ -531,7 +567,7 @@ def _with_keyring(cfg: LaunchConfig, robots: int) -> LaunchConfig:
     if cfg.insecure:
         return cfg
     identities = keyring_identities(robots)
-    run_id = secrets.randbits(63) or 1
+    run_id = cfg.run_id or secrets.randbits(63) or 1  # hosts of one run share a given one
     if cfg.keyring is not None:
         keyring = Keyring.load(cfg.keyring, master=False)  # KeyringError (a ValueError): one line
         missing = [i for i in identities if i not in keyring.identities]
@@ -560,10 +596,10 @@ def foxglove_line(host: str, port: int) -> str:
             "Foxglove WebSocket)")
 
 
-def _expected_first(cfg: LaunchConfig) -> int | None:
-    """The first episode id the simulator runs, when the launcher knows it for sure (a
+def _expected(cfg: LaunchConfig) -> set[int] | None:
+    """The episode ids the simulators run, when the launcher knows them for sure (a
     parameters file may set the simulator's `first_episode` itself)."""
-    return None if cfg.params_file is not None else cfg.first_episode
+    return None if cfg.params_file is not None else cfg.expected_episodes()
 
 
 def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
@@ -602,13 +638,20 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
 def _start_trainer_process(cfg, n, start, children, listener, result) -> bool:
     """Training: the trainer process first, and its subscriptions discovered (it announces
     itself with its PolicyUpdate publisher) before any robot can publish a transition."""
-    from hrmr_msgs_py import topics
 
     start("trainer", ["hrmr_nodes.trainer_node"] + _ros_args(cfg.trainer_parameters(n), None,
                                                               cfg.params_file))
-    deadline = time.monotonic() + 60.0
+    return _wait_for_trainer(listener, result, lambda: children["trainer"].poll() is not None,
+                             60.0)
+
+
+def _wait_for_trainer(listener, result, died, timeout_s: float) -> bool:
+    """Until the trainer's PolicyUpdate publisher is discovered (here or on another host)."""
+    from hrmr_msgs_py import topics
+
+    deadline = time.monotonic() + timeout_s
     while listener.node.count_publishers(topics.POLICY_UPDATE) == 0:
-        if children["trainer"].poll() is not None or time.monotonic() > deadline:
+        if died() or time.monotonic() > deadline:
             result.failures.append("trainer did not come up")
             return False
         listener.spin(0.05)
@@ -640,7 +683,7 @@ def _launch_single_process(cfg: LaunchConfig, comm_range: float) -> LaunchResult
         cfg = replace(cfg, policy_version=int(checkpoint["counters"]["update"]))
     nodes = []
     listener = _ResultListener(context, cfg.episodes, cfg.quiet, events=True,
-                               first_episode=_expected_first(cfg), keyring=cfg.keyring_param(),
+                               expected=_expected(cfg), keyring=cfg.keyring_param(),
                                run_id=cfg.run_id)
     listener.bar.write(attach_line(domain_id))
     try:

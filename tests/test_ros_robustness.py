@@ -545,7 +545,7 @@ def test_launcher_drops_malformed_foreign_and_duplicate_results(ros_context):
 
     from hrmr_nodes.launcher import _ResultListener
 
-    listener = _ResultListener(ros_context, episodes=2, quiet=True, first_episode=10)
+    listener = _ResultListener(ros_context, episodes=2, quiet=True, expected={10, 11})
     try:
         def result(episode, reward):
             msg = EpisodeResult()

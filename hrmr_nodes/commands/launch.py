@@ -107,6 +107,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="--train: K simulator groups (a simulator and its robots each, "
                         "topics under /env_<k>) feed the one trainer; group k runs episodes "
                         "k * --episodes onwards (1: no /env_<k> prefix)")
+    hosts = parser.add_argument_group(
+        "training across hosts", "one trainer host and one host per simulator group, on one "
+        "ROS domain: the same --keyring, --run-id, --groups and --episodes everywhere; start "
+        "the trainer first. Discovery must reach the other hosts: export "
+        "ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET (the default here is LOCALHOST)")
+    hosts.add_argument("--trainer-only", action="store_true",
+                       help="--train: start only the trainer, reading all --groups; it sends "
+                       "checkpoints inline (robots elsewhere cannot read its files)")
+    hosts.add_argument("--group", type=int, default=None, metavar="k",
+                       help="--train: start only simulator group k of --groups (its simulator "
+                       "and robots); the trainer runs on another host")
+    hosts.add_argument("--run-id", type=int, default=0,
+                       help="the run's id in every message (default: a fresh one; hosts of "
+                       "one run must give the same)")
     parser.set_defaults(handler=run)
 
 
@@ -164,17 +178,29 @@ def _overrides(items: list[str]) -> dict:
 
 def _train_options(args: argparse.Namespace) -> dict:
     if not getattr(args, "train", False):
-        if getattr(args, "groups", 1) != 1:
-            raise CommandError("--groups is for --train (simulator groups feeding one trainer)")
+        if getattr(args, "groups", 1) != 1 or getattr(args, "trainer_only", False) or getattr(
+                args, "group", None) is not None:
+            raise CommandError("--groups, --group and --trainer-only are for --train")
         return {}
     if args.steps_per_update < 1:
         raise CommandError("--steps-per-update must be >= 1")
     if args.groups < 1:
         raise CommandError(f"--groups must be >= 1, got {args.groups}")
+    remote = args.trainer_only or args.group is not None
+    if args.trainer_only and args.group is not None:
+        raise CommandError("--trainer-only and --group are for different hosts: give one")
+    if args.group is not None and not 0 <= args.group < args.groups:
+        raise CommandError(f"--group must be in 0..{args.groups - 1} (--groups {args.groups}), "
+                           f"got {args.group}")
+    if remote and (args.keyring is None and not args.insecure or args.run_id == 0
+                   and not args.insecure):
+        raise CommandError("--trainer-only/--group: every host needs the same --keyring and "
+                           "--run-id (or --insecure everywhere)")
     if args.groups > 1 and args.single_process:
         raise CommandError("--groups > 1 runs one process per node: leave out --single-process")
     return {"train": True, "steps_per_update": args.steps_per_update,
-            "train_output": args.train_output, "groups": args.groups}
+            "train_output": args.train_output, "groups": args.groups,
+            "trainer_only": args.trainer_only, "only_group": args.group, "run_id": args.run_id}
 
 
 def launch_and_report(cfg, results_path: Path | None):
