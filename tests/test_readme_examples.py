@@ -12,6 +12,7 @@ import os
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -24,7 +25,12 @@ TRAIN_SMALL = ["--num-envs", "2", "--steps-per-update", "16", "--epochs", "1", "
 
 # (command prefix, {flag: small value}, extra arguments); first matching prefix wins
 SMALL: list[tuple[str, dict[str, str], list[str]]] = [
+    ("hrmr launch --train --trainer-only", {"--episodes": "1"}, ["--no-progress"]),
+    ("hrmr launch --train --group", {"--episodes": "1"}, [*SHORT_EPISODES, "--no-progress"]),
+    ("hrmr launch --train", {"--episodes": "1", "--robots": "2"},
+     [*SHORT_EPISODES, "--no-progress"]),
     ("hrmr launch", {"--episodes": "1"}, ["--episodes", "1", *SHORT_EPISODES, "--no-progress"]),
+    ("hrmr keyring", {}, []),
     ("hrmr eval", {"--episodes": "2"}, ["--episodes", "2"]),
     ("hrmr train --resume", {"--total-steps": "128"}, ["--no-progress"]),
     ("hrmr train --robots", {"--total-steps": "64"}, TRAIN_SMALL),
@@ -33,8 +39,10 @@ SMALL: list[tuple[str, dict[str, str], list[str]]] = [
     ("hrmr experiments", {"--episodes": "1"}, ["--episodes", "1"]),
     ("hrmr bench msgs", {}, ["--pings", "20", "--stream", "200"]),
     ("hrmr bench env", {"--envs": "8"}, ["--steps", "2", "--no-vmas"]),
+    ("hrmr bench train-ros", {}, ["--groups", "1", "--lags", "1", "--episodes", "1",
+                                  "--robots", "2", "--obstacles", "0"]),
     ("hrmr bench train", {}, ["--sizes", "2/1", "--num-envs", "2", "--steps-per-update", "8",
-                              "--latency-repeats", "5"]),
+                              "--latency-repeats", "5", "--compare-steps", "16"]),
     ("hrmr bench ros", {"--repeat": "1"}, ["--steps", "3"]),
     ("hrmr bench auth", {}, ["--repeats", "10"]),
     ("hrmr plot", {}, []),
@@ -90,6 +98,12 @@ def test_every_readme_example_runs_at_small_sizes(tmp_path, ros_domain):
                                       done.stderr[-3000:])
         return done.stdout
 
+    # the multi-host example: the README's exports (this machine as every host), the trainer
+    # in the background while the groups run, as on separate hosts
+    hosts_env = {**env, "ROS_DOMAIN_ID": str(ros_domain),
+                 "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+    trainer: list[subprocess.Popen] = []
+
     # what `make run` leaves (the plot and bag examples read it)
     run(["launch", "--robots", "2", "--episodes", "3", "--record", "runs/latest",
          *SHORT_EPISODES, "--no-progress"])
@@ -97,14 +111,36 @@ def test_every_readme_example_runs_at_small_sizes(tmp_path, ros_domain):
     # the training example first: the evaluation and plotting examples read what it writes
     order = sorted(commands, key=lambda c: not c.startswith("hrmr train --robots"))
     ran = []
+    durations: list[tuple[float, str]] = []
     for command in order:
+        began = time.monotonic()
         argv = shrink(command)[1:]
         if argv[:2] == ["bag", "recover"]:  # a recording cut short, as a killed recorder leaves
             bag = tmp_path / "runs" / "five.mcap"
             data = bag.read_bytes()
             (tmp_path / "runs" / "killed.mcap").write_bytes(data[: len(data) * 2 // 3])
-        run(argv)
+        if "--trainer-only" in argv:
+            trainer.append(subprocess.Popen(hrmr + argv + ["--domain-id", str(ros_domain),
+                                                           "--force-domain"],
+                                            cwd=tmp_path, env=hosts_env,
+                                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                            text=True))
+        elif "--group" in argv:
+            done = subprocess.run(hrmr + argv + ["--domain-id", str(ros_domain),
+                                                 "--force-domain"], cwd=tmp_path,
+                                  env=hosts_env, capture_output=True, text=True, timeout=300)
+            assert done.returncode == 0, (command, done.stdout[-3000:], done.stderr[-3000:])
+        else:
+            run(argv)
+        if trainer and argv[:2] == ["launch", "--train"] and argv.count("--group") and (
+                argv[argv.index("--group") + 1] == "1"):  # the last group: the trainer ends
+            out, _ = trainer[0].communicate(timeout=120)
+            assert trainer[0].returncode == 0, out[-3000:]
+            assert "(adds up)" in out, out[-3000:]
         ran.append(command)
+        durations.append((time.monotonic() - began, command))
+    for seconds, command in sorted(durations, reverse=True)[:8]:
+        print(f"{seconds:6.1f} s  {command}")  # the slowest, shown with -s (or on failure)
     assert sorted(ran) == sorted(commands)
     for written in ("runs/five.mcap", "runs/episode0.png", "runs/latest_episode2.png",
                     "runs/fixed.mcap", "runs/orca3.json", "runs/r3o3/policy.pt",

@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 
 # Order as listed by `hrmr --help`.
-COMMAND_MODULES = ("run", "launch", "train", "eval", "plot", "bag", "bench", "experiments")
+COMMAND_MODULES = ("run", "launch", "train", "eval", "plot", "bag", "keyring", "bench",
+                   "experiments")
 
 
 class CommandError(Exception):
