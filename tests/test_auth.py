@@ -133,6 +133,7 @@ class Rogue:
         self.old_runs = {int(msg.auth.run_id) for _kind, msg, _wire in recorded}
         self.seen: set[tuple] = set()  # what we replay we hear again: act on it once
         self.run_id_learned = False
+        self.next_replay = 0.0
         self.pubs = {
             "command": self.node.create_publisher(
                 RobotCommand, topics.robot_topic(0, topics.COMMAND), CONTROL_QOS),
@@ -200,10 +201,14 @@ class Rogue:
                 self.pubs[topic].publish(message)  # no key at all
                 if self.run_id_learned:
                     self.pubs[topic].publish(self.insider.sign(message, receivers))
-        if self.run_id_learned:  # discovery done: an earlier launch's genuine messages
+        # discovery done: an earlier launch's genuine messages, paced (a flood of the
+        # best-effort radio channel is denial of service, which tags cannot stop: genuine
+        # messages lost in it would change the outcome this test compares)
+        if self.run_id_learned and time.monotonic() >= self.next_replay:
             for kind, _msg, wire in self.recorded[:4]:
                 self.pubs[kind].publish(wire)
             del self.recorded[:4]
+            self.next_replay = time.monotonic() + 0.02
 
     def close(self) -> None:
         import rclpy
