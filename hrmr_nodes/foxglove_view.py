@@ -16,14 +16,13 @@ package's (Rust, from PyPI); Foxglove connects to ws://HOST:PORT ("Open connecti
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 
 import rclpy
 
 from hrmr_msgs_py import topics
 from hrmr_msgs_py.schemas import schema_text
-from hrmr_nodes.recorder import TopicTap
+from hrmr_nodes.recorder import TopicTap, spin_until_stopped
 
 DEFAULT_PORT = 8765
 PROTOCOL_TOPICS = frozenset({topics.OBSERVATION, topics.COMMAND, topics.TRANSITION, topics.COMM,
@@ -91,18 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"serving ws://{args.host}:{node.port} (Foxglove: Open connection, Foxglove "
           "WebSocket)", flush=True)
-    stop = []
-    signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
-    try:
-        while rclpy.ok() and not stop:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
-        pass
-    finally:
-        node.close()
-        print(f"foxglove: {node.forwarded} messages forwarded", flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
+    spin_until_stopped(node, lambda: f"foxglove: {node.forwarded} messages forwarded")
     return 0
 
 

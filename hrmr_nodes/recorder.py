@@ -82,6 +82,9 @@ class TopicTap(Node):
     def on_message(self, topic: str, cdr: bytes) -> None:
         raise NotImplementedError
 
+    def close(self) -> None:
+        raise NotImplementedError
+
 
 class RecorderNode(TopicTap):
     def __init__(self, output: Path, discovery_period_s: float = 0.25, context=None,
@@ -137,6 +140,14 @@ def main(argv: list[str] | None = None) -> int:
 
     description = {str(k): str(v) for k, v in json.loads(args.describe).items()}
     node = RecorderNode(args.output, sim_time=not args.wall_clock, description=description)
+    spin_until_stopped(node, lambda: f"recorder: {node.bag.messages_written} messages -> "
+                                     f"{args.output}")
+    return 0
+
+
+def spin_until_stopped(node: TopicTap, report) -> None:
+    """A tap's process: spin until Ctrl-C or SIGTERM, then close it (its file or server),
+    print `report()` and shut down."""
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
     try:
@@ -146,10 +157,9 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         node.close()
-        print(f"recorder: {node.bag.messages_written} messages -> {args.output}", flush=True)
+        print(report(), flush=True)
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
 
 
 if __name__ == "__main__":

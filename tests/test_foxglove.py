@@ -40,14 +40,18 @@ class FoxgloveClient:
                 time.sleep(0.2)
         self._stack = contextlib.ExitStack()
         self.ws = self._stack.enter_context(connection)
+        self.closed = False
         self.server_info: dict | None = None
         self.channels: dict[str, dict] = {}
         self.subscribed: dict[int, str] = {}  # subscription id -> topic
         self.payloads: dict[str, list[tuple[int, bytes]]] = {}
 
     def pump(self, want: set[str], timeout_s: float, spin=None) -> None:
-        """Read until every topic in `want` has delivered a message (or the time is up),
-        subscribing to each as it is advertised; `spin()` runs between reads."""
+        """Read until every topic in `want` has delivered a message (or the time is up, or
+        the server closes), subscribing to each as it is advertised; `spin()` runs between
+        reads."""
+        from websockets.exceptions import ConnectionClosed
+
         end = time.monotonic() + timeout_s
         while time.monotonic() < end and not want <= set(self.payloads):
             if spin is not None:
@@ -56,6 +60,9 @@ class FoxgloveClient:
                 frame = self.ws.recv(timeout=0.05)
             except TimeoutError:
                 continue
+            except ConnectionClosed:  # the run is over and the view has stopped
+                self.closed = True
+                return
             if isinstance(frame, str):
                 msg = json.loads(frame)
                 if msg["op"] == "serverInfo":
@@ -142,7 +149,7 @@ def test_launch_serves_markers_and_odometry_in_sim_time(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", hops=1)
     launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
-                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 40)),
+                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 300)),
                 "--episodes", "2", "--domain-id", str(ros_domain), "--no-progress",
                 "--foxglove", str(port)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -154,7 +161,7 @@ def test_launch_serves_markers_and_odometry_in_sim_time(tmp_path, ros_domain):
         assert want <= set(client.payloads), (set(client.channels), set(client.payloads))
         client.pump({"/never"}, 1.0)  # a little more of the run
         times = [t for t, _ in client.payloads["/robot_0/odom"]]
-        assert times == sorted(times) and times[-1] < 60 * 1_000_000_000  # sim time, not wall
+        assert times == sorted(times) and times[-1] < 10**15  # sim time: not ns since 1970
         markers = deserialize_message(client.payloads["/markers"][-1][1], MarkerArray)
         assert len(markers.markers) >= 3  # robots, targets, the obstacle
         odom = deserialize_message(client.payloads["/robot_1/odom"][-1][1], Odometry)
