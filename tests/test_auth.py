@@ -131,6 +131,7 @@ class Rogue:
         self.executor.add_node(self.node)
         self.insider, self.recorded, self.heard = insider, list(recorded), []
         self.old_runs = {int(msg.auth.run_id) for _kind, msg, _wire in recorded}
+        self.dim = next(len(msg.query) for kind, msg, _ in recorded if kind == "comm")
         self.seen: set[tuple] = set()  # what we replay we hear again: act on it once
         self.run_id_learned = False
         self.next_replay = 0.0
@@ -187,6 +188,12 @@ class Rogue:
                 obs.ego.id, obs.episode, obs.step, obs.step_limit = 0, msg.episode, msg.step, 99
                 obs.v_pref, obs.max_turn = 0.2, 1.0
                 forged.append((obs, ["robot_0"]))
+                # robot_0's radio message of this step, forged as robot_1 starts waiting for
+                # it: the observations are reliable, so this does not hang on hearing /comm
+                comm = CommMessage()
+                comm.sender_id, comm.episode, comm.step, comm.hop = 0, msg.episode, msg.step, 0
+                comm.query = comm.key = comm.value = [9.0] * self.dim
+                forged.append((comm, ["robot_1"]))
             elif kind == "comm" and msg.sender_id == 0:  # posing as robot_0 towards robot_1
                 for step, hop in ((msg.step, msg.hop), (msg.step, msg.hop + 1),
                                   (msg.step + 1, 0)):
