@@ -24,7 +24,6 @@ so received == used + dropped + pending; the summary line says it.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
 import signal
@@ -149,8 +148,8 @@ class TrainerNode(Node):
         self._pool = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="trainer-update")
                       if p["update_in_thread"] else None)
         self._inflight: tuple[Future, list[tuple], list[tuple]] | None = None
-        """the update running in the pool, its scenes and their successors (reserved)"""
-        self._reserved: set[tuple] = set()
+        """the update running in the pool, its scenes and their successors; while it runs no
+        scene is judged or chosen (`_progress` waits), so none is taken twice"""
         self.pub_update = self.create_publisher(PolicyUpdate, topics.POLICY_UPDATE, POLICY_QOS)
         for group in self.groups:
             g = None if group < 0 else group
@@ -249,8 +248,6 @@ class TrainerNode(Node):
         for key in sorted(self.scenes):
             scene = self.scenes[key]
             g, e, t, terminal = key
-            if key in self._reserved:
-                continue
             if not terminal and scene.min_version < oldest_ok:
                 self._close(key, "stale version")
             elif not scene.complete and (
@@ -282,7 +279,7 @@ class TrainerNode(Node):
         blocked: set[tuple[int, int]] = set()
         for key in sorted(self.scenes):
             g, e, t, terminal = key
-            if terminal or (g, e) in blocked or key in self._reserved:
+            if terminal or (g, e) in blocked:
                 continue
             scene = self.scenes[key]
             if not scene.complete:
@@ -323,13 +320,11 @@ class TrainerNode(Node):
         # copies: transitions that arrive meanwhile go to the node's scenes, not to these
         scenes = [_copy_scene(self.scenes[k]) for k in keys]
         after = {k: _copy_scene(self.scenes[k]) for k in successors}
-        self._reserved = chosen | set(successors)
-        work = (self._apply, scenes, keys, after)
         if self._pool is None:
             future: Future = Future()
-            future.set_result(work[0](*work[1:]))
+            future.set_result(self._apply(scenes, keys, after))
         else:
-            future = self._pool.submit(*work)
+            future = self._pool.submit(self._apply, scenes, keys, after)
         self._inflight = (future, keys, successors)
         if self._pool is None:
             self._finish_update()
@@ -344,7 +339,7 @@ class TrainerNode(Node):
 
     def _finish_update(self) -> None:
         future, keys, successors = self._inflight
-        self._inflight, self._reserved = None, set()
+        self._inflight = None
         parts, alpha, wall = future.result()  # an exception in the update surfaces here
         for key in keys:
             for data in self.scenes[key].transitions.values():
@@ -370,9 +365,11 @@ class TrainerNode(Node):
     def finish(self, timeout_s: float = 120.0) -> None:
         """At shutdown: let a running update end (its checkpoint complete) and account it."""
         if self._inflight is not None:
-            with contextlib.suppress(Exception):  # e.g. the context is already shut down
+            try:
                 self._inflight[0].result(timeout=timeout_s)
                 self._finish_update()
+            except Exception as err:  # noqa: BLE001 - shutting down: said, not raised
+                print(f"trainer: the last update did not finish: {err!r}", file=sys.stderr)
         if self._pool is not None:
             self._pool.shutdown(wait=True)
 
