@@ -49,13 +49,19 @@ class FoxgloveClient:
     def pump(self, want: set[str], timeout_s: float, spin=None) -> None:
         """Read until every topic in `want` has delivered a message (or the time is up, or
         the server closes), subscribing to each as it is advertised; `spin()` runs between
-        reads."""
+        reads.  A subscription that delivered nothing is sent again every second: the server
+        can refuse one for a channel it advertised a moment before ("unknown channel")."""
         from websockets.exceptions import ConnectionClosed
 
         end = time.monotonic() + timeout_s
+        retry_at = time.monotonic() + 1.0
         while time.monotonic() < end and not want <= set(self.payloads):
             if spin is not None:
                 spin()
+            if time.monotonic() > retry_at:
+                retry_at = time.monotonic() + 1.0
+                self._subscribe([c for t, c in self.channels.items()
+                                 if t in want and t not in self.payloads])
             try:
                 frame = self.ws.recv(timeout=0.05)
             except TimeoutError:
@@ -68,20 +74,23 @@ class FoxgloveClient:
                 if msg["op"] == "serverInfo":
                     self.server_info = msg
                 elif msg["op"] == "advertise":
-                    subs = []
                     for channel in msg["channels"]:
                         self.channels[channel["topic"]] = channel
-                        if channel["topic"] in want:
-                            sub_id = len(self.subscribed) + 1
-                            self.subscribed[sub_id] = channel["topic"]
-                            subs.append({"id": sub_id, "channelId": channel["id"]})
-                    if subs:
-                        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                    self._subscribe([c for c in msg["channels"] if c["topic"] in want])
             elif frame[0] == 1:  # message data: op, subscription id, log time, payload
                 sub_id = int.from_bytes(frame[1:5], "little")
                 log_time = int.from_bytes(frame[5:13], "little")
                 topic = self.subscribed[sub_id]
                 self.payloads.setdefault(topic, []).append((log_time, bytes(frame[13:])))
+
+    def _subscribe(self, channels: list[dict]) -> None:
+        subs = []
+        for channel in channels:
+            sub_id = len(self.subscribed) + 1
+            self.subscribed[sub_id] = channel["topic"]
+            subs.append({"id": sub_id, "channelId": channel["id"]})
+        if subs:
+            self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
     def close(self) -> None:
         self._stack.close()
@@ -149,7 +158,7 @@ def test_launch_serves_markers_and_odometry_in_sim_time(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", hops=1)
     launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(policy), "--robots", "2", "--obstacles", "1",
-                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 300)),
+                "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", 600)),
                 "--episodes", "2", "--domain-id", str(ros_domain), "--no-progress",
                 "--foxglove", str(port)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -158,7 +167,8 @@ def test_launch_serves_markers_and_odometry_in_sim_time(tmp_path, ros_domain):
         client = FoxgloveClient(port, deadline_s=60)
         want = {"/markers", "/robot_0/odom", "/robot_1/odom"}
         client.pump(want, 60.0)
-        assert want <= set(client.payloads), (set(client.channels), set(client.payloads))
+        assert want <= set(client.payloads), (set(client.channels), set(client.payloads),
+                                              "run over" if client.closed else "timed out")
         client.pump({"/never"}, 1.0)  # a little more of the run
         times = [t for t, _ in client.payloads["/robot_0/odom"]]
         assert times == sorted(times) and times[-1] < 10**15  # sim time: not ns since 1970
@@ -168,7 +178,9 @@ def test_launch_serves_markers_and_odometry_in_sim_time(tmp_path, ros_domain):
         assert math.isfinite(odom.pose.pose.position.x) and odom.child_frame_id == "robot_1"
         assert not any(t.endswith(("/command", "/observation", "/comm"))
                        for t in client.channels)
-        out, _ = launcher.communicate(timeout=180)
+        client.pump({"/never"}, 180.0)  # read on, as an app does, until the view closes
+        assert client.closed, "the view did not close at the end of the run"
+        out, _ = launcher.communicate(timeout=60)
     finally:
         if client is not None:
             client.close()

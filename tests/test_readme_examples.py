@@ -43,7 +43,8 @@ SMALL: list[tuple[str, dict[str, str], list[str]]] = [
                                   "--robots", "2", "--obstacles", "0"]),
     ("hrmr bench train", {}, ["--sizes", "2/1", "--num-envs", "2", "--steps-per-update", "8",
                               "--latency-repeats", "5", "--compare-steps", "16"]),
-    ("hrmr bench ros", {"--repeat": "1"}, ["--steps", "3"]),
+    # one process mode: tests/test_bench_ros.py runs the other (processes, both auth modes)
+    ("hrmr bench ros", {"--repeat": "1"}, ["--steps", "3", "--single-process"]),
     ("hrmr bench auth", {}, ["--repeats", "10"]),
     ("hrmr plot", {}, []),
     ("hrmr bag", {}, []),
