@@ -7,7 +7,7 @@ from pathlib import Path
 
 from hrmr_nodes.commands import CommandError, renamed_flag
 
-DEFAULT_POLICY_NAMES = ("hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
+DEFAULT_POLICY_NAMES = ("hrmr-navi-r5-v2.pt", "hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
 
 
 def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,
