@@ -18,8 +18,10 @@ before every DDS endpoint a step needs is matched:
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
+import threading
 import time
 
 
@@ -77,9 +79,35 @@ def main(argv: list[str] | None = None) -> int:
         line = report_line(node)
         if line:
             print(line, flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        _teardown(kind, node, rclpy)
     return 0
+
+
+TEARDOWN_S = 5.0
+"""how long a finished node waits for its ROS teardown before it exits anyway"""
+
+
+def _teardown(kind: str, node, rclpy) -> None:
+    """Destroy the node and shut rclpy down, within TEARDOWN_S.
+
+    Why bounded: once the report is printed the process owes the run nothing, but deleting a
+    DDS participant while every peer of the run is being deleted too hung once in a few
+    hundred runs; the launcher's stop deadline then killed it and failed the run."""
+    done = threading.Event()
+
+    def work() -> None:
+        try:
+            node.destroy_node()
+            rclpy.try_shutdown()
+        finally:
+            done.set()
+
+    threading.Thread(target=work, name="ros-teardown", daemon=True).start()
+    if not done.wait(TEARDOWN_S):
+        print(f"{kind}: ROS teardown did not finish within {TEARDOWN_S:.0f} s; exiting without "
+              "it", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(0)
 
 
 _HANDSHAKE = {"--ready-file": ("ready_file", str), "--start-file": ("start_file", str),

@@ -863,3 +863,22 @@ def test_startup_parameters_are_read_only(tmp_path, ros_context):
     finally:
         robot.destroy_node()
         sim.destroy_node()
+
+
+def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
+    """A node whose participant deletion hangs exits after TEARDOWN_S, saying so, with 0."""
+    code = (
+        "import time, types\n"
+        "from hrmr_nodes import node_main\n"
+        "node_main.TEARDOWN_S = 1.0\n"
+        "node = types.SimpleNamespace(destroy_node=lambda: time.sleep(60))\n"
+        "rclpy = types.SimpleNamespace(try_shutdown=lambda: None)\n"
+        "node_main._teardown('robot', node, rclpy)\n"
+        "print('not reached')\n"
+    )
+    began = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30, cwd=Path(__file__).parents[1])
+    assert time.monotonic() - began < 20
+    assert done.returncode == 0 and "not reached" not in done.stdout
+    assert "robot: ROS teardown did not finish within 1 s" in done.stderr
