@@ -90,9 +90,10 @@ TEARDOWN_S = 5.0
 def _teardown(kind: str, node, rclpy) -> None:
     """Destroy the node and shut rclpy down, within TEARDOWN_S.
 
-    Why bounded: once the report is printed the process owes the run nothing, but deleting a
-    DDS participant while every peer of the run is being deleted too hung once in a few
-    hundred runs; the launcher's stop deadline then killed it and failed the run."""
+    Why bounded: once the report is printed the process owes the run nothing, but a robot
+    node that had printed its report hung once (one full `make test`), while every peer of
+    the run was being deleted too; the launcher's stop deadline then killed it and failed
+    the run."""
     done = threading.Event()
 
     def work() -> None:

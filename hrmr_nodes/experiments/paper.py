@@ -70,10 +70,8 @@ TABLE6_EXTRA = {
 TABLE6_SUCCESS["hrmr-scal"] = TABLE6_SUCCESS["hrmr-r5"]
 TABLE6_EXTRA["hrmr-scal"] = TABLE6_EXTRA["hrmr-r5"]
 
-# hrmr-navi-r5-v2 (issue 10) is our HRMR-Navi: compared with the paper's HRMR-Navi row of each
-# table (the 3-robot policy's in Tables II and V, the 5-robot policy's in Tables IV and VI).
-for _ours, _paper_key, _tables in (
-        ("hrmr-v2", "hrmr", (TABLE2_SUCCESS, TABLE2_EXTRA, TABLE5_SUCCESS, TABLE5_EXTRA)),
-        ("hrmr-v2", "hrmr-r5", (TABLE4_SUCCESS, TABLE6_SUCCESS, TABLE6_EXTRA))):
-    for _table in _tables:
-        _table[_ours] = _table[_paper_key]
+# hrmr-navi-r5-v2 (issue 10) is compared with the paper's HRMR-Navi row of each table it is in:
+# the 3-robot policy's in Tables II and V, the 5-robot policy's in Table IV.
+for _table in (TABLE2_SUCCESS, TABLE2_EXTRA, TABLE5_SUCCESS, TABLE5_EXTRA):
+    _table["hrmr-v2"] = _table["hrmr"]
+TABLE4_SUCCESS["hrmr-v2"] = TABLE4_SUCCESS["hrmr-r5"]

@@ -164,15 +164,15 @@ def plot_against_n(table: Table, results: dict, path: Path, extra_time: bool) ->
     panels = 2 if extra_time else 1
     fig, axes = plt.subplots(1, panels, figsize=(6.0 * panels, 4.2), squeeze=False)
     counts = [c.scenario["num_robots"] for c in table.columns]
-    many = len(table.methods) > 10  # tab10 would give two methods one colour
-    colours = plt.get_cmap("tab20" if many else "tab10")
+    # past 10 methods tab10 would give two of them one colour
+    colours = plt.get_cmap("tab20" if len(table.methods) > 10 else "tab10")
     handles = []  # one entry per method (its colour); the line style says ours / the paper's
     any_paper = False
     for i, key in enumerate(table.methods):
         row = results.get(key)
         if row is None:
             continue
-        colour = colours(i % 20 if many else i % 10)
+        colour = colours(i % colours.N)
         label = METHODS[key].label
         axes[0][0].plot(counts, [m["success_rate"] for m in row], "o-", color=colour)
         handles.append(Line2D([], [], color=colour, marker="o", label=label))
