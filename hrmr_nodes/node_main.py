@@ -18,11 +18,11 @@ before every DDS endpoint a step needs is matched:
 
 from __future__ import annotations
 
-import os
 import signal
 import sys
-import threading
 import time
+
+from hrmr_nodes.teardown import bounded_teardown
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,36 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         line = report_line(node)
         if line:
             print(line, flush=True)
-        _teardown(kind, node, rclpy)
+        bounded_teardown(kind, node, rclpy)
     return 0
-
-
-TEARDOWN_S = 5.0
-"""how long a finished node waits for its ROS teardown before it exits anyway"""
-
-
-def _teardown(kind: str, node, rclpy) -> None:
-    """Destroy the node and shut rclpy down, within TEARDOWN_S.
-
-    Why bounded: once the report is printed the process owes the run nothing, but a robot
-    node that had printed its report hung once (one full `make test`), while every peer of
-    the run was being deleted too; the launcher's stop deadline then killed it and failed
-    the run."""
-    done = threading.Event()
-
-    def work() -> None:
-        try:
-            node.destroy_node()
-            rclpy.try_shutdown()
-        finally:
-            done.set()
-
-    threading.Thread(target=work, name="ros-teardown", daemon=True).start()
-    if not done.wait(TEARDOWN_S):
-        print(f"{kind}: ROS teardown did not finish within {TEARDOWN_S:.0f} s; exiting without "
-              "it", file=sys.stderr, flush=True)
-        sys.stdout.flush()
-        os._exit(0)
 
 
 _HANDSHAKE = {"--ready-file": ("ready_file", str), "--start-file": ("start_file", str),

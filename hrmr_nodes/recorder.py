@@ -24,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from hrmr_msgs_py.convert import message_class
 from hrmr_msgs_py.qos import rosbag2_qos_yaml
 from hrmr_nodes.bag_writer import BagWriter
+from hrmr_nodes.teardown import bounded_teardown
 
 IGNORED_TOPICS = frozenset({"/parameter_events"})
 
@@ -158,8 +159,7 @@ def spin_until_stopped(node: TopicTap, report) -> None:
     finally:
         node.close()
         print(report(), flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        bounded_teardown(node.get_name(), node, rclpy)
 
 
 if __name__ == "__main__":

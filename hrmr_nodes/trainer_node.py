@@ -46,6 +46,7 @@ from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.qos import EXPERIENCE_QOS, POLICY_QOS
 from hrmr_nodes.robot_node import local_observation
+from hrmr_nodes.teardown import bounded_teardown
 from policies.meppo import Rollout
 from policies.model import TorchObs, batched_forward
 from policies.trainer import Trainer
@@ -562,8 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         node.finish()
         print(node.summary_line(), flush=True)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        bounded_teardown("trainer", node, rclpy)
     return 0
 
 

@@ -866,14 +866,13 @@ def test_startup_parameters_are_read_only(tmp_path, ros_context):
 
 
 def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
-    """A node whose participant deletion hangs exits after TEARDOWN_S, saying so, with 0."""
+    """A process whose participant deletion hangs exits after the bound, saying so, with 0."""
     code = (
         "import time, types\n"
-        "from hrmr_nodes import node_main\n"
-        "node_main.TEARDOWN_S = 1.0\n"
+        "from hrmr_nodes.teardown import bounded_teardown\n"
         "node = types.SimpleNamespace(destroy_node=lambda: time.sleep(60))\n"
         "rclpy = types.SimpleNamespace(try_shutdown=lambda: None)\n"
-        "node_main._teardown('robot', node, rclpy)\n"
+        "bounded_teardown('robot', node, rclpy, timeout_s=1.0)\n"
         "print('not reached')\n"
     )
     began = time.monotonic()
