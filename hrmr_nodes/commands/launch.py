@@ -7,7 +7,8 @@ from pathlib import Path
 
 from hrmr_nodes.commands import CommandError, renamed_flag
 
-DEFAULT_POLICY_NAMES = ("hrmr-navi-r5-v2.pt", "hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
+DEFAULT_POLICY_NAMES = (
+    "hrmr-navi-v3.pt", "hrmr-navi-r5-v2.pt", "hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
 
 
 def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,
@@ -125,7 +126,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def default_policy() -> Path:
-    """The shipped policy `make run` uses: the 5-robot one, else the best available."""
+    """The shipped policy `make run` uses: the newest of DEFAULT_POLICY_NAMES present, else
+    any shipped one."""
     import policies
 
     folder = Path(policies.__file__).parent / "checkpoints"
