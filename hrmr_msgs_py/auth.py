@@ -60,6 +60,21 @@ def _write_private(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+_KEYED: dict[bytes, hmac.HMAC] = {}
+"""an HMAC already keyed with each link key seen: copying it skips the key set-up, which is
+more than half of a tag's cost for our message sizes (`hrmr bench auth`)"""
+
+
+def _tag(key: bytes, body: bytes) -> bytes:
+    """HMAC-SHA256(key, body), the same bytes as `hmac.digest(key, body, sha256)`."""
+    keyed = _KEYED.get(key)
+    if keyed is None:
+        keyed = _KEYED[key] = hmac.new(key, digestmod=_DIGEST)
+    mac = keyed.copy()
+    mac.update(body)
+    return mac.digest()
+
+
 def link_key(master: bytes, a: str, b: str) -> bytes:
     """The key of the link between identities a and b (the same both ways), derived from the
     run's master secret with HKDF-SHA256 (the `cryptography` package)."""
@@ -187,7 +202,7 @@ class Signer:
         if at < 0 or not _is_slack(wire[at + room:]):
             raise ValueError(f"{type(msg).__name__}: its Auth block is not the message's end")
         body = wire[:at]  # the slack after the tags is dropped (rosbags refuses it)
-        return body + b"".join(hmac.digest(key, body, _DIGEST) for _, key in keys)
+        return body + b"".join(_tag(key, body) for _, key in keys)
 
 
 def _is_slack(tail: bytes) -> bool:
@@ -248,7 +263,7 @@ class Verifier:
             if me is not None and receiver != me:
                 continue
             key = self.keyring.key(auth.sender, receiver)
-            expected = None if key is None else hmac.digest(key, body, _DIGEST)
+            expected = None if key is None else _tag(key, body)
             got = tag[index * TAG_BYTES:(index + 1) * TAG_BYTES]
             if expected is None or not hmac.compare_digest(expected, got):
                 return "bad tag"

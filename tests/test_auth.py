@@ -81,6 +81,26 @@ def test_verifier_refuses_each_kind_of_forgery(tmp_path):
     assert whole.check(*foreign, "robot_0") == "other run"
 
 
+def test_tags_are_standard_hmac_sha256_of_the_body_for_each_receivers_key(tmp_path):
+    """The keyed HMACs the signer caches give each receiver the tag of its own link key,
+    the same bytes as a one-shot HMAC-SHA256 (a bag verifier elsewhere needs no cache)."""
+    import hmac
+
+    from hrmr_msgs_py.auth import TAG_BYTES
+
+    folder = create_keyring(tmp_path / "keys", ["simulator", "robot_0", "robot_1"])
+    signer = Signer(Keyring.load(folder, "robot_0"))
+    links = signer.keyring.links
+    for speed in (0.1, 0.2):  # twice: the second time the keyed states come from the cache
+        msg = _command(speed)
+        wire = signer.sign(msg, ["simulator", "robot_1"])  # the tags are its last bytes
+        body, tags = wire[:-2 * TAG_BYTES], wire[-2 * TAG_BYTES:]
+        for index, receiver in enumerate(["simulator", "robot_1"]):
+            expected = hmac.digest(links[receiver], body, hashlib.sha256)
+            assert tags[index * TAG_BYTES:(index + 1) * TAG_BYTES] == expected
+    assert links["simulator"] != links["robot_1"]
+
+
 def test_link_keys_are_per_pair_and_a_restarted_sender_continues(tmp_path):
     ring = create_keyring(tmp_path / "k", ["simulator", "robot_0", "robot_1"])
     robot0, robot1 = Keyring.load(ring, "robot_0"), Keyring.load(ring, "robot_1")
