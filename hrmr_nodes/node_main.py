@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         line = report_line(node)
         if line:
             print(line, flush=True)
-        bounded_teardown(kind, node, rclpy)
+        bounded_teardown(kind, node)
     return 0
 
 

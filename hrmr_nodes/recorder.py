@@ -159,7 +159,7 @@ def spin_until_stopped(node: TopicTap, report) -> None:
     finally:
         node.close()
         print(report(), flush=True)
-        bounded_teardown(node.get_name(), node, rclpy)
+        bounded_teardown(node.get_name(), node)
 
 
 if __name__ == "__main__":

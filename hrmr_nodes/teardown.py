@@ -17,13 +17,15 @@ TEARDOWN_S = 5.0
 """how long a finished process waits for its ROS teardown before it exits anyway"""
 
 
-def bounded_teardown(name: str, node, rclpy, timeout_s: float | None = None) -> None:
+def bounded_teardown(name: str, node, timeout_s: float | None = None) -> None:
     """`node.destroy_node()` then `rclpy.try_shutdown()`; if they take longer than
     `timeout_s` (default TEARDOWN_S), say so on stderr and exit the process with status 0."""
     limit = TEARDOWN_S if timeout_s is None else timeout_s
     done = threading.Event()
 
     def work() -> None:
+        import rclpy
+
         try:
             node.destroy_node()
             rclpy.try_shutdown()

@@ -563,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         node.finish()
         print(node.summary_line(), flush=True)
-        bounded_teardown("trainer", node, rclpy)
+        bounded_teardown("trainer", node)
     return 0
 
 

@@ -871,8 +871,7 @@ def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
         "import time, types\n"
         "from hrmr_nodes.teardown import bounded_teardown\n"
         "node = types.SimpleNamespace(destroy_node=lambda: time.sleep(60))\n"
-        "rclpy = types.SimpleNamespace(try_shutdown=lambda: None)\n"
-        "bounded_teardown('robot', node, rclpy, timeout_s=1.0)\n"
+        "bounded_teardown('robot', node, timeout_s=1.0)\n"
         "print('not reached')\n"
     )
     began = time.monotonic()

@@ -1,0 +1,108 @@
+"""Where a policy's robots hit moving obstacles (issue 10's failure analysis).
+
+    .venv/bin/python tools/obstacle_hits.py POLICY.pt --robots N [--episodes 500] [--seed 777]
+
+For every robot-obstacle collision of the seeded evaluation episodes (deterministic actions,
+M = N obstacles, square_crossing): how far the robot was from its selected target, and whether
+the obstacle was ahead of it (cos > 0.3 between its heading and the obstacle), beside or
+behind.  With --reaction it also asks how much the obstacle changed the robot's action: at
+every step with an obstacle within 0.6 m, the action is computed again with the obstacles
+masked out of the observation, and the mean heading and speed differences are printed, for
+obstacles ahead and closing and for the rest, by distance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from policies.controller import load_controller  # noqa: E402
+from sim_node.config import ScenarioConfig  # noqa: E402
+from sim_node.env import BatchedNavEnv  # noqa: E402
+
+BATCH = 100
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("policy")
+    parser.add_argument("--robots", type=int, required=True)
+    parser.add_argument("--episodes", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=777)
+    parser.add_argument("--reaction", action="store_true",
+                        help="also compare each action near an obstacle with the obstacle masked")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cfg = ScenarioConfig.builtin("square_crossing").replace(
+        num_robots=args.robots, num_obstacles=args.robots)
+    controller = load_controller(args.policy)
+    hits, reactions = [], []
+    for first in range(0, args.episodes, BATCH):
+        ids = np.arange(first, min(first + BATCH, args.episodes))
+        env = BatchedNavEnv(cfg, len(ids), args.seed, auto_reset=False)
+        obs = env.reset(args.seed, episode_ids=ids)
+        controller.reset(env)
+        while env.running.any():
+            speed, turn, target = controller.act(env, obs)
+            if args.reaction:
+                reactions += _reactions(controller, env, obs, speed, turn)
+            was_active, pos, theta = env.active.copy(), env.pos.copy(), env.theta.copy()
+            obs = env.step(speed, turn, target).obs
+            opos, _, orad = env.obstacle_state()
+            d_ro = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1)
+            hit = was_active[:, :, None] & (d_ro < cfg.robot_radius + orad[:, None])
+            for b, i, o in zip(*np.nonzero(hit), strict=True):
+                goal = env.targets[b, env.selected[b, i]]
+                rel = opos[b, o] - pos[b, i]
+                heading = np.array([np.cos(theta[b, i]), np.sin(theta[b, i])])
+                hits.append((np.linalg.norm(goal - pos[b, i]),
+                             rel @ heading / np.linalg.norm(rel)))
+    h = np.array(hits).reshape(-1, 2)
+    print(f"{args.policy}, N = {args.robots}: {len(h)} robot-obstacle hits in "
+          f"{args.episodes} episodes (seed {args.seed})")
+    d, front = h[:, 0], h[:, 1]
+    print(f"  distance to the selected target: < 0.3 m {int((d < 0.3).sum())}, 0.3-0.6 m "
+          f"{int(((d >= 0.3) & (d < 0.6)).sum())}, >= 0.6 m {int((d >= 0.6).sum())}")
+    print(f"  obstacle ahead {int((front > 0.3).sum())}, beside {int((abs(front) <= 0.3).sum())}"
+          f", behind {int((front < -0.3).sum())}")
+    if args.reaction:
+        _print_reactions(np.array(reactions).reshape(-1, 4))
+    return 0
+
+
+def _reactions(controller, env, obs, speed, turn) -> list[tuple]:
+    """(ahead and closing, |turn difference|, speed difference, distance) of robot 0 at this
+    step, against the same observation with its obstacles masked."""
+    nearest = obs.obstacles[:, 0, 0]  # robot frame: dx, dy, vx, vy, radius, distance
+    near = obs.obstacles_mask[:, 0, 0] & (nearest[:, 5] < 0.6) & env.running
+    if not near.any():
+        return []
+    masked = dataclasses.replace(obs, obstacles_mask=np.zeros_like(obs.obstacles_mask),
+                                 obstacles=np.zeros_like(obs.obstacles))
+    speed2, turn2, _ = controller.act(env, masked)
+    rel_vel = nearest[:, 2:4] - obs.ego[:, 0, 0:2]
+    closing = (nearest[:, 0:2] * rel_vel).sum(-1) < 0
+    ahead = nearest[:, 0] > 0.3 * nearest[:, 5]
+    return [(ahead[b] and closing[b], abs(turn[b, 0] - turn2[b, 0]), speed[b, 0] - speed2[b, 0],
+             nearest[b, 5]) for b in np.flatnonzero(near)]
+
+
+def _print_reactions(r: np.ndarray) -> None:
+    print("  what the nearest obstacle changes in robot 0's action (masked out for comparison):")
+    for name, chosen in (("ahead and closing", r[:, 0] == 1), ("other", r[:, 0] == 0)):
+        for low, high in ((0.4, 0.6), (0.25, 0.4), (0.0, 0.25)):
+            m = chosen & (r[:, 3] >= low) & (r[:, 3] < high)
+            if m.any():
+                print(f"    {name:18s} {low:.2f}-{high:.2f} m: {int(m.sum()):5d} steps, heading "
+                      f"{np.degrees(r[m, 1].mean()):5.1f} deg, speed {r[m, 2].mean():+.3f} m/s")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
