@@ -139,6 +139,11 @@ class TrainerNode(Node):
         if self.trainer.fresh_optimizer:
             self.get_logger().info(f"{start} has weights only (a shipped policy): starting a "
                                    "fresh optimiser")
+        if self.trainer.meppo_config.speed_entropy_weight != 1.0:
+            raise ValueError(  # the robots report the whole entropy, not its speed share
+                f"{start}: speed_entropy_weight "
+                f"{self.trainer.meppo_config.speed_entropy_weight} is only supported by "
+                "`hrmr train`; the ROS trainer needs 1.0")
         self.gamma = float(self.trainer.meppo_config.gamma)
         self.version = int(self.trainer.update_index)
         self.groups = [int(g) for g in p["groups"]]

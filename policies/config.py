@@ -88,6 +88,12 @@ class MEPPOConfig:
     """weight of the value loss (Eq. 14)."""
     alpha: float = 0.01
     """temperature: weight of the entropy in the reward (MEPPO only) and in the loss."""
+    speed_entropy_weight: float = 1.0
+    """weight of the speed component in the entropy MEPPO uses (reward bonus and loss).  The
+    executed speed's entropy is largest mid-range and falls steeply towards v_pref, so at
+    alpha 0.01 it outweighs the progress a robot makes by driving at full speed (measured:
+    `hrmr-navi-v3` holds its speed at about 0.8 v_pref everywhere); below 1 it frees the speed
+    while heading and target choice keep their full entropy."""
     center_entropy_bonus: bool = True
     """MEPPO's reward bonus alpha * H centred on the rollout's mean H (`meppo.augment_rewards`:
     the bonus's constant part would be a living cost that collisions escape); False: Eq. 17
@@ -106,6 +112,9 @@ class MEPPOConfig:
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
             raise ValueError(f"algo must be 'meppo' or 'ppo2', not {self.algo!r}")
+        if not 0.0 <= self.speed_entropy_weight <= 1.0:
+            raise ValueError(
+                f"speed_entropy_weight must be in [0, 1], got {self.speed_entropy_weight}")
 
 
 @dataclass

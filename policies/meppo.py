@@ -117,6 +117,14 @@ def ppo_loss(
     }
 
 
+def objective_entropy(out, speed_weight: float) -> torch.Tensor:
+    """The entropy MEPPO maximises for a PolicyOutput: its whole entropy with the speed
+    component weighted by `speed_weight` (MEPPOConfig.speed_entropy_weight)."""
+    if speed_weight == 1.0 or out.speed_entropy is None:
+        return out.entropy
+    return out.entropy - (1.0 - speed_weight) * out.speed_entropy
+
+
 def update_log_alpha(log_alpha: float, entropy: float, target: float, lr: float) -> float:
     """One gradient step on J(alpha) = alpha (H - H_target) w.r.t. log alpha (SAC-style).
 
@@ -231,7 +239,7 @@ def update(
                     mb_adv[c : c + step],
                     b_ret[cidx],
                     out.value,
-                    out.entropy,
+                    objective_entropy(out, cfg.speed_entropy_weight),
                     c_valid,
                     cfg.clip,
                     cfg.value_coef,

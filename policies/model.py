@@ -131,6 +131,8 @@ class PolicyOutput:
     log_prob: torch.Tensor
     entropy: torch.Tensor
     value: torch.Tensor
+    speed_entropy: torch.Tensor | None = None
+    """the speed component's share of `entropy` (MEPPO can weight it on its own)"""
 
 
 def _mlp(sizes: list[int], last_act: bool = True) -> nn.Sequential:
@@ -391,11 +393,13 @@ def act(
     log_prob = log_prob + t_logp_all.gather(-1, target.unsqueeze(-1)).squeeze(-1)
     p = t_logp_all.exp()
     cat_entropy = -(p * t_logp_all).sum(-1)
-    entropy = squashed_entropy(mean, log_std, z.detach()) + cat_entropy
-    return PolicyOutput(raw, target, log_prob, entropy, value)
+    parts = squashed_entropy(mean, log_std, z.detach(), per_component=True)
+    entropy = parts.sum(-1) + cat_entropy
+    return PolicyOutput(raw, target, log_prob, entropy, value, speed_entropy=parts[..., 0])
 
 
-def squashed_entropy(mean: torch.Tensor, log_std: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+def squashed_entropy(mean: torch.Tensor, log_std: torch.Tensor, z: torch.Tensor,
+                     per_component: bool = False) -> torch.Tensor:
     """Entropy of a = tanh(u), u ~ N(mean, std^2), estimated at the sample u = mean + std z.
 
     H(a) = H(u) + E[log |da/du|] = sum(log std + log sqrt(2 pi e)) + E[sum log(1 - tanh(u)^2)]
@@ -404,11 +408,12 @@ def squashed_entropy(mean: torch.Tensor, log_std: torch.Tensor, z: torch.Tensor)
     u, so maximising it moves the mean out of saturation as well as widening the Gaussian.
     In the update z is recovered from the stored action, so the value equals the rollout's.
     Measured in the normalised action box [-1, 1]^2 (unit-free; the physical command's
-    entropy differs by the constant log(v_pref / 2 * max_turn)).
+    entropy differs by the constant log(v_pref / 2 * max_turn)).  `per_component`: the
+    (speed, heading) terms of the sum, last dimension kept.
     """
     u = mean + log_std.exp() * z
-    gauss = (log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1)
-    return gauss + _log1m_tanh_sq(u).sum(-1)
+    parts = log_std + 0.5 * math.log(2 * math.pi * math.e) + _log1m_tanh_sq(u)
+    return parts if per_component else parts.sum(-1)
 
 
 def batched_forward(

@@ -23,7 +23,14 @@ import torch
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, model_config_of, to_dict
 from policies.distributed import Workers
-from policies.meppo import SINGLE, Rollout, stack_obs, update, update_log_alpha
+from policies.meppo import (
+    SINGLE,
+    Rollout,
+    objective_entropy,
+    stack_obs,
+    update,
+    update_log_alpha,
+)
 from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
 
 CSV_FIELDS = (
@@ -124,7 +131,8 @@ class _SummedStats:
 
 
 def collect_rollout(
-    env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9
+    env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9,
+    speed_entropy_weight: float = 1.0,
 ):
     """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
 
@@ -161,7 +169,7 @@ def collect_rollout(
             buf["target"].append(out.target)
             buf["log_prob"].append(out.log_prob)
             buf["value"].append(out.value)
-            buf["entropy"].append(out.entropy)
+            buf["entropy"].append(objective_entropy(out, speed_entropy_weight))
             buf["reward"].append(torch.from_numpy(reward))
             buf["done"].append(torch.from_numpy(done))
             buf["valid"].append(tobs.active.clone())
@@ -315,7 +323,8 @@ class Trainer:
         obs = env.reset(seed=run.seed * 1_000_003 + self.update_index
                         + _RANK_SEED * 1_000_003 * self.workers.rank)
         rollout, stats, _ = collect_rollout(
-            env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma
+            env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma,
+            cfg.speed_entropy_weight,
         )
         stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)

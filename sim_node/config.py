@@ -344,6 +344,11 @@ BUILTIN_SCENARIOS: dict[str, dict[str, Any]] = {
         "arena_size": 3.5,
         "max_steps": 400,
         "min_separation": 0.2,
+        # d_min (the paper gives none): 0.1 m, the arrival tolerance of every other scenario.
+        # The halved radius (0.05 m) is one step of travel at v_pref, so a robot with a 60
+        # degree turn limit can circle a target; 0.1 m is two steps, and half the minimum
+        # separation, so two targets' arrival discs never overlap.
+        "goal_distance": 0.1,
     },
 }
 

@@ -73,6 +73,39 @@ def test_cache_key_changes_with_the_checkpoint(tmp_path, monkeypatch):
         runner._cache_path(method, {"num_robots": 2}, 10, 123)
 
 
+def test_cache_key_sees_a_changed_builtin_default(monkeypatch):
+    """The key holds the resolved scenario, not just a column's overrides."""
+    from sim_node import config
+
+    method = specs.METHODS["orca"]
+    before = runner._cache_path(method, {"scenario": "scalability"}, 10, 123)
+    changed = dict(config.BUILTIN_SCENARIOS["scalability"], goal_distance=0.07)
+    monkeypatch.setitem(config.BUILTIN_SCENARIOS, "scalability", changed)
+    assert runner._cache_path(method, {"scenario": "scalability"}, 10, 123) != before
+
+
+def test_committed_results_seed_the_cache_only_where_they_still_hold(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "CACHE_DIR", tmp_path / "cache")
+    monkeypatch.setattr(specs, "CHECKPOINTS", tmp_path)
+    (tmp_path / "a.pt").write_bytes(b"one")
+    (tmp_path / "b.pt").write_bytes(b"two")
+    monkeypatch.setitem(runner.METHODS, "a", specs.Method("a", "A", "a.pt", "-"))
+    monkeypatch.setitem(runner.METHODS, "b", specs.Method("b", "B", "b.pt", "-"))
+    columns = [{"header": "2", "scenario": {"num_robots": 2}},
+               {"header": "3", "scenario": {"num_robots": 3},
+                "resolved": dict(runner.resolved_scenario({"num_robots": 3}), dt=0.5)}]
+    cell = {"success_rate": 0.5, "episodes": 10, "seed": 123}
+    raw = {"episodes": 10, "seed": 123, "columns": columns, "missing": {},
+           "checkpoints": {"a.pt": runner.file_sha256(tmp_path / "a.pt"), "b.pt": "retrained"},
+           "results": {"a": [cell, cell], "b": [cell, cell]}}
+    # a's first column holds; its second was written under another default; b was retrained
+    assert runner.seed_cache_from_committed(raw) == 1
+    hit = runner._cache_path(runner.METHODS["a"], {"num_robots": 2}, 10, 123)
+    assert json.loads(hit.read_text()) == cell
+    assert not runner._cache_path(runner.METHODS["a"], {"num_robots": 3}, 10, 123).is_file()
+    assert not runner._cache_path(runner.METHODS["b"], {"num_robots": 2}, 10, 123).is_file()
+
+
 def _hrmr(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "experiments", *args],
                           capture_output=True, text=True, timeout=300)

@@ -48,6 +48,32 @@ def test_policy_entropy_is_that_of_the_squashed_action():
     assert bool((shifted < base - 2.0).all())
 
 
+def test_speed_entropy_weight_frees_only_the_speed():
+    """Weight 0: the entropy MEPPO maximises no longer pulls the speed mean away from v_pref,
+    and the heading's pull is untouched."""
+    from policies.config import MEPPOConfig, ModelConfig
+    from policies.meppo import objective_entropy
+    from policies.model import HRMRNavi, TorchObs, batched_forward
+    from policies.synthetic import random_observation
+
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig())
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(0), 2, 3, 3))
+    with torch.no_grad():
+        model.actor[-1].bias[:2] += 1.5  # both means partly saturated
+    grads = {}
+    for weight in (1.0, 0.0):
+        model.zero_grad()
+        out = batched_forward(model, obs, deterministic=True)
+        objective_entropy(out, weight).sum().backward()
+        grads[weight] = model.actor[-1].bias.grad[:2].clone()
+    assert float(grads[1.0][0]) < -0.1  # full weight: drag on the speed mean
+    assert float(grads[0.0][0]) == pytest.approx(0.0, abs=1e-6)
+    assert float(grads[0.0][1]) == pytest.approx(float(grads[1.0][1]))
+    with pytest.raises(ValueError, match="speed_entropy_weight"):
+        MEPPOConfig(speed_entropy_weight=1.5)
+
+
 def test_timeout_bootstrap_observation_sees_the_neighbours():
     env = hand_env(2, max_steps=2)
     place(env, [[0.0, 0.0], [0.5, 0.0]], targets=[[-1.0, -1.0], [1.0, 1.0]])

@@ -18,6 +18,7 @@ def test_builtins_follow_the_spec():
     assert hy.num_static_obstacles == 2 and hy.static_radius == pytest.approx(0.2)
     sc = ScenarioConfig.builtin("scalability")
     assert (sc.arena_size, sc.max_steps, sc.n_obstacles, sc.robot_radius) == (3.5, 400, 10, 0.05)
+    assert sc.d_min == pytest.approx(sq.d_min) == pytest.approx(0.1)  # one d_min in every table
     assert ScenarioConfig.builtin("circle_crossing").layout == "circle"
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -80,12 +81,23 @@ def _table(name: str, args: argparse.Namespace) -> None:
 
     from hrmr_nodes.commands.bench import write_json_atomic
     from hrmr_nodes.experiments import report
-    from hrmr_nodes.experiments.runner import MissingCheckpointError, evaluate_cell, file_sha256
+    from hrmr_nodes.experiments.runner import (
+        MissingCheckpointError,
+        evaluate_cell,
+        file_sha256,
+        resolved_scenario,
+        seed_cache_from_committed,
+    )
     from hrmr_nodes.experiments.specs import EVAL_SEED, METHODS, REPO, TABLES
 
     table = TABLES[name]
     episodes = args.episodes or table.episodes
     to_docs = episodes == table.episodes
+    committed = report.RAW / f"{name}.json"
+    if not args.fresh and committed.is_file():
+        seeded = seed_cache_from_committed(json.loads(committed.read_text()))
+        if seeded:
+            print(f"{name}: {seeded} cells still as committed in {committed.name}, not re-run")
     results, missing, checkpoints = {}, {}, {}
     cells = [(k, i) for k in table.methods for i in range(len(table.columns))]
     bar = tqdm(cells, desc=name, unit="cell")
@@ -109,7 +121,9 @@ def _table(name: str, args: argparse.Namespace) -> None:
                                      results, missing, checkpoints)
     print(markdown)
     raw = {"table": name, "title": table.title, "seed": EVAL_SEED, "episodes": episodes,
-           "columns": [c.__dict__ for c in table.columns], "checkpoints": checkpoints,
+           "columns": [dict(c.__dict__, resolved=resolved_scenario(c.scenario))
+                       for c in table.columns],
+           "checkpoints": checkpoints,
            "missing": missing, "results": results,
            "command": f"hrmr experiments {name}"}
     if not to_docs:

@@ -55,6 +55,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--lr", type=float, default=1e-3)
     g.add_argument("--gamma", type=float, default=0.9)
     g.add_argument("--alpha", type=float, default=0.01, help="entropy temperature")
+    g.add_argument("--speed-entropy-weight", type=float, default=1.0, metavar="W",
+                   help="weight of the speed component in the entropy MEPPO maximises, in "
+                   "[0, 1] (default 1; below 1 the entropy drag that keeps the speed below "
+                   "v_pref is weaker, heading and target keep theirs)")
     g.add_argument("--uncentered-entropy-bonus", action="store_true",
                    help="MEPPO's reward bonus alpha * H exactly as Eq. 17 (default: centred on "
                    "the rollout's mean H, so that it is no living cost a collision escapes)")
@@ -213,6 +217,7 @@ def _handler(args: argparse.Namespace) -> int:
                     learning_rate=args.lr,
                     gamma=args.gamma,
                     alpha=args.alpha,
+                    speed_entropy_weight=args.speed_entropy_weight,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,

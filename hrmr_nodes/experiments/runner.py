@@ -1,8 +1,11 @@
 """Evaluations of (method, column) pairs with a cache keyed by everything that decides them.
 
-The key is the checkpoint's sha256, the scenario parameters, the episode count and the seed,
-so re-running a table after training another baseline only evaluates what changed, and a
-new checkpoint under the same name is never served stale results.
+The key is the checkpoint's sha256, the whole resolved scenario (so a changed built-in
+scenario default is never served stale results), the episode count and the seed, so
+re-running a table after training another baseline only evaluates what changed, and a new
+checkpoint under the same name is never served stale results.  The committed raw tables
+(docs/results/<table>.json) seed the cache on a fresh clone: a cell whose checkpoint hash,
+resolved scenario, episodes and seed all match is taken from there instead of re-run.
 """
 
 from __future__ import annotations
@@ -33,12 +36,58 @@ def policy_id(method: Method) -> str:
     return file_sha256(method.path)
 
 
+def resolved_scenario(scenario: dict) -> dict:
+    """Every parameter of the scenario a column's overrides give, built-in defaults included."""
+    from sim_node.config import ScenarioConfig
+
+    return ScenarioConfig.from_dict(scenario).to_dict()
+
+
 def _cache_path(method: Method, scenario: dict, episodes: int, seed: int) -> Path:
+    return _cache_file(method.key, policy_id(method), resolved_scenario(scenario), episodes,
+                       seed)
+
+
+def _cache_file(method_key: str, policy: str, resolved: dict, episodes: int,
+                seed: int) -> Path:
     key = json.dumps(
-        {"policy": policy_id(method), "scenario": scenario, "episodes": episodes, "seed": seed},
+        {"policy": policy, "scenario": resolved, "episodes": episodes, "seed": seed},
         sort_keys=True,
     )
-    return CACHE_DIR / f"{method.key}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+    return CACHE_DIR / f"{method_key}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
+
+
+def seed_cache_from_committed(raw: dict) -> int:
+    """Cache entries for the cells of a committed raw table (`docs/results/<table>.json`)
+    that are still what they were: same method checkpoint (by hash), same resolved scenario,
+    episodes and seed.  Tables written before they recorded `resolved` are matched by
+    resolving their columns with today's built-in defaults.  Returns how many were seeded."""
+    from hrmr_nodes.commands.bench import write_json_atomic
+
+    seeded = 0
+    columns = raw.get("columns", [])
+    for key, cells in raw.get("results", {}).items():
+        method = METHODS.get(key)
+        if method is None or key in raw.get("missing", {}):
+            continue
+        try:
+            policy = policy_id(method)
+        except MissingCheckpointError:
+            continue
+        if method.path is not None and raw.get("checkpoints", {}).get(method.policy) != policy:
+            continue  # retrained since: its committed numbers are not this checkpoint's
+        for column, metrics in zip(columns, cells, strict=False):  # a row may stop short
+            resolved = column.get("resolved") or resolved_scenario(column["scenario"])
+            if resolved != resolved_scenario(column["scenario"]):
+                continue  # a built-in default changed since the table was written
+            episodes, seed = raw.get("episodes"), raw.get("seed")
+            if metrics.get("episodes") != episodes or metrics.get("seed") != seed:
+                continue
+            cache = _cache_file(key, policy, resolved, episodes, seed)
+            if not cache.is_file():
+                write_json_atomic(cache, metrics)
+                seeded += 1
+    return seeded
 
 
 def evaluate_cell(
