@@ -133,7 +133,7 @@ TABLES = {t.name: t for t in [
         paper_success=paper.TABLE4_SUCCESS, figure="fig7b",
     ),
     Table(
-        "table6", "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, 400 steps",
+        "table6", "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, d_min 0.1 m, 400 steps",
         [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
         ["hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca",
          "orca-nearest"],
