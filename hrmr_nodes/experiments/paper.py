@@ -66,9 +66,10 @@ TABLE6_EXTRA = {
     "orca": [(11.72, 3.42), (14.18, 4.36), (16.58, 4.91), (18.24, 4.28)],
 }
 
-# The paper has one HRMR-Navi row in Table VI; our scalability fine-tune is compared with it too.
-TABLE6_SUCCESS["hrmr-scal"] = TABLE6_SUCCESS["hrmr-r5"]
-TABLE6_EXTRA["hrmr-scal"] = TABLE6_EXTRA["hrmr-r5"]
+# The paper has one HRMR-Navi row in Table VI; our scalability policies are compared with it too.
+for _key in ("hrmr-scal-v2", "hrmr-scal"):
+    TABLE6_SUCCESS[_key] = TABLE6_SUCCESS["hrmr-r5"]
+    TABLE6_EXTRA[_key] = TABLE6_EXTRA["hrmr-r5"]
 
 # hrmr-navi-r5-v2, hrmr-navi-v3 and hrmr-navi-v4 (issue 10) are compared with the paper's
 # HRMR-Navi row of each table they are in: the 3-robot policy's in Tables II and V, the
