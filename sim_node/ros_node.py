@@ -71,6 +71,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
 }
 
 
+RECORDER_SETTLE_S = 0.5
+"""how long a recorded run waits, once the graph shows every reader, before its first step"""
+
+
 @dataclass
 class SimulatorStats:
     """What the node counted; the launcher prints it at the end."""
@@ -142,6 +146,7 @@ class SimulatorNode(Node):
         self.finished = False
         self._phase = "starting"
         self._started_at = time.monotonic()
+        self._connected_since: float | None = None
         self._episode_index = 0
         self._clock_offset_ns = 0  # sim time at which the current episode started
         self._expected: set[int] = set()
@@ -188,8 +193,17 @@ class SimulatorNode(Node):
 
     # ---- protocol ----------------------------------------------------------------------------
     def _try_start(self) -> None:
-        waited = time.monotonic() - self._started_at
+        now = time.monotonic()
+        waited = now - self._started_at
         connected = self._robots_connected()
+        if connected and self.params["wait_for_recorder"]:
+            # The graph shows the recorder subscribed to the command topics before every
+            # robot's own writer has matched it, and a command sent before that match never
+            # reaches the bag: give the robots' writers a moment to match it too.
+            self._connected_since = self._connected_since or now
+            connected = now - self._connected_since >= RECORDER_SETTLE_S
+        elif not connected:
+            self._connected_since = None
         if connected or waited > float(self.params["startup_timeout"]):
             if not connected:
                 self.get_logger().warning("starting without every robot node connected")
