@@ -120,7 +120,7 @@ def ppo_loss(
 def objective_entropy(out, speed_weight: float) -> torch.Tensor:
     """The entropy MEPPO maximises for a PolicyOutput: its whole entropy with the speed
     component weighted by `speed_weight` (MEPPOConfig.speed_entropy_weight)."""
-    if speed_weight == 1.0 or out.speed_entropy is None:
+    if speed_weight == 1.0:
         return out.entropy
     return out.entropy - (1.0 - speed_weight) * out.speed_entropy
 

@@ -131,7 +131,7 @@ class PolicyOutput:
     log_prob: torch.Tensor
     entropy: torch.Tensor
     value: torch.Tensor
-    speed_entropy: torch.Tensor | None = None
+    speed_entropy: torch.Tensor
     """the speed component's share of `entropy` (MEPPO can weight it on its own)"""
 
 

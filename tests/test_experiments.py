@@ -91,18 +91,22 @@ def test_committed_results_seed_the_cache_only_where_they_still_hold(tmp_path, m
     (tmp_path / "b.pt").write_bytes(b"two")
     monkeypatch.setitem(runner.METHODS, "a", specs.Method("a", "A", "a.pt", "-"))
     monkeypatch.setitem(runner.METHODS, "b", specs.Method("b", "B", "b.pt", "-"))
-    columns = [{"header": "2", "scenario": {"num_robots": 2}},
+    columns = [{"header": "2", "scenario": {"num_robots": 2},
+                "resolved": runner.resolved_scenario({"num_robots": 2})},
                {"header": "3", "scenario": {"num_robots": 3},
-                "resolved": dict(runner.resolved_scenario({"num_robots": 3}), dt=0.5)}]
+                "resolved": dict(runner.resolved_scenario({"num_robots": 3}), dt=0.5)},
+               {"header": "4", "scenario": {"num_robots": 4}}]  # written before `resolved`
     cell = {"success_rate": 0.5, "episodes": 10, "seed": 123}
     raw = {"episodes": 10, "seed": 123, "columns": columns, "missing": {},
            "checkpoints": {"a.pt": runner.file_sha256(tmp_path / "a.pt"), "b.pt": "retrained"},
-           "results": {"a": [cell, cell], "b": [cell, cell]}}
-    # a's first column holds; its second was written under another default; b was retrained
+           "results": {"a": [cell, cell, cell], "b": [cell, cell, cell]}}
+    # a's first column holds; its second was written under another default, its third
+    # cannot tell; b was retrained
     assert runner.seed_cache_from_committed(raw) == 1
     hit = runner._cache_path(runner.METHODS["a"], {"num_robots": 2}, 10, 123)
     assert json.loads(hit.read_text()) == cell
     assert not runner._cache_path(runner.METHODS["a"], {"num_robots": 3}, 10, 123).is_file()
+    assert not runner._cache_path(runner.METHODS["a"], {"num_robots": 4}, 10, 123).is_file()
     assert not runner._cache_path(runner.METHODS["b"], {"num_robots": 2}, 10, 123).is_file()
 
 

@@ -59,13 +59,12 @@ def _cache_file(method_key: str, policy: str, resolved: dict, episodes: int,
 
 def seed_cache_from_committed(raw: dict) -> int:
     """Cache entries for the cells of a committed raw table (`docs/results/<table>.json`)
-    that are still what they were: same method checkpoint (by hash), same resolved scenario,
-    episodes and seed.  Tables written before they recorded `resolved` are matched by
-    resolving their columns with today's built-in defaults.  Returns how many were seeded."""
+    that are still what they were: same method checkpoint (by hash), same resolved scenario
+    (as the table recorded it), episodes and seed.  Returns how many were seeded."""
     from hrmr_nodes.commands.bench import write_json_atomic
 
     seeded = 0
-    columns = raw.get("columns", [])
+    episodes, seed = raw.get("episodes"), raw.get("seed")
     for key, cells in raw.get("results", {}).items():
         method = METHODS.get(key)
         if method is None or key in raw.get("missing", {}):
@@ -76,11 +75,10 @@ def seed_cache_from_committed(raw: dict) -> int:
             continue
         if method.path is not None and raw.get("checkpoints", {}).get(method.policy) != policy:
             continue  # retrained since: its committed numbers are not this checkpoint's
-        for column, metrics in zip(columns, cells, strict=False):  # a row may stop short
-            resolved = column.get("resolved") or resolved_scenario(column["scenario"])
-            if resolved != resolved_scenario(column["scenario"]):
-                continue  # a built-in default changed since the table was written
-            episodes, seed = raw.get("episodes"), raw.get("seed")
+        for column, metrics in zip(raw.get("columns", []), cells, strict=False):
+            resolved = column.get("resolved")  # tables before it was recorded: re-run
+            if resolved is None or resolved != resolved_scenario(column["scenario"]):
+                continue  # or a built-in default changed since the table was written
             if metrics.get("episodes") != episodes or metrics.get("seed") != seed:
                 continue
             cache = _cache_file(key, policy, resolved, episodes, seed)
