@@ -256,8 +256,8 @@ class TreeSampler(threading.Thread):
         self.peak_rss = 0
         self.peak_pss = 0
         self.peak_processes = 0
-        self.cpu_timeline: list[tuple[float, float]] = []  # (monotonic, CPU s of the tree)
-        self.role_timeline: list[tuple[float, dict[str, float]]] = []  # CPU s by node role
+        # (monotonic, CPU s by node role); the tree's total is their sum
+        self.role_timeline: list[tuple[float, dict[str, float]]] = []
         self._roles: dict[int, str] = {}
         self._halt = threading.Event()
         self._page = os.sysconf("SC_PAGE_SIZE")
@@ -313,7 +313,6 @@ class TreeSampler(threading.Thread):
     def sample(self, with_pss: bool = False) -> None:
         now = time.monotonic()
         rss = pss = 0
-        cpu = 0.0
         by_role: dict[str, float] = {}
         pids = self._tree()
         for pid in pids:
@@ -323,7 +322,6 @@ class TreeSampler(threading.Thread):
                 with open(f"/proc/{pid}/statm") as f:
                     rss += int(f.read().split()[1]) * self._page
                 used = (int(fields[11]) + int(fields[12])) / self._tick  # utime + stime
-                cpu += used
                 role = self._role(pid)
                 by_role[role] = by_role.get(role, 0.0) + used
                 if with_pss:
@@ -337,27 +335,32 @@ class TreeSampler(threading.Thread):
         self.peak_rss = max(self.peak_rss, rss)
         self.peak_pss = max(self.peak_pss, pss)
         self.peak_processes = max(self.peak_processes, len(pids))
-        self.cpu_timeline.append((now, cpu))
         self.role_timeline.append((now, by_role))
 
     def role_cpu_between(self, t0: float, t1: float) -> dict[str, float]:
-        """CPU seconds each role used between the last samples at or before t0 and t1."""
-        def at(t):
-            before = [roles for when, roles in self.role_timeline if when <= t]
-            return before[-1] if before else {}
-
-        start, end = at(t0), at(t1)
+        """CPU seconds each role used between t0 and t1, read like `cpu_at` (linear between
+        samples), so that the roles add up to the total (a window shorter than the sampling
+        period would otherwise charge whole periods to some roles and nothing to others)."""
+        start, end = self._roles_at(t0), self._roles_at(t1)
+        if start is None or end is None:
+            return {}
         return {role: end[role] - start.get(role, 0.0) for role in sorted(end)}
+
+    def _roles_at(self, t: float) -> dict[str, float] | None:
+        line = self.role_timeline
+        if not line or t < line[0][0] or t > line[-1][0]:
+            return None
+        for (t0, r0), (t1, r1) in zip(line, line[1:], strict=False):
+            if t0 <= t <= t1:
+                share = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+                return {role: r0.get(role, 0.0) + (r1.get(role, 0.0) - r0.get(role, 0.0)) * share
+                        for role in set(r0) | set(r1)}
+        return dict(line[-1][1])
 
     def cpu_at(self, t: float) -> float | None:
         """CPU seconds of the tree at monotonic time t (linear between samples)."""
-        line = self.cpu_timeline
-        if not line or t < line[0][0] or t > line[-1][0]:
-            return None
-        for (t0, c0), (t1, c1) in zip(line, line[1:], strict=False):
-            if t0 <= t <= t1:
-                return c0 if t1 == t0 else c0 + (c1 - c0) * (t - t0) / (t1 - t0)
-        return line[-1][1]
+        roles = self._roles_at(t)
+        return None if roles is None else sum(roles.values())
 
 
 def measure(job: dict) -> dict:

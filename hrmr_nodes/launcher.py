@@ -185,6 +185,7 @@ class LaunchConfig:
             "deterministic": not (self.stochastic or self.train),
             "hop_deadline": self.hop_deadline,
             "comm_range": comm_range,
+            "command_readers": 1 + (self.record is not None),  # the simulator (+ the recorder)
             "seed": self.seed,
             "train": self.train,
             "policy_version": self.policy_version,

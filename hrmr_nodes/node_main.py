@@ -188,7 +188,8 @@ def report_line(node) -> str | None:
         return None
     if hasattr(node, "robot_id"):
         return (f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} "
-                f"messages used, {stats.messages_missing} missing at deadline, dropped "
+                f"messages used, {stats.messages_missing} missing at deadline, "
+                f"{stats.messages_resent} resent, dropped "
                 f"{dict(stats.dropped)}{_auth(node)}")
     return (f"simulator: {stats.steps} steps{_stepping(stats)}, {stats.robots_held} robot-steps "
             f"held, commands dropped {stats.commands_dropped}{_auth(node)}{_window(stats)}")

@@ -51,8 +51,13 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "policy": ("", "policy checkpoint (.pt) written by `hrmr train`"),
     "deterministic": (True, "act with the Gaussian's mean and the most likely target"),
     "hop_deadline": (0.5, "wall seconds to wait for the neighbours' messages of one hop"),
+    "resend_after": (0.2, "wall seconds a hop waits before the robot sends its message again, "
+                          "and again each time as long; a neighbour already past that hop answers "
+                          "with its own (radio is best effort); 0: never"),
     "comm_range": (1.5, "radio range [m]: messages from farther senders are dropped"),
     "group": (-1, "simulator group k (topics under /env_<k>), -1 for none"),
+    "command_readers": (1, "the first command waits (up to 1 s) until this many readers have "
+                           "matched the command writer: the simulator, + a recorder"),
     "seed": (0, "seed of the action sampler (stochastic mode)"),
     "future_steps_kept": (2, "how many steps ahead early messages are kept for"),
     "train": (False, "training mode: sample actions, publish Transitions, load PolicyUpdates"),
@@ -62,6 +67,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "update_dir": ("", "training: file:// policy updates are read only from under this folder "
                        "(the trainer's output folder; empty: any folder)"),
 }
+COMMAND_MATCH_WAIT_S = 1.0
+"""how long the first command may wait for its readers (the simulator's step deadline is
+longer): the graph can show a recorder before this robot's writer has matched it, and a command
+sent before then is missing from the bag"""
 MAX_UPDATE_BYTES = 256 * 1024 * 1024
 """a file:// policy update larger than this is refused (a checkpoint is a few MB)"""
 MAX_INBOX_KEYS = 16
@@ -82,6 +91,8 @@ class RobotNodeStats:
     steps: int = 0
     messages_used: int = 0
     messages_missing: int = 0
+    messages_resent: int = 0
+    """own messages sent again: while a hop waited, or answering a neighbour still at it"""
     dropped: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     decision_wall_s: list[float] = field(default_factory=list)
 
@@ -107,6 +118,12 @@ class RobotNode(Node):
             raise ValueError(f"robot_id: must be >= 0, got {self.robot_id}")
         self.deterministic = bool(self.get_parameter("deterministic").value)
         self.hop_deadline = float(self.get_parameter("hop_deadline").value)
+        self.resend_after = float(self.get_parameter("resend_after").value)
+        if int(self.get_parameter("command_readers").value) < 0:
+            raise ValueError("command_readers must be >= 0")
+        if not (self.hop_deadline > 0 and self.resend_after >= 0):
+            raise ValueError(f"hop_deadline must be > 0 and resend_after >= 0, got "
+                             f"{self.hop_deadline} and {self.resend_after}")
         self.comm_range = float(self.get_parameter("comm_range").value)
         self.future_steps = int(self.get_parameter("future_steps_kept").value)
         checkpoint = None
@@ -156,6 +173,21 @@ class RobotNode(Node):
             self.hop_deadline, self._on_hop_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME)
         )
         self._hop_timer.cancel()
+        # A best-effort message lost under load would otherwise cost a whole hop deadline (and
+        # the episode would differ from a clean run): a waiting robot repeats its message; a
+        # neighbour that already used that hop takes the repeat as a sign that it lost ours.
+        self._sent: dict[int, dict] = {}  # hop -> this step's message payload
+        self._answered: dict[tuple[int, int], float] = {}  # (hop, sender) -> when answered
+        self._resend_timer = self.create_timer(
+            max(self.resend_after, 1e-3), self._on_resend,
+            clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._resend_timer.cancel()
+        self.command_readers = int(self.get_parameter("command_readers").value)
+        self._held_command: tuple[object, float] | None = None  # (message, held since)
+        self._match_timer = self.create_timer(0.01, self._on_match_poll,
+                                              clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._match_timer.cancel()
+        self._commands_matched = False
         self.train = bool(self.get_parameter("train").value)
         if self.train:
             self._init_training(checkpoint, group_arg)
@@ -192,6 +224,7 @@ class RobotNode(Node):
             )
         self._decision_started = time.perf_counter()
         self._key, self._hop, self._obs = key, 0, data
+        self._sent, self._answered = {}, {}
         self._expected = {int(j) for j in data["comm_neighbor_ids"]} - {self.robot_id}
         self._neighbour_identities = [f"robot_{j}" for j in sorted(self._expected)]
         self._forget_before(key)
@@ -205,14 +238,40 @@ class RobotNode(Node):
             return
         q, k, v = self._state.message()
         episode, step = self._key
-        self.pub_comm.publish(self.auth.sign(to_msg(CommMessage, {
+        self._sent[self._hop] = {
             "stamp_ns": self._obs["stamp_ns"], "sender_id": self.robot_id, "episode": episode,
             "step": step, "hop": self._hop, "sender_position": self._obs["ego"]["position"],
             "query": q.numpy(), "key": k.numpy(), "value": v.numpy(),
-        }), self._neighbour_identities))
+        }
+        self._publish_comm(self._hop)
         self._waiting = True
         self._hop_timer.reset()
+        if self.resend_after > 0:
+            self._resend_timer.reset()
         self._check_hop()
+
+    def _publish_comm(self, hop: int) -> None:
+        """Signed afresh each time: a repeat has its own sequence number, not a replay's."""
+        self.pub_comm.publish(self.auth.sign(to_msg(CommMessage, self._sent[hop]),
+                                             self._neighbour_identities))
+
+    def _on_resend(self) -> None:
+        if not self._waiting or self._hop not in self._sent:
+            self._resend_timer.cancel()
+            return
+        self._publish_comm(self._hop)
+        self.stats.messages_resent += 1
+
+    def _answer_behind(self, sender: int, hop: int) -> None:
+        """`sender` is still at `hop` of our step: it lost our message, send it again (at most
+        once per resend interval and sender, so a repeating neighbour cannot make us flood)."""
+        now = time.monotonic()
+        last = self._answered.get((hop, sender))
+        if hop not in self._sent or (last is not None and now - last < self.resend_after):
+            return
+        self._answered[(hop, sender)] = now
+        self._publish_comm(hop)
+        self.stats.messages_resent += 1
 
     # ---- communication -----------------------------------------------------------------------
     def _comm_wanted(self, wire: bytes) -> bool:
@@ -231,6 +290,8 @@ class RobotNode(Node):
         if (episode, step) == self._key and sender not in self._expected and 0 <= hop < max(
                 self.hops, 1):
             reason = "stale message" if hop < self._hop else "sender not a neighbour"
+        elif (episode, step) == self._key and hop < self._hop and self.resend_after <= 0:
+            reason = "stale message"  # a neighbour behind us, and we do not answer
         elif (episode, step) < self._key:
             reason = "stale message"
         elif self._too_far_ahead((episode, step, hop)):
@@ -259,6 +320,10 @@ class RobotNode(Node):
             self._drop("hop out of range")
             return
         if self._key is not None:
+            if key[:2] == self._key and key[2] < self._hop and self.resend_after > 0 and (
+                    int(data["sender_id"]) in self._expected):
+                self._answer_behind(int(data["sender_id"]), key[2])  # not junk: not counted
+                return
             if key[:2] < self._key or (key[:2] == self._key and key[2] < self._hop):
                 self._drop("stale message")
                 return
@@ -291,6 +356,7 @@ class RobotNode(Node):
         if not (timed_out or self._expected <= set(box)):
             return
         self._hop_timer.cancel()
+        self._resend_timer.cancel()
         self._waiting = False
         usable = self._usable(box)
         missing = self._expected - set(usable)
@@ -336,7 +402,7 @@ class RobotNode(Node):
             v_pref = torch.tensor(np.float32(self._obs["v_pref"]))
             speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]))
         episode, step = self._key
-        self.pub_command.publish(self.auth.sign(to_msg(RobotCommand, {
+        self._send_command(self.auth.sign(to_msg(RobotCommand, {
             "stamp_ns": self._obs["stamp_ns"], "robot_id": self.robot_id, "episode": episode,
             "step": step, "speed": float(np.float32(speed.item())),
             "heading_change": float(np.float32(turn.item())),
@@ -346,6 +412,32 @@ class RobotNode(Node):
         self.stats.decision_wall_s.append(time.perf_counter() - self._decision_started)
         if self.train:
             self._remember_action(out, speed, turn)
+
+    def _send_command(self, msg) -> None:
+        if not self._commands_matched and (
+                self.pub_command.get_subscription_count() < self.command_readers):
+            self._held_command = (msg, time.monotonic())
+            self._match_timer.reset()
+            return
+        self._commands_matched = True
+        self.pub_command.publish(msg)
+
+    def _on_match_poll(self) -> None:
+        if self._held_command is None:
+            self._match_timer.cancel()
+            return
+        msg, since = self._held_command
+        matched = self.pub_command.get_subscription_count() >= self.command_readers
+        if not matched and time.monotonic() - since < COMMAND_MATCH_WAIT_S:
+            return
+        if not matched:
+            self.get_logger().warning(
+                f"command writer matched {self.pub_command.get_subscription_count()} of "
+                f"{self.command_readers} readers after {COMMAND_MATCH_WAIT_S} s: sending anyway")
+        self._match_timer.cancel()
+        self._held_command = None
+        self._commands_matched = True
+        self.pub_command.publish(msg)
 
     # ---- training mode (issue 5 item 3): transitions out, policy updates in ------------------
     def _init_training(self, checkpoint: dict | None, group) -> None:
@@ -388,6 +480,7 @@ class RobotNode(Node):
             return True
         if self._waiting:
             self._hop_timer.cancel()
+            self._resend_timer.cancel()
             self._waiting = False
         self._key = key
         if self.train:  # the scene after the last step: the trainer bootstraps from it

@@ -197,9 +197,9 @@ class SimulatorNode(Node):
         waited = now - self._started_at
         connected = self._robots_connected()
         if connected and self.params["wait_for_recorder"]:
-            # The graph shows the recorder subscribed to the command topics before every
-            # robot's own writer has matched it, and a command sent before that match never
-            # reaches the bag: give the robots' writers a moment to match it too.
+            # The graph shows the recorder subscribed before every robot's own writers have
+            # matched it.  Robots hold their first command until its writer has matched the
+            # recorder (`command_readers`); their radio writers get this moment to match too.
             self._connected_since = self._connected_since or now
             connected = now - self._connected_since >= RECORDER_SETTLE_S
         elif not connected:

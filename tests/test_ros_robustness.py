@@ -17,6 +17,7 @@ import array
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -144,7 +145,8 @@ def _decide(context, model, inject: bool, scale: float) -> tuple[tuple, dict, in
     own = np.asarray(obs["ego"]["position"])
     near, far = own + np.array([0.5, 0.0]), own + np.array([5.0, 0.0])
     robot = RobotNode(robot_id=0, model=model, context=context, parameter_overrides=[
-        Parameter("hop_deadline", value=0.5), Parameter("comm_range", value=1.5)])
+        Parameter("hop_deadline", value=0.5), Parameter("comm_range", value=1.5),
+        Parameter("resend_after", value=0.0)])  # each junk message is injected exactly once
     helper = rclpy.create_node("scripted_neighbours", context=context)
     executor = rclpy.executors.SingleThreadedExecutor(context=context)
     executor.add_node(robot)
@@ -201,6 +203,79 @@ def test_robot_drops_bad_comm_messages_and_never_uses_them(tmp_path, ros_context
     assert clean_missing == dirty_missing == 2  # robot 2 never had a usable message
     assert dirty == clean  # bit for bit: none of the junk reached the policy
     assert other != clean  # ... while the neighbour's values do matter
+
+
+def test_robot_repeats_a_lost_radio_message_and_answers_a_neighbour_behind(tmp_path,
+                                                                         ros_context):
+    """Best-effort radio loses messages under load.  A scripted neighbour 1 ignores robot 0's
+    first message of each hop (as if its reply were lost): robot 0 repeats its own after
+    `resend_after` and has every hop within about that, not the 5 s hop deadline.  Then the
+    neighbour sends hop 0 again (it is still there): robot 0 answers once with its hop-0 message
+    and ignores a second request within the interval."""
+    import rclpy
+    from hrmr_msgs.msg import CommMessage, Observation, RobotCommand
+    from rclpy.parameter import Parameter
+
+    from hrmr_msgs_py import topics
+    from hrmr_msgs_py.convert import from_msg, to_msg
+    from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+
+    model, _ = load_model(write_policy(tmp_path / "p.pt", hops=2))
+    obs = _robot0_observation(STEP)
+    obs["comm_neighbor_ids"] = np.array([1], dtype=np.uint32)
+    near = np.asarray(obs["ego"]["position"]) + np.array([0.5, 0.0])
+    robot = RobotNode(robot_id=0, model=model, context=ros_context, parameter_overrides=[
+        Parameter("hop_deadline", value=5.0), Parameter("resend_after", value=0.2),
+        Parameter("comm_range", value=1.5)])
+    helper = rclpy.create_node("lossy_neighbour", context=ros_context)
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(robot)
+    executor.add_node(helper)
+    heard: list[int] = []  # hops of robot 0's messages, in arrival order
+    commands: list[dict] = []
+    pub_obs = helper.create_publisher(Observation, topics.robot_topic(0, topics.OBSERVATION),
+                                      CONTROL_QOS)
+    pub_comm = helper.create_publisher(CommMessage, topics.group_topic(topics.COMM), COMM_QOS)
+
+    def reply(hop: int):
+        return _comm(1, STEP, hop, near, np.full((3, HIDDEN), 0.1 * (hop + 1), np.float32))
+
+    def on_comm(msg):
+        if msg.sender_id != 0:
+            return
+        heard.append(msg.hop)
+        if heard.count(msg.hop) == 2 and not commands:  # the first one "was lost"
+            pub_comm.publish(reply(msg.hop))
+
+    helper.create_subscription(CommMessage, topics.group_topic(topics.COMM), on_comm, COMM_QOS)
+    helper.create_subscription(RobotCommand, topics.robot_topic(0, topics.COMMAND),
+                               lambda m: commands.append(from_msg(m)), CONTROL_QOS)
+    try:
+        spin_until(executor, lambda: pub_obs.get_subscription_count() >= 1
+                   and pub_comm.get_subscription_count() >= 2
+                   and helper.count_publishers(topics.group_topic(topics.COMM)) >= 2, 20,
+                   "the robot node's endpoints")
+        spin_for(executor, 0.3)
+        started = time.monotonic()
+        pub_obs.publish(to_msg(Observation, obs))
+        spin_until(executor, lambda: commands, 20, "the robot's command")
+        took = time.monotonic() - started
+        assert took < 2.5, f"{took:.2f} s: the hops waited for their deadline"
+        assert robot.stats.messages_missing == 0 and robot.stats.messages_used == 2
+        assert heard == [0, 0, 1, 1] and robot.stats.messages_resent == 2
+        pub_comm.publish(reply(0))  # neighbour 1 still at hop 0: it lost robot 0's message
+        spin_until(executor, lambda: len(heard) == 5, 5, "robot 0's answer")
+        assert heard[-1] == 0
+        pub_comm.publish(reply(0))  # asked again within resend_after: no second answer
+        spin_for(executor, 0.1)
+        assert len(heard) == 5 and robot.stats.messages_resent == 3
+        assert dict(robot.stats.dropped) == {}  # a neighbour's repeat is not junk
+    finally:
+        executor.shutdown(timeout_sec=1)
+        robot.destroy_node()
+        helper.destroy_node()
 
 
 # ---- simulator node: bad commands -------------------------------------------------------------
@@ -780,7 +855,9 @@ def test_comm_flood_changes_neither_memory_nor_the_episode(tmp_path, ros_domain)
         assert launcher.returncode == 0, out
         (record,) = json.loads(results.read_text())["records"]
         steps_line = next(line for line in out.splitlines() if line.startswith("simulator:"))
-        print(f"{name}: {sent} junk messages sent; {steps_line.split(';')[0]}")
+        resent = sum(int(m) for m in re.findall(r"(\d+) resent", out))
+        print(f"{name}: {sent} junk messages sent; {steps_line.split(';')[0]}; robots sent "
+              f"{resent} radio messages again")
         return record, peak
 
     clean, clean_peak = run("clean", flood=False)

@@ -46,13 +46,17 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
     from policies.controller import load_model
 
     out = tmp_path / "ros_train.pt"
+    # The update runs beside the robots (update_in_thread), so whether they switch within the
+    # run depends on how fast the episodes go: 2 episodes passed in 0.7 s on a loaded machine,
+    # before the first 0.36 s update reached them.  6 episodes leave several updates' margin.
+    episodes = 6
     cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
-                       scenario_file=short_episodes, episodes=2, train=True,
+                       scenario_file=short_episodes, episodes=episodes, train=True,
                        steps_per_update=16, train_output=out, domain_id=ros_domain,
                        quiet=True, timeout_s=90)
     result = launch(cfg)
     assert result.exit_code == 0, (result.failures, result.node_reports)
-    assert len(result.records) == 2
+    assert len(result.records) == episodes
     line = next(r for r in result.node_reports if r.startswith("trainer:"))
     updates = int(re.search(r"trainer: (\d+) updates", line).group(1))
     assert updates >= 1, line
@@ -62,8 +66,8 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
     dropped = int(re.search(r"dropped (\d+)", line).group(1))
     pending = int(re.search(r"pending (\d+)", line).group(1))
     assert received == used + dropped + pending and used > 0
-    # every transition was received: 2 robots x (2 episodes x 30 steps + 1 terminal each)
-    assert received == 2 * (2 * 30 + 2), line
+    # every transition was received: 2 robots x (episodes x (30 steps + 1 terminal))
+    assert received == 2 * episodes * (30 + 1), line
     by_version = eval(re.search(r"by policy version (\{[^}]*\})", line).group(1))
     assert any(v >= 1 and n > 0 for v, n in by_version.items()), line  # robots switched
     model, data = load_model(out)  # weights_only, the same format as `hrmr train`
