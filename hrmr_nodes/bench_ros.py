@@ -426,7 +426,8 @@ def _worker(job: dict) -> dict:
     figures.update(
         wall_s=round(result.wall_s, 2), failures=result.failures,
         outcomes=[r["outcome"] for r in result.records],
-        robot_messages_missing=_robot_missing(result.node_reports),
+        robot_messages_missing=_robot_count(result.node_reports, "missing at deadline"),
+        robot_messages_resent=_robot_count(result.node_reports, "resent"),
         auth_ms_per_step=_auth_ms_per_step(result.node_reports, figures.get("steps") or 0),
     )
     print(_RESULT_TAG + json.dumps(figures), flush=True)
@@ -458,10 +459,11 @@ def _auth_ms_per_step(reports: list[str], steps: int) -> float | None:
     return round(sum(total) / steps, 2) if total and steps else None
 
 
-def _robot_missing(reports: list[str]) -> int:
+def _robot_count(reports: list[str], what: str) -> int:
+    """The sum over the robots' report lines of the count before `what`."""
     total = 0
     for line in reports:
-        match = re.search(r"(\d+) missing at deadline", line)
+        match = re.search(rf"(\d+) {what}", line)
         if line.startswith("robot_") and match:
             total += int(match[1])
     return total
