@@ -130,15 +130,65 @@ EXPECTED_DROPS = {  # per run of 2 hops
 }
 
 
+class _Robot0Rig:
+    """Robot 0 and a scripted neighbour node on one executor: the neighbour publishes
+    observations and radio messages and collects robot 0's commands."""
+
+    def __init__(self, context, robot, name: str):
+        import rclpy
+        from hrmr_msgs.msg import CommMessage, Observation
+
+        from hrmr_msgs_py import topics
+        from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+
+        self.robot = robot
+        self.helper = rclpy.create_node(name, context=context)
+        self.executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        self.executor.add_node(robot)
+        self.executor.add_node(self.helper)
+        self.commands: list[dict] = []
+        self.pub_obs = self.helper.create_publisher(
+            Observation, topics.robot_topic(0, topics.OBSERVATION), CONTROL_QOS)
+        self.pub_comm = self.helper.create_publisher(
+            CommMessage, topics.group_topic(topics.COMM), COMM_QOS)
+
+    def listen(self, on_comm) -> None:
+        """Hear /comm and robot 0's commands; return once every endpoint has matched."""
+        from hrmr_msgs.msg import CommMessage, RobotCommand
+
+        from hrmr_msgs_py import topics
+        from hrmr_msgs_py.convert import from_msg
+        from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+
+        helper = self.helper
+        helper.create_subscription(CommMessage, topics.group_topic(topics.COMM), on_comm,
+                                   COMM_QOS)
+        helper.create_subscription(RobotCommand, topics.robot_topic(0, topics.COMMAND),
+                                   lambda m: self.commands.append(from_msg(m)), CONTROL_QOS)
+        spin_until(self.executor, lambda: self.pub_obs.get_subscription_count() >= 1
+                   and self.pub_comm.get_subscription_count() >= 2
+                   and helper.count_publishers(topics.group_topic(topics.COMM)) >= 2
+                   and helper.count_publishers(topics.robot_topic(0, topics.COMMAND)) >= 1,
+                   20, "the robot node's endpoints")
+        spin_for(self.executor, 0.3)  # graph seen: let the matching finish on both sides
+
+    def observe(self, obs: dict) -> None:
+        from hrmr_msgs.msg import Observation
+
+        from hrmr_msgs_py.convert import to_msg
+
+        self.pub_obs.publish(to_msg(Observation, obs))
+
+    def close(self) -> None:
+        self.executor.shutdown(timeout_sec=1)
+        self.robot.destroy_node()
+        self.helper.destroy_node()
+
+
 def _decide(context, model, inject: bool, scale: float) -> tuple[tuple, dict, int, int]:
     """One robot-0 decision over DDS with a scripted neighbour 1 (and injected junk)."""
-    import rclpy
-    from hrmr_msgs.msg import CommMessage, Observation, RobotCommand
     from rclpy.parameter import Parameter
 
-    from hrmr_msgs_py import topics
-    from hrmr_msgs_py.convert import from_msg, to_msg
-    from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
     from hrmr_nodes.robot_node import RobotNode
 
     obs = _robot0_observation(STEP)
@@ -147,47 +197,30 @@ def _decide(context, model, inject: bool, scale: float) -> tuple[tuple, dict, in
     robot = RobotNode(robot_id=0, model=model, context=context, parameter_overrides=[
         Parameter("hop_deadline", value=0.5), Parameter("comm_range", value=1.5),
         Parameter("resend_after", value=0.0)])  # each junk message is injected exactly once
-    helper = rclpy.create_node("scripted_neighbours", context=context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=context)
-    executor.add_node(robot)
-    executor.add_node(helper)
-    commands: list[dict] = []
-    pub_obs = helper.create_publisher(Observation, topics.robot_topic(0, topics.OBSERVATION),
-                                      CONTROL_QOS)
-    pub_comm = helper.create_publisher(CommMessage, topics.group_topic(topics.COMM), COMM_QOS)
+    rig = _Robot0Rig(context, robot, "scripted_neighbours")
 
     def on_comm(msg):
         if msg.sender_id != 0:
             return
         if inject:
             for bad in _bad_messages(msg.hop, near, far):
-                pub_comm.publish(bad)
+                rig.pub_comm.publish(bad)
         values = scale * np.random.default_rng(100 + msg.hop).normal(
             size=(3, HIDDEN)).astype(np.float32)
-        pub_comm.publish(_comm(1, STEP, msg.hop, near, values))
+        rig.pub_comm.publish(_comm(1, STEP, msg.hop, near, values))
 
-    helper.create_subscription(CommMessage, topics.group_topic(topics.COMM), on_comm, COMM_QOS)
-    helper.create_subscription(RobotCommand, topics.robot_topic(0, topics.COMMAND),
-                               lambda m: commands.append(from_msg(m)), CONTROL_QOS)
     try:
-        spin_until(executor, lambda: pub_obs.get_subscription_count() >= 1
-                   and pub_comm.get_subscription_count() >= 2
-                   and helper.count_publishers(topics.group_topic(topics.COMM)) >= 2
-                   and helper.count_publishers(topics.robot_topic(0, topics.COMMAND)) >= 1,
-                   20, "the robot node's endpoints")
-        spin_for(executor, 0.3)  # graph seen: let the matching finish on both sides
-        pub_obs.publish(to_msg(Observation, obs))
-        spin_until(executor, lambda: commands, 20, "the robot's command")
-        spin_until(executor, lambda: robot._hop_timer.is_canceled(), 2, "the hop timer")
-        command = commands[0]
+        rig.listen(on_comm)
+        rig.observe(obs)
+        spin_until(rig.executor, lambda: rig.commands, 20, "the robot's command")
+        spin_until(rig.executor, lambda: robot._hop_timer.is_canceled(), 2, "the hop timer")
+        command = rig.commands[0]
         assert (command["episode"], command["step"], command["robot_id"]) == (0, STEP, 0)
         return ((command["speed"], command["heading_change"], command["target_index"]),
                 dict(robot.stats.dropped), robot.stats.messages_used,
                 robot.stats.messages_missing)
     finally:
-        executor.shutdown(timeout_sec=1)
-        robot.destroy_node()
-        helper.destroy_node()
+        rig.close()
 
 
 def test_robot_drops_bad_comm_messages_and_never_uses_them(tmp_path, ros_context):
@@ -212,13 +245,8 @@ def test_robot_repeats_a_lost_radio_message_and_answers_a_neighbour_behind(tmp_p
     `resend_after` and has every hop within about that, not the 5 s hop deadline.  Then the
     neighbour sends hop 0 again (it is still there): robot 0 answers once with its hop-0 message
     and ignores a second request within the interval."""
-    import rclpy
-    from hrmr_msgs.msg import CommMessage, Observation, RobotCommand
     from rclpy.parameter import Parameter
 
-    from hrmr_msgs_py import topics
-    from hrmr_msgs_py.convert import from_msg, to_msg
-    from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
     from hrmr_nodes.robot_node import RobotNode
     from policies.controller import load_model
 
@@ -229,15 +257,8 @@ def test_robot_repeats_a_lost_radio_message_and_answers_a_neighbour_behind(tmp_p
     robot = RobotNode(robot_id=0, model=model, context=ros_context, parameter_overrides=[
         Parameter("hop_deadline", value=5.0), Parameter("resend_after", value=0.2),
         Parameter("comm_range", value=1.5)])
-    helper = rclpy.create_node("lossy_neighbour", context=ros_context)
-    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
-    executor.add_node(robot)
-    executor.add_node(helper)
+    rig = _Robot0Rig(ros_context, robot, "lossy_neighbour")
     heard: list[int] = []  # hops of robot 0's messages, in arrival order
-    commands: list[dict] = []
-    pub_obs = helper.create_publisher(Observation, topics.robot_topic(0, topics.OBSERVATION),
-                                      CONTROL_QOS)
-    pub_comm = helper.create_publisher(CommMessage, topics.group_topic(topics.COMM), COMM_QOS)
 
     def reply(hop: int):
         return _comm(1, STEP, hop, near, np.full((3, HIDDEN), 0.1 * (hop + 1), np.float32))
@@ -246,36 +267,27 @@ def test_robot_repeats_a_lost_radio_message_and_answers_a_neighbour_behind(tmp_p
         if msg.sender_id != 0:
             return
         heard.append(msg.hop)
-        if heard.count(msg.hop) == 2 and not commands:  # the first one "was lost"
-            pub_comm.publish(reply(msg.hop))
+        if heard.count(msg.hop) == 2 and not rig.commands:  # the first one "was lost"
+            rig.pub_comm.publish(reply(msg.hop))
 
-    helper.create_subscription(CommMessage, topics.group_topic(topics.COMM), on_comm, COMM_QOS)
-    helper.create_subscription(RobotCommand, topics.robot_topic(0, topics.COMMAND),
-                               lambda m: commands.append(from_msg(m)), CONTROL_QOS)
     try:
-        spin_until(executor, lambda: pub_obs.get_subscription_count() >= 1
-                   and pub_comm.get_subscription_count() >= 2
-                   and helper.count_publishers(topics.group_topic(topics.COMM)) >= 2, 20,
-                   "the robot node's endpoints")
-        spin_for(executor, 0.3)
+        rig.listen(on_comm)
         started = time.monotonic()
-        pub_obs.publish(to_msg(Observation, obs))
-        spin_until(executor, lambda: commands, 20, "the robot's command")
+        rig.observe(obs)
+        spin_until(rig.executor, lambda: rig.commands, 20, "the robot's command")
         took = time.monotonic() - started
         assert took < 2.5, f"{took:.2f} s: the hops waited for their deadline"
         assert robot.stats.messages_missing == 0 and robot.stats.messages_used == 2
         assert heard == [0, 0, 1, 1] and robot.stats.messages_resent == 2
-        pub_comm.publish(reply(0))  # neighbour 1 still at hop 0: it lost robot 0's message
-        spin_until(executor, lambda: len(heard) == 5, 5, "robot 0's answer")
+        rig.pub_comm.publish(reply(0))  # neighbour 1 still at hop 0: it lost robot 0's message
+        spin_until(rig.executor, lambda: len(heard) == 5, 5, "robot 0's answer")
         assert heard[-1] == 0
-        pub_comm.publish(reply(0))  # asked again within resend_after: no second answer
-        spin_for(executor, 0.1)
+        rig.pub_comm.publish(reply(0))  # asked again within resend_after: no second answer
+        spin_for(rig.executor, 0.1)
         assert len(heard) == 5 and robot.stats.messages_resent == 3
         assert dict(robot.stats.dropped) == {}  # a neighbour's repeat is not junk
     finally:
-        executor.shutdown(timeout_sec=1)
-        robot.destroy_node()
-        helper.destroy_node()
+        rig.close()
 
 
 # ---- simulator node: bad commands -------------------------------------------------------------
