@@ -18,6 +18,7 @@ on a full pipe; a failed node's last log lines are shown.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import secrets
 import signal
@@ -189,6 +190,7 @@ class LaunchConfig:
             "seed": self.seed,
             "train": self.train,
             "policy_version": self.policy_version,
+            "speed_entropy_weight": _speed_entropy_weight(str(self.policy)) if self.train else -1.0,
             "update_dir": str(Path(self.train_output).resolve().parent) if self.train else "",
             "keyring": self.keyring_param(),
             "run_id": self.run_id,
@@ -634,6 +636,16 @@ def _stop_all(children: dict[str, subprocess.Popen], result: LaunchResult,
         if child.returncode not in (0, -signal.SIGINT) and errors:
             reports.append(f"{name}: " + errors[-1])
     return reports
+
+
+@functools.lru_cache(maxsize=8)
+def _speed_entropy_weight(policy: str) -> float:
+    """The recipe's speed-entropy weight, which the trainer reads from the same checkpoint:
+    robots given a model without its checkpoint (one process) must report entropy alike."""
+    from policies.checkpoint import load_checkpoint
+
+    recipe = load_checkpoint(policy).get("meppo_config") or {}
+    return float(recipe.get("speed_entropy_weight", 1.0))
 
 
 def _start_trainer_process(cfg, n, start, children, listener, result) -> bool:

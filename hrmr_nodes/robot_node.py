@@ -32,6 +32,7 @@ from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.peek import comm_routing
 from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
 from policies.controller import load_model
+from policies.meppo import objective_entropy
 from policies.model import (
     RobotState as PolicyState,
 )
@@ -62,6 +63,9 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "future_steps_kept": (2, "how many steps ahead early messages are kept for"),
     "train": (False, "training mode: sample actions, publish Transitions, load PolicyUpdates"),
     "policy_version": (-1, "version of the initial policy (-1: the checkpoint's update count)"),
+    "speed_entropy_weight": (-1.0, "training: weight of the speed component in the entropy a "
+                                   "Transition reports for MEPPO's reward bonus (-1: the "
+                                   "checkpoint's meppo_config, else 1)"),
     "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
     "run_id": (0, "the launch's id in every Auth block (0: the keyring's own run id)"),
     "update_dir": ("", "training: file:// policy updates are read only from under this folder "
@@ -450,6 +454,13 @@ class RobotNode(Node):
         if version < 0:
             version = int(checkpoint["counters"]["update"]) if checkpoint else 0
         self.training = RobotTrainingStats(version=version)
+        weight = float(self.get_parameter("speed_entropy_weight").value)
+        if weight < 0:  # the recipe the policy was trained with, as the trainer reads it
+            weight = float(((checkpoint or {}).get("meppo_config") or {}).get(
+                "speed_entropy_weight", 1.0))
+        if not 0.0 <= weight <= 1.0:
+            raise ValueError(f"speed_entropy_weight must be in [0, 1] (or -1), got {weight}")
+        self.speed_entropy_weight = weight
         self._pending: dict | None = None  # the acted step whose outcome is not known yet
         self._next_policy: tuple | None = None  # (model, version, sha256) verified, not live
         self.pub_transition = self.create_publisher(
@@ -495,7 +506,8 @@ class RobotNode(Node):
             "key": self._key, "data": self._obs, "raw": out.raw.numpy().astype(np.float32),
             "speed": float(np.float32(speed.item())), "turn": float(np.float32(turn.item())),
             "target": int(out.target.item()), "log_prob": float(out.log_prob.item()),
-            "entropy": float(out.entropy.item()), "value": float(out.value.item()),
+            "entropy": float(objective_entropy(out, self.speed_entropy_weight).item()),
+            "value": float(out.value.item()),
             "version": self.training.version,
         }
 

@@ -140,10 +140,10 @@ class TrainerNode(Node):
             self.get_logger().info(f"{start} has weights only (a shipped policy): starting a "
                                    "fresh optimiser")
         if self.trainer.meppo_config.speed_entropy_weight != 1.0:
-            raise ValueError(  # the robots report the whole entropy, not its speed share
-                f"{start}: speed_entropy_weight "
-                f"{self.trainer.meppo_config.speed_entropy_weight} is only supported by "
-                "`hrmr train`; the ROS trainer needs 1.0")
+            # the robots weight the entropy they report alike (their speed_entropy_weight
+            # parameter, from the same checkpoint's recipe or set by the launcher)
+            self.get_logger().info(
+                f"speed entropy weighted {self.trainer.meppo_config.speed_entropy_weight}")
         self.gamma = float(self.trainer.meppo_config.gamma)
         self.version = int(self.trainer.update_index)
         self.groups = [int(g) for g in p["groups"]]

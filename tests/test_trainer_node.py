@@ -38,7 +38,7 @@ def short_episodes(tmp_path: Path) -> Path:
     return path
 
 
-def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes, tmp_path):
+def test_distributed_training_processes(ros_domain, tiny_policy, tmp_path):
     """1 simulator, 2 robot processes, trainer process: updates happen, robots switch to the
     new version (their transitions carry it), and received = used + dropped + pending."""
     from hrmr_nodes.launcher import LaunchConfig, launch
@@ -50,8 +50,10 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
     # run depends on how fast the episodes go: 2 episodes passed in 0.7 s on a loaded machine,
     # before the first 0.36 s update reached them.  6 episodes leave several updates' margin.
     episodes = 6
+    scenario = tmp_path / "wide.yaml"  # 8 m apart on average: nobody arrives in 30 steps
+    scenario.write_text("max_steps: 30\narena_size: 12.0\n")
     cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
-                       scenario_file=short_episodes, episodes=episodes, train=True,
+                       scenario_file=scenario, episodes=episodes, train=True,
                        steps_per_update=16, train_output=out, domain_id=ros_domain,
                        quiet=True, timeout_s=90)
     result = launch(cfg)
@@ -66,8 +68,10 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
     dropped = int(re.search(r"dropped (\d+)", line).group(1))
     pending = int(re.search(r"pending (\d+)", line).group(1))
     assert received == used + dropped + pending and used > 0
-    # every transition was received: 2 robots x (episodes x (30 steps + 1 terminal))
-    assert received == 2 * episodes * (30 + 1), line
+    # every transition was received: per episode, 2 robots x (its steps + 1 terminal); in the
+    # 12 m arena an episode ends early only by a collision, which ends it for both
+    steps = [r["steps"] for r in result.records]
+    assert received == sum(2 * (k + 1) for k in steps), (steps, line)
     by_version = eval(re.search(r"by policy version (\{[^}]*\})", line).group(1))
     assert any(v >= 1 and n > 0 for v, n in by_version.items()), line  # robots switched
     model, data = load_model(out)  # weights_only, the same format as `hrmr train`
@@ -331,3 +335,48 @@ def test_groups_feed_one_trainer(ros_domain, tiny_policy, short_episodes, tmp_pa
         assert received >= 2 * 2 * 10, text  # both episodes of both robots reached it
     names = {r.split(":")[0] for r in result.node_reports}
     assert {"simulator@env_0", "simulator@env_1", "robot_1@env_1"} <= names, names
+
+
+def test_robots_report_the_entropy_of_their_policys_recipe(tmp_path, ros_domain):
+    """A policy trained with `--speed-entropy-weight 0` can be trained on over ROS: the
+    trainer takes the weight from the checkpoint, and each robot reports the entropy of its
+    Transition weighted alike, from the checkpoint (processes) or from the launcher (one
+    process, where a robot gets a model without its checkpoint)."""
+    import dataclasses
+    import types
+
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.launcher import LaunchConfig
+    from hrmr_nodes.robot_node import RobotNode
+    from policies.controller import load_model
+
+    scenario = ScenarioConfig.builtin("square_crossing").replace(
+        num_robots=2, num_targets=None, num_obstacles=0)
+    policy = tmp_path / "w0.pt"
+    Trainer(scenario, ModelConfig(hidden=32), dataclasses.replace(
+        MEPPOConfig(), speed_entropy_weight=0.0), RunConfig(num_envs=1, steps_per_update=8)
+    ).save(policy)
+    assert LaunchConfig(policy=policy, train=True).robot_parameters(0, 1.5)[
+        "speed_entropy_weight"] == 0.0
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        from_file = RobotNode(robot_id=0, context=context, parameter_overrides=[
+            Parameter("policy", value=str(policy)), Parameter("train", value=True)])
+        given = RobotNode(robot_id=1, model=load_model(policy)[0], context=context,
+                          parameter_overrides=[Parameter("train", value=True),
+                                               Parameter("speed_entropy_weight", value=0.5)])
+        assert (from_file.speed_entropy_weight, given.speed_entropy_weight) == (0.0, 0.5)
+        out = types.SimpleNamespace(  # what `act` returns, with known entropies
+            raw=torch.zeros(2), target=torch.tensor(0), log_prob=torch.tensor(-1.0),
+            value=torch.tensor(0.0), entropy=torch.tensor(-1.5), speed_entropy=torch.tensor(-2.0))
+        for robot, expected in ((from_file, -1.5 - (-2.0)), (given, -1.5 - 0.5 * (-2.0))):
+            robot._key, robot._obs = (0, 0), {}
+            robot._remember_action(out, torch.tensor(0.1), torch.tensor(0.0))
+            assert robot._pending["entropy"] == pytest.approx(expected)
+        for robot in (from_file, given):
+            robot.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
