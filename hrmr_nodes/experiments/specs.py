@@ -52,7 +52,7 @@ METHODS = {m.key: m for m in [
     Method("hrmr-r5", "HRMR-Navi (5-robot)", "hrmr-navi-r5.pt",
            "3-robot run at 2.35M steps + 215k steps on 5 robots"),
     Method("hrmr-v5", "HRMR-Navi v5 (1-5 robots)", "hrmr-navi-v5.pt",
-           "v4 + 1.23M steps of the same cycle, speed entropy weighted 0 (issue 10)"),
+           "v4 + 2.0M steps of the same cycle, speed entropy weighted 0 (issue 10)"),
     Method("hrmr-v4", "HRMR-Navi v4 (1-5 robots)", "hrmr-navi-v4.pt",
            "v3 + 768k steps of the same N = 1-5 cycle at lr 1e-4 (issue 10)"),
     Method("hrmr-v3", "HRMR-Navi v3 (1-5 robots)", "hrmr-navi-v3.pt",
