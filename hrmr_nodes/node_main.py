@@ -190,9 +190,17 @@ def report_line(node) -> str | None:
         return (f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} "
                 f"messages used, {stats.messages_missing} missing at deadline, "
                 f"{stats.messages_resent} resent, dropped "
-                f"{dict(stats.dropped)}{_auth(node)}")
+                f"{dict(stats.dropped)}{_training(node)}{_auth(node)}")
     return (f"simulator: {stats.steps} steps{_stepping(stats)}, {stats.robots_held} robot-steps "
             f"held, commands dropped {stats.commands_dropped}{_auth(node)}{_window(stats)}")
+
+
+def _training(node) -> str:
+    training = getattr(node, "training", None) if getattr(node, "train", False) else None
+    if training is None:
+        return ""
+    return (f"; {training.transitions_published} transitions published, "
+            f"{training.transitions_lost} lost, policy version {training.version}")
 
 
 def _auth(node) -> str:

@@ -123,8 +123,9 @@ class RobotNode(Node):
         self.deterministic = bool(self.get_parameter("deterministic").value)
         self.hop_deadline = float(self.get_parameter("hop_deadline").value)
         self.resend_after = float(self.get_parameter("resend_after").value)
-        if int(self.get_parameter("command_readers").value) < 0:
-            raise ValueError("command_readers must be >= 0")
+        self.command_readers = int(self.get_parameter("command_readers").value)
+        if self.command_readers < 0:
+            raise ValueError(f"command_readers must be >= 0, got {self.command_readers}")
         if not (self.hop_deadline > 0 and self.resend_after >= 0):
             raise ValueError(f"hop_deadline must be > 0 and resend_after >= 0, got "
                              f"{self.hop_deadline} and {self.resend_after}")
@@ -186,7 +187,6 @@ class RobotNode(Node):
             max(self.resend_after, 1e-3), self._on_resend,
             clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._resend_timer.cancel()
-        self.command_readers = int(self.get_parameter("command_readers").value)
         self._held_command: tuple[object, float] | None = None  # (message, held since)
         self._match_timer = self.create_timer(0.01, self._on_match_poll,
                                               clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -294,8 +294,6 @@ class RobotNode(Node):
         if (episode, step) == self._key and sender not in self._expected and 0 <= hop < max(
                 self.hops, 1):
             reason = "stale message" if hop < self._hop else "sender not a neighbour"
-        elif (episode, step) == self._key and hop < self._hop and self.resend_after <= 0:
-            reason = "stale message"  # a neighbour behind us, and we do not answer
         elif (episode, step) < self._key:
             reason = "stale message"
         elif self._too_far_ahead((episode, step, hop)):

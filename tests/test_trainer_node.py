@@ -38,7 +38,7 @@ def short_episodes(tmp_path: Path) -> Path:
     return path
 
 
-def test_distributed_training_processes(ros_domain, tiny_policy, tmp_path):
+def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes, tmp_path):
     """1 simulator, 2 robot processes, trainer process: updates happen, robots switch to the
     new version (their transitions carry it), and received = used + dropped + pending."""
     from hrmr_nodes.launcher import LaunchConfig, launch
@@ -50,10 +50,8 @@ def test_distributed_training_processes(ros_domain, tiny_policy, tmp_path):
     # run depends on how fast the episodes go: 2 episodes passed in 0.7 s on a loaded machine,
     # before the first 0.36 s update reached them.  6 episodes leave several updates' margin.
     episodes = 6
-    scenario = tmp_path / "wide.yaml"  # 8 m apart on average: nobody arrives in 30 steps
-    scenario.write_text("max_steps: 30\narena_size: 12.0\n")
     cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
-                       scenario_file=scenario, episodes=episodes, train=True,
+                       scenario_file=short_episodes, episodes=episodes, train=True,
                        steps_per_update=16, train_output=out, domain_id=ros_domain,
                        quiet=True, timeout_s=90)
     result = launch(cfg)
@@ -68,10 +66,12 @@ def test_distributed_training_processes(ros_domain, tiny_policy, tmp_path):
     dropped = int(re.search(r"dropped (\d+)", line).group(1))
     pending = int(re.search(r"pending (\d+)", line).group(1))
     assert received == used + dropped + pending and used > 0
-    # every transition was received: per episode, 2 robots x (its steps + 1 terminal); in the
-    # 12 m arena an episode ends early only by a collision, which ends it for both
-    steps = [r["steps"] for r in result.records]
-    assert received == sum(2 * (k + 1) for k in steps), (steps, line)
+    # every transition the robots published was received (how many depends on when each
+    # robot's episode ended, which the updates change): at least a terminal one per episode
+    published = [int(re.search(r"(\d+) transitions published", r).group(1))
+                 for r in result.node_reports if r.startswith("robot_")]
+    assert len(published) == 2 and all(n >= episodes for n in published), result.node_reports
+    assert received == sum(published), (published, line)
     by_version = eval(re.search(r"by policy version (\{[^}]*\})", line).group(1))
     assert any(v >= 1 and n > 0 for v, n in by_version.items()), line  # robots switched
     model, data = load_model(out)  # weights_only, the same format as `hrmr train`
