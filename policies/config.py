@@ -74,6 +74,11 @@ class MEPPOConfig:
     """'meppo' (entropy in reward and loss) or 'ppo2' (entropy only as loss regulariser)."""
     learning_rate: float = 1e-3
     """Adam step size for actor and critic (V-A: 0.001)."""
+    lr_final: float | None = None
+    """Adam step size at the run's `total_steps`, reached linearly from `learning_rate` at
+    step 0 (CleanRL's `anneal_lr`); None keeps it constant.  A fine-tune at a constant step
+    size wanders between snapshots by about a standard error of the evaluation; decaying it
+    lets the last updates settle instead of picking the luckiest snapshot."""
     gamma: float = 0.9
     """discount factor (V-A: 0.9)."""
     gae_lambda: float = 0.95
@@ -112,6 +117,9 @@ class MEPPOConfig:
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
             raise ValueError(f"algo must be 'meppo' or 'ppo2', not {self.algo!r}")
+        if self.lr_final is not None and not 0.0 <= self.lr_final <= self.learning_rate:
+            raise ValueError(f"lr_final must be in [0, learning_rate {self.learning_rate}], "
+                             f"got {self.lr_final}")
         if not 0.0 <= self.speed_entropy_weight <= 1.0:
             raise ValueError(
                 f"speed_entropy_weight must be in [0, 1], got {self.speed_entropy_weight}")

@@ -314,10 +314,21 @@ class Trainer:
         self.global_step += int(env_steps)
         return parts, alpha
 
+    def learning_rate_at(self, step: int) -> float:
+        """The step size of the update that starts at env step `step` (`lr_final`'s schedule)."""
+        cfg = self.meppo_config
+        if cfg.lr_final is None:
+            return cfg.learning_rate
+        done = min(1.0, step / max(1, self.run_config.total_steps))
+        return cfg.learning_rate + (cfg.lr_final - cfg.learning_rate) * done
+
     def train_update(self) -> dict:
         """One iteration: fresh episodes, rollout, update; returns the CSV row."""
         run, cfg = self.run_config, self.meppo_config
         start = time.perf_counter()
+        lr = self.learning_rate_at(self.global_step)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
         counts = self.counts_at(self.global_step)
         env = self._env_for(counts)
         obs = env.reset(seed=run.seed * 1_000_003 + self.update_index

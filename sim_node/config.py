@@ -96,6 +96,14 @@ class RewardConfig:
     progress: str = "team"
     """`team`: beta times the decrease of the team-mean goal distance (Eq. 11 as printed, a
     robot's own progress is worth beta / N); `own`: of the robot's own goal distance"""
+    target_switch: str = "free"
+    """`free`: both ends of a step's progress are measured to the target selected in that
+    step, so a robot that changes its target keeps the progress it made towards the old one
+    and is paid again towards the new one (progress can be farmed by switching back and
+    forth); `charged`: the step's starting distance is to the target selected the step
+    before (the nearest target on a robot's first step), so a robot's progress adds up to
+    (distance to its nearest target at the start - its final distance) however often it
+    switches, and a switch to a farther target costs the difference"""
 
 
 @dataclass
@@ -292,6 +300,9 @@ class ScenarioConfig:
             raise ConfigError(
                 f"circle_radius + perturbation must be <= arena_size / 2, got {self.circle_radius}"
             )
+        if self.reward.target_switch not in ("free", "charged"):
+            raise ConfigError("reward.target_switch must be 'free' or 'charged', got "
+                              f"{self.reward.target_switch!r}")
         if self.reward.progress not in ("team", "own"):
             raise ConfigError(
                 f"reward.progress must be 'team' or 'own', got {self.reward.progress!r}"

@@ -148,6 +148,16 @@ class BatchedNavEnv:
         self.parked_visible = config.parked_robots == "obstacle"
         self._env_index = np.arange(B)
 
+    def _distance_to_previous_goal(self, prev_pos: np.ndarray, previous_intent: np.ndarray
+                                   ) -> np.ndarray:
+        """(B, N) distance from where each robot was to the target it selected the step
+        before; before its first selection, to its nearest target (a function of the state,
+        so the first choice cannot be a windfall)."""
+        d_all = np.linalg.norm(prev_pos[:, :, None, :] - self.targets[:, None, :, :], axis=-1)
+        before = np.take_along_axis(d_all, np.maximum(previous_intent, 0)[..., None],
+                                    axis=2)[..., 0]
+        return np.where(previous_intent >= 0, before, d_all.min(axis=2))
+
     # ---- episodes --------------------------------------------------------------------------
     def reset(self, seed: int | None = None, episode_ids=None) -> LocalObservation:
         """Load new episodes into every env and return their first observations.
@@ -282,6 +292,7 @@ class BatchedNavEnv:
         turn = turn * act
         tidx = np.clip(np.asarray(target_index, dtype=np.int64), 0, T - 1)
         self.selected = np.where(act, tidx, self.selected)
+        previous_intent = self.intent
         self.intent = np.where(act, tidx, self.intent)
 
         # kinematics (unicycle; holonomic = unbounded turn)
@@ -330,7 +341,10 @@ class BatchedNavEnv:
         goal = np.where(self.arrived | new_arr, self.robot_claim, self.selected)
         goal_pos = np.take_along_axis(self.targets, goal[..., None], axis=1)
         d_now = np.linalg.norm(self.pos - goal_pos, axis=-1)
-        d_prev = np.linalg.norm(prev_pos - goal_pos, axis=-1)
+        if rw.target_switch == "charged":
+            d_prev = self._distance_to_previous_goal(prev_pos, previous_intent)
+        else:
+            d_prev = np.linalg.norm(prev_pos - goal_pos, axis=-1)
         if rw.progress == "own":
             progress = d_prev - d_now
         else:

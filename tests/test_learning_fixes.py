@@ -103,6 +103,29 @@ def test_own_progress_credits_the_robot_that_moved():
     assert rewards["team"].tolist() == pytest.approx([step / 2, step / 2], abs=1e-6)
 
 
+def test_charged_target_switch_makes_progress_path_independent():
+    """Drive 3 steps towards target 0, turn round, drive 3 steps towards target 1 (back to the
+    start, halfway between them): `free` pays all six steps, `charged` nets the true zero."""
+    paid = {}
+    for switch in ("free", "charged"):
+        env = hand_env(2, **{"reward": {"progress": "own", "distance_coef": 0.0,
+                                         "discomfort_coef": 0.0, "target_switch": switch}})
+        place(env, [[0.0, 0.0], [0.0, 1.2]], theta=[0.0, 0.0],
+              targets=[[1.0, 0.0], [-1.0, 0.0]])
+        total = 0.0
+        for k in range(6):
+            turn = np.pi if k == 3 else 0.0
+            env.theta[0, 0] += turn  # a U-turn by hand (the command bounds turns to 60 deg)
+            res = env.step(np.array([[0.2, 0.0]]), np.zeros((1, 2)),
+                           np.array([[0 if k < 3 else 1, 0]]))
+            total += float(res.reward[0, 0])
+        paid[switch] = total
+        np.testing.assert_allclose(env.pos[0, 0], [0.0, 0.0], atol=1e-9)
+    step = 0.2 * 0.25
+    assert paid["free"] == pytest.approx(6 * step, abs=1e-6)
+    assert paid["charged"] == pytest.approx(0.0, abs=1e-6)
+
+
 def test_parked_robots_removed_are_neither_seen_nor_hit():
     for mode, hit in (("obstacle", True), ("removed", False)):
         env = hand_env(2, parked_robots=mode)

@@ -170,3 +170,27 @@ def test_learning_one_robot_no_obstacles():
     after = _success(trainer)
     assert before <= 0.3, before
     assert after >= 0.8, (after, [r["success_rate"] for r in rows])
+
+
+def test_lr_final_decays_the_step_size_linearly_and_survives_resume(tmp_path):
+    trainer = Trainer(_scenario(2, 1), ModelConfig(hidden=16),
+                      MEPPOConfig(epochs=1, minibatches=2, learning_rate=1e-3, lr_final=0.0),
+                      RunConfig(num_envs=2, steps_per_update=12, total_steps=48, seed=3))
+    assert [trainer.learning_rate_at(s) for s in (0, 24, 48, 96)] == pytest.approx(
+        [1e-3, 5e-4, 0.0, 0.0])
+    trainer.train_update()
+    assert trainer.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
+    trainer.save(tmp_path / "a.pt")
+    resumed = Trainer.from_checkpoint(tmp_path / "a.pt")
+    assert resumed.meppo_config.lr_final == 0.0
+    before = _weights(resumed)
+    resumed.train_update()  # at step 24: half the step size, the weights move
+    assert resumed.optimizer.param_groups[0]["lr"] == pytest.approx(5e-4)
+    assert any((resumed.model.state_dict()[k] != v).any() for k, v in before.items())
+    before = _weights(resumed)
+    resumed.train_update()  # at step 48 = total_steps: a step size of 0 moves nothing
+    assert resumed.optimizer.param_groups[0]["lr"] == 0.0
+    for k, v in before.items():
+        torch.testing.assert_close(resumed.model.state_dict()[k], v, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="lr_final"):
+        MEPPOConfig(learning_rate=1e-4, lr_final=1e-3)

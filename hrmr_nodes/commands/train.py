@@ -53,6 +53,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--num-envs", type=int, default=24)
     g.add_argument("--steps-per-update", type=int, default=640)
     g.add_argument("--lr", type=float, default=1e-3)
+    g.add_argument("--lr-final", type=float, default=None, metavar="LR",
+                   help="decay the step size linearly from --lr at step 0 to LR at "
+                   "--total-steps (default: constant --lr)")
     g.add_argument("--gamma", type=float, default=0.9)
     g.add_argument("--alpha", type=float, default=0.01, help="entropy temperature")
     g.add_argument("--speed-entropy-weight", type=float, default=1.0, metavar="W",
@@ -215,6 +218,7 @@ def _handler(args: argparse.Namespace) -> int:
                 MEPPOConfig(
                     algo=args.algo,
                     learning_rate=args.lr,
+                    lr_final=args.lr_final,
                     gamma=args.gamma,
                     alpha=args.alpha,
                     speed_entropy_weight=args.speed_entropy_weight,

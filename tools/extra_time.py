@@ -1,0 +1,93 @@
+"""Where a policy's extra time goes (issue 10: extra time within ORCA's + 1 s).
+
+    .venv/bin/python tools/extra_time.py POLICY.pt --robots N [--episodes 200] [--seed 777]
+
+Over the successful seeded evaluation episodes (deterministic actions, M = N obstacles,
+square_crossing) each robot's extra time, arrival time T minus straight distance S to the
+target it claimed over v_pref, is split exactly into
+- driving below v_pref: T - L / v_pref, with L the length of the path it drove;
+- a longer path than the straight line: (L - S) / v_pref, of which the part driven while it
+  was heading for another target than the one it claimed ("switches") is shown apart.
+`orca` as POLICY runs the ORCA baseline instead, for the same split of its rows.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from policies.controller import load_controller  # noqa: E402
+from sim_node.config import ScenarioConfig  # noqa: E402
+from sim_node.env import BatchedNavEnv  # noqa: E402
+from sim_node.orca_baseline import OrcaController  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("policy")
+    parser.add_argument("--robots", type=int, required=True)
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=777)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cfg = ScenarioConfig.builtin("square_crossing").replace(
+        num_robots=args.robots, num_obstacles=args.robots)
+    controller = (OrcaController(cfg.robot_orca) if args.policy == "orca"
+                  else load_controller(args.policy))
+    B, N, v = args.episodes, args.robots, cfg.v_pref
+    env = BatchedNavEnv(cfg, B, args.seed, auto_reset=False)
+    obs = env.reset(args.seed, episode_ids=np.arange(B))
+    controller.reset(env)
+    start = env.pos.copy()
+    path = np.zeros((B, N))
+    selected_log, moved_log = [], []
+    slow_steps = np.zeros((B, N))
+    while env.running.any():
+        speed, turn, target = controller.act(env, obs)
+        active = env.active.copy()
+        before = env.pos.copy()
+        result = env.step(speed, turn, target)
+        obs = result.obs
+        moved = np.linalg.norm(env.pos - before, axis=-1) * active
+        path += moved
+        slow_steps += active & (np.asarray(speed) < 0.5 * v)
+        selected_log.append(np.where(active, env.selected, -1))
+        moved_log.append(moved)
+    ok = env.outcome == 1
+    if not ok.any():
+        print("no successful episode")
+        return 1
+    claim = env.robot_claim
+    straight = np.linalg.norm(env.targets[np.arange(B)[:, None], claim] - start, axis=-1)
+    arrival = env.arrival_step * cfg.dt
+    sel, mov = np.stack(selected_log), np.stack(moved_log)  # (steps, B, N)
+    elsewhere = (mov * ((sel >= 0) & (sel != claim[None]))).sum(0)
+    switches = ((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)).sum(0)
+    extra = arrival - straight / v
+    slow = arrival - path / v
+    detour = (path - straight) / v
+    m = ok[:, None] & np.ones((1, N), bool)
+    print(f"{args.policy}, N = {N}, {int(ok.sum())} of {B} episodes successful (seed "
+          f"{args.seed}); per robot, mean over the successful episodes:")
+    print(f"  extra time {extra[m].mean():.2f} s = below v_pref {slow[m].mean():.2f} s"
+          f" + longer path {detour[m].mean():.2f} s"
+          f" (of which heading elsewhere {(elsewhere[m] / v).mean():.2f} s)")
+    print(f"  straight {straight[m].mean():.2f} m, driven {path[m].mean():.2f} m; mean speed "
+          f"{(path[m] / np.maximum(arrival[m], 1e-9)).mean() / v:.3f} v_pref; steps below 0.5 "
+          f"v_pref {slow_steps[m].mean():.1f}; target switches {switches[m].mean():.2f} "
+          f"(robots with any: {(switches[m] > 0).mean():.2f})")
+    # the episode's extra time is the mean over its robots: how it is spread over episodes
+    per_episode = extra[ok].mean(axis=1)
+    print(f"  episode extra time percentiles 50/90/99: "
+          f"{np.percentile(per_episode, (50, 90, 99)).round(2)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
