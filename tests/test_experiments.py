@@ -84,6 +84,19 @@ def test_cache_key_sees_a_changed_builtin_default(monkeypatch):
     assert runner._cache_path(method, {"scenario": "scalability"}, 10, 123) != before
 
 
+def test_an_option_added_at_its_old_behaviour_keeps_the_recorded_cells():
+    """reward.target_switch came after the tables: at `free` (what every run did before) the
+    key is what it was; `charged` is a different scenario."""
+    method = specs.METHODS["orca"]
+    plain = runner._cache_path(method, {"num_robots": 2}, 10, 123)
+    free = runner._cache_path(method, {"num_robots": 2, "reward": {"target_switch": "free"}},
+                              10, 123)
+    charged = runner._cache_path(
+        method, {"num_robots": 2, "reward": {"target_switch": "charged"}}, 10, 123)
+    assert free == plain and charged != plain
+    assert "target_switch" not in runner.resolved_scenario({"num_robots": 2})["reward"]
+
+
 def test_committed_results_seed_the_cache_only_where_they_still_hold(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "CACHE_DIR", tmp_path / "cache")
     monkeypatch.setattr(specs, "CHECKPOINTS", tmp_path)

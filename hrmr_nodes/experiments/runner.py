@@ -36,11 +36,22 @@ def policy_id(method: Method) -> str:
     return file_sha256(method.path)
 
 
+ADDED_AT_OLD_BEHAVIOUR = {("reward", "target_switch"): "free"}
+"""scenario parameters added after tables were recorded, with the value that reproduces what
+every run before them did: at that value they stay out of the key, so a new option does not
+throw away every recorded cell (set to anything else, they are in it)."""
+
+
 def resolved_scenario(scenario: dict) -> dict:
-    """Every parameter of the scenario a column's overrides give, built-in defaults included."""
+    """Every parameter of the scenario a column's overrides give, built-in defaults included
+    (less `ADDED_AT_OLD_BEHAVIOUR` where it has its old value)."""
     from sim_node.config import ScenarioConfig
 
-    return ScenarioConfig.from_dict(scenario).to_dict()
+    resolved = ScenarioConfig.from_dict(scenario).to_dict()
+    for (section, name), old in ADDED_AT_OLD_BEHAVIOUR.items():
+        if resolved.get(section, {}).get(name, old) == old:
+            resolved.get(section, {}).pop(name, None)
+    return resolved
 
 
 def _cache_path(method: Method, scenario: dict, episodes: int, seed: int) -> Path:
