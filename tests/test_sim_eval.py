@@ -246,3 +246,19 @@ def test_every_readme_example_parses(capsys):
         except SystemExit as done:
             pytest.fail(f"README example does not parse ({done.code}): {command}\n"
                         f"{capsys.readouterr().err}")
+
+
+def test_extra_time_tool_splits_what_it_reports():
+    """tools/extra_time.py: extra time = time below v_pref + longer path, to the printed digit."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = Path(__file__).resolve().parents[1] / "tools" / "extra_time.py"
+    out = subprocess.run([sys.executable, str(tool), "orca", "--robots", "2", "--episodes", "6"],
+                         capture_output=True, text=True, timeout=120, check=True).stdout
+    total, slow, detour = (float(x) for x in re.search(
+        r"extra time (-?[\d.]+) s = below v_pref (-?[\d.]+) s \+ longer path (-?[\d.]+) s",
+        out).groups())
+    assert abs(total - (slow + detour)) <= 0.011

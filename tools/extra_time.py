@@ -13,33 +13,15 @@ target it claimed over v_pref, is split exactly into
 
 from __future__ import annotations
 
-import argparse
-import sys
-from pathlib import Path
-
 import numpy as np
-import torch
+from analysis_setup import policy_parser, scenario_and_controller
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from policies.controller import load_controller  # noqa: E402
-from sim_node.config import ScenarioConfig  # noqa: E402
-from sim_node.env import BatchedNavEnv  # noqa: E402
-from sim_node.orca_baseline import OrcaController  # noqa: E402
+from sim_node.env import BatchedNavEnv
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("policy")
-    parser.add_argument("--robots", type=int, required=True)
-    parser.add_argument("--episodes", type=int, default=200)
-    parser.add_argument("--seed", type=int, default=777)
-    args = parser.parse_args()
-    torch.set_num_threads(1)
-    cfg = ScenarioConfig.builtin("square_crossing").replace(
-        num_robots=args.robots, num_obstacles=args.robots)
-    controller = (OrcaController(cfg.robot_orca) if args.policy == "orca"
-                  else load_controller(args.policy))
+    args = policy_parser(__doc__, episodes=200).parse_args()
+    cfg, controller = scenario_and_controller(args)
     B, N, v = args.episodes, args.robots, cfg.v_pref
     env = BatchedNavEnv(cfg, B, args.seed, auto_reset=False)
     obs = env.reset(args.seed, episode_ids=np.arange(B))

@@ -13,36 +13,24 @@ obstacles ahead and closing and for the rest, by distance.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
-import torch
+from analysis_setup import policy_parser, scenario_and_controller
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from policies.controller import load_controller  # noqa: E402
-from sim_node.config import ScenarioConfig  # noqa: E402
-from sim_node.env import BatchedNavEnv  # noqa: E402
+from sim_node.env import BatchedNavEnv
 
 BATCH = 100
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("policy")
-    parser.add_argument("--robots", type=int, required=True)
-    parser.add_argument("--episodes", type=int, default=500)
-    parser.add_argument("--seed", type=int, default=777)
+    parser = policy_parser(__doc__, episodes=500)
     parser.add_argument("--reaction", action="store_true",
                         help="also compare each action near an obstacle with the obstacle masked")
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    cfg = ScenarioConfig.builtin("square_crossing").replace(
-        num_robots=args.robots, num_obstacles=args.robots)
-    controller = load_controller(args.policy)
+    if args.reaction and args.policy == "orca":
+        parser.error("--reaction asks the policy's model again: it needs a checkpoint")
+    cfg, controller = scenario_and_controller(args)
     hits, reactions = [], []
     for first in range(0, args.episodes, BATCH):
         ids = np.arange(first, min(first + BATCH, args.episodes))

@@ -11,31 +11,18 @@ chose not to drive at full speed, however little the scene asks it to slow down.
 
 from __future__ import annotations
 
-import argparse
-import sys
-from pathlib import Path
-
 import numpy as np
-import torch
+from analysis_setup import policy_parser, scenario_and_controller
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from policies.controller import load_controller  # noqa: E402
-from sim_node.config import ScenarioConfig  # noqa: E402
-from sim_node.env import BatchedNavEnv  # noqa: E402
+from sim_node.env import BatchedNavEnv
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("policy")
-    parser.add_argument("--robots", type=int, required=True)
-    parser.add_argument("--episodes", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=777)
+    parser = policy_parser(__doc__, episodes=100)
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    cfg = ScenarioConfig.builtin("square_crossing").replace(
-        num_robots=args.robots, num_obstacles=args.robots)
-    controller = load_controller(args.policy)
+    if args.policy == "orca":
+        parser.error("the speed profile reads the actor's output: it needs a checkpoint")
+    cfg, controller = scenario_and_controller(args)
     heads: list[np.ndarray] = []
     controller.model.actor.register_forward_hook(
         lambda _m, _i, out: heads.append(out.detach().reshape(-1, 4).numpy()))
