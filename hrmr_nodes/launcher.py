@@ -643,9 +643,9 @@ def _speed_entropy_weight(policy: str) -> float:
     """The recipe's speed-entropy weight, which the trainer reads from the same checkpoint:
     robots given a model without its checkpoint (one process) must report entropy alike."""
     from policies.checkpoint import load_checkpoint
+    from policies.config import recipe_speed_entropy_weight
 
-    recipe = load_checkpoint(policy).get("meppo_config") or {}
-    return float(recipe.get("speed_entropy_weight", 1.0))
+    return recipe_speed_entropy_weight(load_checkpoint(policy))
 
 
 def _start_trainer_process(cfg, n, start, children, listener, result) -> bool:

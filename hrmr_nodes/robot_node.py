@@ -31,6 +31,7 @@ from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.peek import comm_routing
 from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
+from policies.config import recipe_speed_entropy_weight
 from policies.controller import load_model
 from policies.meppo import objective_entropy
 from policies.model import (
@@ -454,8 +455,7 @@ class RobotNode(Node):
         self.training = RobotTrainingStats(version=version)
         weight = float(self.get_parameter("speed_entropy_weight").value)
         if weight < 0:  # the recipe the policy was trained with, as the trainer reads it
-            weight = float(((checkpoint or {}).get("meppo_config") or {}).get(
-                "speed_entropy_weight", 1.0))
+            weight = recipe_speed_entropy_weight(checkpoint)
         if not 0.0 <= weight <= 1.0:
             raise ValueError(f"speed_entropy_weight must be in [0, 1] (or -1), got {weight}")
         self.speed_entropy_weight = weight

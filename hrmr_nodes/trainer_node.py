@@ -144,6 +144,11 @@ class TrainerNode(Node):
             # parameter, from the same checkpoint's recipe or set by the launcher)
             self.get_logger().info(
                 f"speed entropy weighted {self.trainer.meppo_config.speed_entropy_weight}")
+        if self.trainer.meppo_config.lr_final is not None:
+            self.get_logger().info(
+                f"step size {self.trainer.learning_rate_at(self.trainer.global_step):g} now, "
+                f"decaying to {self.trainer.meppo_config.lr_final:g} at step "
+                f"{self.trainer.run_config.total_steps} (the checkpoint's --lr-final schedule)")
         self.gamma = float(self.trainer.meppo_config.gamma)
         self.version = int(self.trainer.update_index)
         self.groups = [int(g) for g in p["groups"]]

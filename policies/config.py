@@ -167,6 +167,14 @@ def model_config_of(data: dict) -> ModelConfig:
     return from_dict(ModelConfig, {**LEGACY_MODEL_FIELDS, **data})
 
 
+def recipe_speed_entropy_weight(checkpoint: dict | None) -> float:
+    """The `speed_entropy_weight` a checkpoint was trained with (MEPPOConfig's default for
+    checkpoints that predate it or carry no recipe): the trainer node trains on with it, and
+    the robots of a ROS training run must weight the entropy they report alike."""
+    recipe = (checkpoint or {}).get("meppo_config") or {}
+    return float(recipe.get("speed_entropy_weight", MEPPOConfig.speed_entropy_weight))
+
+
 def to_dict(config) -> dict:
     """A dataclass as a plain dict (str/int/float/bool/list/dict only)."""
     return dataclasses.asdict(config)

@@ -304,6 +304,8 @@ class Trainer:
         update on `rollout`, the temperature step, counters.  Returns (loss parts, alpha)."""
         cfg = self.meppo_config
         alpha = math.exp(self.log_alpha)
+        for group in self.optimizer.param_groups:  # not the step size a loaded Adam state holds
+            group["lr"] = self.learning_rate_at(self.global_step)
         parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator,
                        chunk=self.run_config.update_chunk, workers=self.workers)
         if cfg.auto_alpha:
@@ -326,9 +328,6 @@ class Trainer:
         """One iteration: fresh episodes, rollout, update; returns the CSV row."""
         run, cfg = self.run_config, self.meppo_config
         start = time.perf_counter()
-        lr = self.learning_rate_at(self.global_step)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
         counts = self.counts_at(self.global_step)
         env = self._env_for(counts)
         obs = env.reset(seed=run.seed * 1_000_003 + self.update_index

@@ -194,3 +194,12 @@ def test_lr_final_decays_the_step_size_linearly_and_survives_resume(tmp_path):
         torch.testing.assert_close(resumed.model.state_dict()[k], v, rtol=0, atol=0)
     with pytest.raises(ValueError, match="lr_final"):
         MEPPOConfig(learning_rate=1e-4, lr_final=1e-3)
+
+
+def test_recipe_speed_entropy_weight_reads_the_checkpoint_or_the_default():
+    from policies.config import recipe_speed_entropy_weight, to_dict
+
+    trained = {"meppo_config": to_dict(MEPPOConfig(speed_entropy_weight=0.25))}
+    assert recipe_speed_entropy_weight(trained) == 0.25
+    assert recipe_speed_entropy_weight({"meppo_config": {}}) == 1.0  # predates the option
+    assert recipe_speed_entropy_weight(None) == 1.0

@@ -248,17 +248,20 @@ def test_every_readme_example_parses(capsys):
                         f"{capsys.readouterr().err}")
 
 
-def test_extra_time_tool_splits_what_it_reports():
-    """tools/extra_time.py: extra time = time below v_pref + longer path, to the printed digit."""
-    import re
-    import subprocess
-    import sys
+def test_extra_time_tool_agrees_with_the_evaluation(monkeypatch):
+    """tools/extra_time.py rebuilds each robot's extra time from positions and claims; its
+    mean over the successful episodes must be `hrmr eval`'s extra_time_mean for the same
+    episodes, and its two parts must add up to it."""
     from pathlib import Path
 
-    tool = Path(__file__).resolve().parents[1] / "tools" / "extra_time.py"
-    out = subprocess.run([sys.executable, str(tool), "orca", "--robots", "2", "--episodes", "6"],
-                         capture_output=True, text=True, timeout=120, check=True).stdout
-    total, slow, detour = (float(x) for x in re.search(
-        r"extra time (-?[\d.]+) s = below v_pref (-?[\d.]+) s \+ longer path (-?[\d.]+) s",
-        out).groups())
-    assert abs(total - (slow + detour)) <= 0.011
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools"))
+    from extra_time import split_extra_time
+
+    cfg = ScenarioConfig.builtin("square_crossing").replace(num_robots=3, num_obstacles=3)
+    split = split_extra_time(OrcaController(cfg.robot_orca), cfg, 12, 777)
+    ok = split["ok"]
+    assert ok.sum() >= 6
+    reference = evaluate(OrcaController(cfg.robot_orca), cfg, 12, 777).metrics
+    assert split["extra"][ok].mean() == pytest.approx(reference["extra_time_mean"], abs=1e-9)
+    np.testing.assert_allclose(split["slow"] + split["detour"], split["extra"], atol=1e-9)
+    assert (split["path"][ok] > 0).all() and (split["switches"][ok] == 0).all()

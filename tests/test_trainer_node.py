@@ -338,10 +338,10 @@ def test_groups_feed_one_trainer(ros_domain, tiny_policy, short_episodes, tmp_pa
 
 
 def test_robots_report_the_entropy_of_their_policys_recipe(tmp_path, ros_domain):
-    """A policy trained with `--speed-entropy-weight 0` can be trained on over ROS: the
-    trainer takes the weight from the checkpoint, and each robot reports the entropy of its
-    Transition weighted alike, from the checkpoint (processes) or from the launcher (one
-    process, where a robot gets a model without its checkpoint)."""
+    """A policy trained with `--speed-entropy-weight 0` can be trained on over ROS: each robot
+    reports the entropy of its Transition weighted as the checkpoint's recipe says (which
+    the trainer node trains on with), read from the checkpoint (processes) or passed by the
+    launcher (one process, where a robot gets a model without its checkpoint)."""
     import dataclasses
     import types
 

@@ -19,53 +19,64 @@ from analysis_setup import policy_parser, scenario_and_controller
 from sim_node.env import BatchedNavEnv
 
 
-def main() -> int:
-    args = policy_parser(__doc__, episodes=200).parse_args()
-    cfg, controller = scenario_and_controller(args)
-    B, N, v = args.episodes, args.robots, cfg.v_pref
-    env = BatchedNavEnv(cfg, B, args.seed, auto_reset=False)
-    obs = env.reset(args.seed, episode_ids=np.arange(B))
+def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.ndarray]:
+    """Per robot (episodes, N) arrays of the seeded episodes: `extra`, its parts `slow` and
+    `detour`, `elsewhere` (m driven heading for another target than the one claimed),
+    `switches`, `straight`, `path`, `arrival`, `slow_steps`; `ok` (episodes,) marks the
+    successful ones, where `extra` is what the env's own extra time averages."""
+    B, N, v = episodes, cfg.num_robots, cfg.v_pref
+    env = BatchedNavEnv(cfg, B, seed, auto_reset=False)
+    obs = env.reset(seed, episode_ids=np.arange(B))
     controller.reset(env)
     start = env.pos.copy()
     path = np.zeros((B, N))
-    selected_log, moved_log = [], []
     slow_steps = np.zeros((B, N))
+    selected_log, moved_log = [], []
     while env.running.any():
         speed, turn, target = controller.act(env, obs)
         active = env.active.copy()
         before = env.pos.copy()
-        result = env.step(speed, turn, target)
-        obs = result.obs
+        obs = env.step(speed, turn, target).obs
         moved = np.linalg.norm(env.pos - before, axis=-1) * active
         path += moved
         slow_steps += active & (np.asarray(speed) < 0.5 * v)
         selected_log.append(np.where(active, env.selected, -1))
         moved_log.append(moved)
-    ok = env.outcome == 1
-    if not ok.any():
-        print("no successful episode")
-        return 1
     claim = env.robot_claim
     straight = np.linalg.norm(env.targets[np.arange(B)[:, None], claim] - start, axis=-1)
     arrival = env.arrival_step * cfg.dt
     sel, mov = np.stack(selected_log), np.stack(moved_log)  # (steps, B, N)
-    elsewhere = (mov * ((sel >= 0) & (sel != claim[None]))).sum(0)
-    switches = ((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)).sum(0)
-    extra = arrival - straight / v
-    slow = arrival - path / v
-    detour = (path - straight) / v
-    m = ok[:, None] & np.ones((1, N), bool)
-    print(f"{args.policy}, N = {N}, {int(ok.sum())} of {B} episodes successful (seed "
-          f"{args.seed}); per robot, mean over the successful episodes:")
-    print(f"  extra time {extra[m].mean():.2f} s = below v_pref {slow[m].mean():.2f} s"
-          f" + longer path {detour[m].mean():.2f} s"
-          f" (of which heading elsewhere {(elsewhere[m] / v).mean():.2f} s)")
-    print(f"  straight {straight[m].mean():.2f} m, driven {path[m].mean():.2f} m; mean speed "
-          f"{(path[m] / np.maximum(arrival[m], 1e-9)).mean() / v:.3f} v_pref; steps below 0.5 "
-          f"v_pref {slow_steps[m].mean():.1f}; target switches {switches[m].mean():.2f} "
-          f"(robots with any: {(switches[m] > 0).mean():.2f})")
+    return {
+        "ok": env.outcome == 1,
+        "extra": arrival - straight / v,
+        "slow": arrival - path / v,
+        "detour": (path - straight) / v,
+        "elsewhere": (mov * ((sel >= 0) & (sel != claim[None]))).sum(0),
+        "switches": ((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)).sum(0),
+        "straight": straight, "path": path, "arrival": arrival, "slow_steps": slow_steps,
+    }
+
+
+def main() -> int:
+    args = policy_parser(__doc__, episodes=200).parse_args()
+    cfg, controller = scenario_and_controller(args)
+    split = split_extra_time(controller, cfg, args.episodes, args.seed)
+    ok, v = split["ok"], cfg.v_pref
+    if not ok.any():
+        print("no successful episode")
+        return 1
+    s = {k: a[ok].ravel() for k, a in split.items() if k != "ok"}
+    print(f"{args.policy}, N = {args.robots}, {int(ok.sum())} of {args.episodes} episodes "
+          f"successful (seed {args.seed}); per robot, mean over the successful episodes:")
+    print(f"  extra time {s['extra'].mean():.2f} s = below v_pref {s['slow'].mean():.2f} s"
+          f" + longer path {s['detour'].mean():.2f} s"
+          f" (of which heading elsewhere {(s['elsewhere'] / v).mean():.2f} s)")
+    print(f"  straight {s['straight'].mean():.2f} m, driven {s['path'].mean():.2f} m; mean speed "
+          f"{(s['path'] / np.maximum(s['arrival'], 1e-9)).mean() / v:.3f} v_pref; steps below "
+          f"0.5 v_pref {s['slow_steps'].mean():.1f}; target switches "
+          f"{s['switches'].mean():.2f} (robots with any: {(s['switches'] > 0).mean():.2f})")
     # the episode's extra time is the mean over its robots: how it is spread over episodes
-    per_episode = extra[ok].mean(axis=1)
+    per_episode = split["extra"][ok].mean(axis=1)
     print(f"  episode extra time percentiles 50/90/99: "
           f"{np.percentile(per_episode, (50, 90, 99)).round(2)}")
     return 0
