@@ -493,7 +493,9 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
         launcher = subprocess.Popen(
             HRMR + ["launch", "--policy", str(policy), "--robots", "3", "--obstacles", "1",
                     "--scenario-file", str(_scenario_file(tmp_path / "s.yaml", steps)),
-                    "--episodes", "1", "--step-deadline", "0.3", "--hop-deadline", "0.1",
+                    # the step deadline leaves robot 0 0.4 s beyond its hop deadline for each
+                    # decision: with 0.3 s it once came late on a loaded machine (79 of 80)
+                    "--episodes", "1", "--step-deadline", "0.5", "--hop-deadline", "0.1",
                     "--domain-id", str(ros_domain), "--no-progress", "--json", str(results),
                     "--ros-params", str(params), "--force-domain"],  # the watcher is there
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
