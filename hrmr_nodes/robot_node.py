@@ -168,6 +168,7 @@ class RobotNode(Node):
         )
         self.stats = RobotNodeStats()
         self._key: tuple[int, int] | None = None  # (episode, step) being decided
+        self._last_target: tuple[int, int] | None = None  # (episode, target) last commanded
         self._hop = 0
         self._state: PolicyState | None = None
         self._obs: dict | None = None
@@ -234,8 +235,16 @@ class RobotNode(Node):
         self._neighbour_identities = [f"robot_{j}" for j in sorted(self._expected)]
         self._forget_before(key)
         with torch.no_grad():
-            self._state = local_encoding(self.model, local_observation(data))
+            self._state = local_encoding(
+                self.model, local_observation(data, self._own_intent(key[0])))
         self._start_hop()
+
+    def _own_intent(self, episode: int) -> int:
+        """The target this robot's last command of `episode` headed for, -1 before its first:
+        what the simulator's env.intent holds for it (the `own_intent` target column)."""
+        if self._last_target is None or self._last_target[0] != episode:
+            return -1
+        return self._last_target[1]
 
     def _start_hop(self) -> None:
         if self._hop >= self.hops:
@@ -405,6 +414,7 @@ class RobotNode(Node):
             v_pref = torch.tensor(np.float32(self._obs["v_pref"]))
             speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]))
         episode, step = self._key
+        self._last_target = (episode, int(out.target.item()))
         self._send_command(self.auth.sign(to_msg(RobotCommand, {
             "stamp_ns": self._obs["stamp_ns"], "robot_id": self.robot_id, "episode": episode,
             "step": step, "speed": float(np.float32(speed.item())),
@@ -678,9 +688,10 @@ def _warm_up_observation() -> dict:
             "v_pref": 0.2, "step": 0, "step_limit": 1}
 
 
-def local_observation(data: dict) -> TorchObs:
+def local_observation(data: dict, own_intent: int = -1) -> TorchObs:
     """One robot's model input from its Observation plain data, through the same
-    `build_local_observation` the batched core uses (ego as row 0, observed robots after)."""
+    `build_local_observation` the batched core uses (ego as row 0, observed robots after);
+    `own_intent` is the target of the robot's own last command (-1: none yet)."""
     ego = data["ego"]
     ego_row = np.array([[*ego["position"], *ego["velocity"], ego["heading"], ego["radius"]]])
     robot_states = np.concatenate([ego_row, data["robot_states"]], axis=0)[None]
@@ -698,7 +709,7 @@ def local_observation(data: dict) -> TorchObs:
         np.array([data["step"] / data["step_limit"]]),
         np.inf,  # the simulator sent only what is within detection range
         0.0,
-        robot_intent=np.concatenate([[-1], data["robot_intents"]])[None],
+        robot_intent=np.concatenate([[own_intent], data["robot_intents"]])[None],
     )
     return TorchObs.from_numpy(local).robot(0, 0)
 

@@ -134,6 +134,12 @@ class TrainerNode(Node):
         # never go back (robots ignore versions <= theirs; announced files must not change).
         start = self.output if self.output.is_file() else Path(p["policy"])
         self.trainer = Trainer.from_checkpoint(start, weights_only_ok=True)  # CheckpointError
+        if self.trainer.model_config.own_intent:
+            # its own_intent column is the robot's previous command, which a Transition does
+            # not carry: the trainer would rebuild a different observation than the robot saw
+            raise ValueError(f"{start}: a model with own_intent cannot be trained over ROS "
+                             "yet (a Transition lacks the robot's previous target); train it "
+                             "with hrmr train")
         if start == self.output:
             self.get_logger().info(f"resuming from its own last checkpoint {self.output}")
         if self.trainer.fresh_optimizer:

@@ -43,6 +43,12 @@ class ModelConfig:
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
+    own_intent: bool = False
+    """also read which target the robot itself headed for at its last command (the
+    `own_intent` target column).  Why: with `reward.target_switch=charged` a step's reward
+    depends on the previous choice, so without it neither the critic nor the target head can
+    tell a switch (which costs) from holding course, and the choice flips whenever the
+    observation shifts a little; with it the policy can learn to commit (requires intents)."""
 
     def __post_init__(self) -> None:
         if self.architecture not in ARCHITECTURES:
@@ -55,6 +61,8 @@ class ModelConfig:
             raise ValueError(f"max_observed must be >= 0 (0 = all), got {self.max_observed}")
         if self.architecture != "hrmr" and self.intents:
             raise ValueError("intents apply to the hrmr architecture only")
+        if self.own_intent and not self.intents:
+            raise ValueError("own_intent needs intents (it is a column after theirs)")
         if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):
             raise ValueError("hierarchical and gcn_layers apply to the hrmr architecture only")
 
@@ -157,7 +165,7 @@ class RunConfig:
         return self.num_envs * self.steps_per_update
 
 
-LEGACY_MODEL_FIELDS = {"max_observed": 0, "intents": False}
+LEGACY_MODEL_FIELDS = {"max_observed": 0, "intents": False, "own_intent": False}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""
 

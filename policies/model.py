@@ -36,6 +36,7 @@ from sim_node.observation import (
     ROBOT_DIM_BASE,
     TARGET_DIM,
     TARGET_DIM_BASE,
+    TARGET_DIM_INTENTS,
     LocalObservation,
 )
 
@@ -205,7 +206,7 @@ class HRMRNavi(nn.Module):
             else:
                 self.gcn_all = RelationalGCN(d, config.gcn_layers)
         # first target MLP: per-target embedding
-        self.target_row = _mlp([TARGET_DIM if config.intents else TARGET_DIM_BASE, d, d])
+        self.target_row = _mlp([target_columns(config), d, d])
         self.target_pool = _mlp([d, d])  # second target MLP: over the pooled embeddings
         hops = config.hops
         self.w_q = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(hops))
@@ -225,17 +226,25 @@ def _messages(model: HRMRNavi, h: torch.Tensor, hop: int):
     return model.w_q[hop](h), model.w_k[hop](h), model.w_v[hop](h)
 
 
+def target_columns(config) -> int:
+    """How many leading target columns a model of `config` reads."""
+    if not config.intents:
+        return TARGET_DIM_BASE
+    return TARGET_DIM if config.own_intent else TARGET_DIM_INTENTS
+
+
 def model_columns(model: HRMRNavi, obs: TorchObs) -> TorchObs:
     """What this model reads of an observation: without `intents`, the robot and target
-    columns as they were before intents existed (older checkpoints keep working); with
-    `max_observed` k, only the first (nearest) k robot and obstacle rows."""
+    columns as they were before intents existed (older checkpoints keep working), without
+    `own_intent` those before it; with `max_observed` k, only the first (nearest) k robot
+    and obstacle rows."""
     cfg = model.config
     k = cfg.max_observed or None
-    if cfg.intents and (k is None or (obs.robots.shape[-2] <= k
-                                      and obs.obstacles.shape[-2] <= k)):
+    target_cols = target_columns(cfg)
+    if (cfg.intents and target_cols == obs.targets.shape[-1]
+            and (k is None or (obs.robots.shape[-2] <= k and obs.obstacles.shape[-2] <= k))):
         return obs
     robot_cols = ROBOT_DIM if cfg.intents else ROBOT_DIM_BASE
-    target_cols = TARGET_DIM if cfg.intents else TARGET_DIM_BASE
     return TorchObs(obs.ego, obs.robots[..., :k, :robot_cols], obs.robots_mask[..., :k],
                     obs.obstacles[..., :k, :], obs.obstacles_mask[..., :k],
                     obs.targets[..., :target_cols], obs.targets_mask, obs.active, obs.comm_mask)

@@ -10,7 +10,7 @@ Feature layouts (columns):
   robots     ROBOT_DIM  [dx, dy, vx, vy, radius, distance, arrived,
                          intent_dx, intent_dy, intent_distance, has_intent]
   obstacles  OBST_DIM   [dx, dy, vx, vy, radius, distance]
-  targets    TARGET_DIM [dx, dy, distance, claimed, rival, rival_distance]
+  targets    TARGET_DIM [dx, dy, distance, claimed, rival, rival_distance, own_intent]
 Units: m, m/s; distance is centre to centre; flags are 0/1.
 
 Intents (for target deconfliction): an observed active robot's intent is the target it is
@@ -18,9 +18,11 @@ heading for (its last command).  `intent_dx, intent_dy` locate that target from 
 observer (its frame), `intent_distance` is the observed robot's own distance to it.  On the
 target rows, `rival` says that some observed active robot heads for this target and
 `rival_distance` is the smallest such robot's distance to it (0 without a rival), to compare
-with the observer's own `distance`.  Only robots within detection range contribute: what a
+with the observer's own `distance`; `own_intent` marks the target the observer itself headed
+for at its last command (all 0 before its first).  Only robots within detection range contribute: what a
 neighbour announces, never global knowledge.  Models trained before intents existed read the
-first ROBOT_DIM_BASE / TARGET_DIM_BASE columns only.
+first ROBOT_DIM_BASE / TARGET_DIM_BASE columns only, models with intents but without
+`own_intent` the first TARGET_DIM_INTENTS.
 
 The same function builds it in the batched core and, from one `hrmr_msgs/Observation`, in the
 robot node, so that a ROS rollout and an in-process rollout see identical numbers.
@@ -37,7 +39,8 @@ ROBOT_DIM_BASE = 7
 ROBOT_DIM = 11
 OBST_DIM = 6
 TARGET_DIM_BASE = 4
-TARGET_DIM = 6
+TARGET_DIM_INTENTS = 6
+TARGET_DIM = 7
 
 
 @dataclass
@@ -208,7 +211,7 @@ def build_local_observation(
     rival = np.isfinite(rival_dist)
     tfeats = np.stack(
         [tdx, tdy, tdist, claimed.astype(np.float64), rival.astype(np.float64),
-         np.where(rival, rival_dist, 0.0)],
+         np.where(rival, rival_dist, 0.0), heads_for.astype(np.float64)],
         axis=-1,
     ).astype(np.float32)
     targets_mask = np.ones(tdist.shape, dtype=bool)

@@ -177,29 +177,34 @@ def test_orca_parameters_come_from_the_scenario():
     assert a.metrics["collision_rate"] < b.metrics["collision_rate"]
 
 
-def test_an_old_policy_widened_for_intents_acts_exactly_as_before():
+@pytest.mark.parametrize("path,wider", [
+    ("policies/checkpoints/hrmr-navi-r3.pt", {"intents": True}),
+    ("policies/checkpoints/hrmr-navi-v6.pt", {"intents": True, "own_intent": True}),
+], ids=["intents", "own_intent"])
+def test_an_old_policy_widened_for_intents_acts_exactly_as_before(path, wider):
     from policies.checkpoint import load_checkpoint, widen_input_columns
-    from policies.config import ModelConfig, from_dict
+    from policies.config import ModelConfig, model_config_of, to_dict
     from policies.model import HRMRNavi, TorchObs, batched_forward
 
-    path = "policies/checkpoints/hrmr-navi-r3.pt"
     data = load_checkpoint(path)
-    old_cfg = from_dict(ModelConfig, data["model_config"])
+    old_cfg = model_config_of(data["model_config"])
     old = HRMRNavi(old_cfg).eval()
     old.load_state_dict(data["model"])
-    new = HRMRNavi(ModelConfig(**{**data["model_config"], "intents": True})).eval()
+    new = HRMRNavi(ModelConfig(**{**to_dict(old_cfg), **wider})).eval()
     new.load_state_dict(widen_input_columns(data["model"], new))
     env = BatchedNavEnv(ScenarioConfig.from_dict({"num_robots": 4}), 3, seed=2)
     env.reset()
     res = env.step(*env.random_actions(np.random.default_rng(0)))  # intents now announced
     obs = TorchObs.from_numpy(res.obs)
-    assert bool(obs.targets[..., 4].any())
+    assert bool(obs.targets[..., 4].any()) and bool(obs.targets[..., 6].any())
     with torch.no_grad():
         a = batched_forward(old, obs, deterministic=True)
         b = batched_forward(new, obs, deterministic=True)
     torch.testing.assert_close(a.raw, b.raw)
     torch.testing.assert_close(a.value, b.value)
     assert torch.equal(a.target, b.target)
+    with pytest.raises(ValueError, match="intents"):
+        ModelConfig(own_intent=True)
     with pytest.raises(ValueError, match="intents"):
         ModelConfig(architecture="ta", intents=True)
 

@@ -56,8 +56,11 @@ def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int):
 def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_process: bool,
                                        intents: bool):
     """Intents travel on the Observation's `robot_intents` and must reach the model as the
-    core computes them; a model without intents reads the older columns only."""
-    check_rollout(tmp_path, ros_domain, single_process, hidden=32, intents=intents)
+    core computes them, and a robot's own last target (`own_intent`, which the robot node
+    remembers) as the core's env.intent; a model without intents reads the older columns
+    only."""
+    check_rollout(tmp_path, ros_domain, single_process, hidden=32, intents=intents,
+                  own_intent=intents)
 
 
 @pytest.mark.parametrize("model", [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}],

@@ -86,7 +86,8 @@ def test_obstacles_range_and_padding_rows():
 
 def test_targets_index_order_and_claimed_flag():
     o = scene()
-    np.testing.assert_allclose(o.targets[0, 0, 0], [0.0, -1.0, 1.0, 0.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(o.targets[0, 0, 0], [0.0, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+                               atol=1e-6)
     assert o.targets[0, 0, :, 3].tolist() == [0.0, 1.0, 0.0, 0.0]
     assert o.targets_mask.all()
 
@@ -110,11 +111,17 @@ def test_intents_on_robot_and_target_rows():
     # target rows of robot 0: target 0 has rival robot 1 at 0.5 m (robot 2 is not seen);
     # target 3 has rival robot 3 at |(-1, 1) - (-0.3, 0)|
     t = o.targets[0, 0]
-    assert t[0, 4:].tolist() == pytest.approx([1.0, 0.5])
-    assert t[3, 4:].tolist() == pytest.approx([1.0, math.hypot(0.7, 1.0)])
-    assert t[1, 4:].tolist() == [0.0, 0.0] and t[2, 4:].tolist() == [0.0, 0.0]
+    assert t[0, 4:6].tolist() == pytest.approx([1.0, 0.5])
+    assert t[3, 4:6].tolist() == pytest.approx([1.0, math.hypot(0.7, 1.0)])
+    assert t[1, 4:6].tolist() == [0.0, 0.0] and t[2, 4:6].tolist() == [0.0, 0.0]
+    # own_intent: each robot's own target row is flagged (robot 0 and 1: target 0; robot 3:
+    # target 3), never by its own announcement as a rival
+    assert o.targets[0, 0, :, 6].tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert o.targets[0, 3, :, 6].tolist() == [0.0, 0.0, 0.0, 1.0]
+    assert o.targets[0, 3, 3, 4] == 0.0  # robot 3 sees no other robot head for target 3
     # a robot that is not active (arrived, collided) announces nothing
     o = scene(active=(True, False, True, False), arrived=(False, False, False, True),
               intent=[0, 0, 0, 3])
     assert not o.targets[0, 0, :, 4].any()
     assert o.robots[0, 0, 0, 10] == 0.0  # robot 3, parked
+    assert not o.targets[0, 3, :, 6].any()  # a parked robot heads for nothing

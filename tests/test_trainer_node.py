@@ -380,3 +380,31 @@ def test_robots_report_the_entropy_of_their_policys_recipe(tmp_path, ros_domain)
             robot.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_trainer_refuses_an_own_intent_model(tmp_path, ros_domain):
+    """A Transition lacks the robot's previous target, so the trainer could not rebuild what
+    an own_intent model saw: it must say so at start, not train on different inputs."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from hrmr_nodes.trainer_node import TrainerNode
+    from policies.checkpoint import save_checkpoint
+    from policies.config import ModelConfig, to_dict
+    from policies.model import HRMRNavi
+
+    config = ModelConfig(hidden=16, intents=True, own_intent=True)
+    policy = tmp_path / "own.pt"
+    save_checkpoint(policy, {"model": HRMRNavi(config).state_dict(),
+                             "model_config": to_dict(config), "meppo_config": {},
+                             "run_config": {}, "scenario": {},
+                             "counters": {"update": 0, "global_step": 0, "log_alpha": -4.6,
+                                          "wall_s": 0.0}})
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=ros_domain)
+    try:
+        with pytest.raises(ValueError, match="own_intent cannot be trained over ROS"):
+            TrainerNode([Parameter("policy", value=str(policy)),
+                         Parameter("output", value=str(tmp_path / "out.pt"))], context=context)
+    finally:
+        rclpy.try_shutdown(context=context)

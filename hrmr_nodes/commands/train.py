@@ -45,6 +45,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "first layers are widened with zero weights)",
     )
     g.add_argument(
+        "--own-intent", action="store_true",
+        help="with --intents: the model also reads which target the robot itself headed for "
+        "at its last command, so it can commit to a choice (with --init-from a checkpoint "
+        "without it, the new column starts with zero weights)",
+    )
+    g.add_argument(
         "--hops", type=int, default=None,
         help="communication hops K (0 = none; default 2, and 0 for --model lstm)",
     )
@@ -122,6 +128,7 @@ def _model_config(args: argparse.Namespace):
         hops=hops,
         hierarchical=args.model != "non-hierar",
         intents=args.intents,
+        own_intent=args.own_intent,
         max_observed=args.max_observed,
     )
 
