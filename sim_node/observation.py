@@ -20,9 +20,9 @@ target rows, `rival` says that some observed active robot heads for this target 
 `rival_distance` is the smallest such robot's distance to it (0 without a rival), to compare
 with the observer's own `distance`; `own_intent` marks the target the observer itself headed
 for at its last command (all 0 before its first).  Only robots within detection range
-contribute: what a neighbour announces, never global knowledge.  Models trained before intents existed read the
-first ROBOT_DIM_BASE / TARGET_DIM_BASE columns only, models with intents but without
-`own_intent` the first TARGET_DIM_INTENTS.
+contribute: what a neighbour announces, never global knowledge.  Models trained before
+intents existed read the first ROBOT_DIM_BASE / TARGET_DIM_BASE columns only, models with
+intents but without `own_intent` the first TARGET_DIM_INTENTS.
 
 The same function builds it in the batched core and, from one `hrmr_msgs/Observation`, in the
 robot node, so that a ROS rollout and an in-process rollout see identical numbers.
