@@ -412,7 +412,8 @@ class RobotNode(Node):
             out = act(self.model, self._state, deterministic=self.deterministic,
                       generator=self.generator)
             v_pref = torch.tensor(np.float32(self._obs["v_pref"]))
-            speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]))
+            speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]),
+                                        self.model.config.speed_headroom)
         episode, step = self._key
         self._last_target = (episode, int(out.target.item()))
         self._send_command(self.auth.sign(to_msg(RobotCommand, {

@@ -27,6 +27,11 @@ class ModelConfig:
     """K, attention-communication hops between in-range robots; 0 = no communication."""
     hierarchical: bool = True
     """True: one GCN per group + inter-group attention (Eq. 9-10); False: `non-hierar`."""
+    speed_headroom: float = 1.0
+    """kappa: the speed command is min((tanh u0 + 1) / 2 * kappa, 1) * v_pref
+    (`model.to_env_action`).  1 is the plain tanh squash, which reaches v_pref only
+    asymptotically; above 1 a finite u0 reaches it (measured on `hrmr-navi-v6`: its speed
+    mean sits at 0.96 v_pref in free space, where the tanh's slope is 0.07)."""
     log_std_min: float = -5.0
     """lower clamp of the Gaussian's log standard deviation (pre-squash)."""
     log_std_max: float = 1.0
@@ -61,6 +66,8 @@ class ModelConfig:
             raise ValueError(f"max_observed must be >= 0 (0 = all), got {self.max_observed}")
         if self.architecture != "hrmr" and self.intents:
             raise ValueError("intents apply to the hrmr architecture only")
+        if not 1.0 <= self.speed_headroom <= 2.0:
+            raise ValueError(f"speed_headroom must be in [1, 2], got {self.speed_headroom}")
         if self.own_intent and not self.intents:
             raise ValueError("own_intent needs intents (it is a column after theirs)")
         if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):
@@ -165,7 +172,8 @@ class RunConfig:
         return self.num_envs * self.steps_per_update
 
 
-LEGACY_MODEL_FIELDS = {"max_observed": 0, "intents": False, "own_intent": False}
+LEGACY_MODEL_FIELDS = {"max_observed": 0, "intents": False, "own_intent": False,
+                       "speed_headroom": 1.0}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""
 

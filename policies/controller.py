@@ -50,7 +50,8 @@ class PolicyController:
             out = batched_forward(
                 self.model, tobs, deterministic=self.deterministic, generator=self.generator
             )
-            v, w = to_env_action(out.raw, tobs.ego[..., 3], self.max_turn)
+            v, w = to_env_action(out.raw, tobs.ego[..., 3], self.max_turn,
+                                 self.model.config.speed_headroom)
         speed[running] = v.numpy()
         turn[running] = w.numpy()
         target[running] = out.target.numpy()

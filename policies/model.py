@@ -440,8 +440,18 @@ def batched_forward(
 
 
 def to_env_action(
-    raw: torch.Tensor, v_pref: torch.Tensor, max_turn: float
+    raw: torch.Tensor, v_pref: torch.Tensor, max_turn: float, speed_headroom: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Squash u: speed = (tanh u0 + 1)/2 * v_pref [m/s], heading = tanh u1 * max_turn [rad]."""
+    """Squash u: speed = min((tanh u0 + 1)/2 * speed_headroom, 1) * v_pref [m/s], heading =
+    tanh u1 * max_turn [rad].
+
+    Why the headroom (ModelConfig.speed_headroom): with 1, tanh reaches v_pref only as
+    u0 -> infinity and its slope vanishes on the way, so PPO leaves the speed mean where the
+    gradient fades (measured: `hrmr-navi-v6` at u0 about 1.6, 0.96 v_pref in free space);
+    with headroom > 1, v_pref is reached at a finite u0 and held above it.
+    """
     a = torch.tanh(raw)
-    return (a[..., 0] + 1.0) * 0.5 * v_pref, a[..., 1] * max_turn
+    share = (a[..., 0] + 1.0) * 0.5
+    if speed_headroom != 1.0:
+        share = (share * speed_headroom).clamp(max=1.0)
+    return share * v_pref, a[..., 1] * max_turn

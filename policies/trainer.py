@@ -148,7 +148,8 @@ def collect_rollout(
         for _ in range(steps):
             tobs = TorchObs.from_numpy(obs)
             out = batched_forward(model, tobs, generator=generator)
-            speed, turn = to_env_action(out.raw, tobs.ego[..., 3], max_turn)
+            speed, turn = to_env_action(out.raw, tobs.ego[..., 3], max_turn,
+                                        model.config.speed_headroom)
             result = env.step(speed.numpy(), turn.numpy(), out.target.numpy())
             reward = np.asarray(result.reward, dtype=np.float32)
             active = np.asarray(obs.active, dtype=bool)

@@ -228,3 +228,20 @@ def test_slow_near_obstacle_share_counts_braking_near_obstacles():
     assert m["near_obstacle_steps"] > 0 and m["slow_near_obstacle_share"] == 1.0
     full = evaluate(OrcaController(), cfg, episodes=8, seed=0).metrics
     assert full["slow_near_obstacle_share"] < 1.0
+
+
+def test_speed_headroom_reaches_v_pref_at_a_finite_pre_squash_speed():
+    from policies.config import ModelConfig
+    from policies.model import to_env_action
+
+    raw = torch.tensor([[-1.0, 0.3], [0.0, 0.0], [1.6, -0.2], [3.0, 0.0]])
+    v_pref = torch.tensor(0.2)
+    plain, turn = to_env_action(raw, v_pref, 1.0)
+    torch.testing.assert_close(plain, (torch.tanh(raw[:, 0]) + 1) / 2 * 0.2)
+    assert bool((plain < 0.2).all())  # the plain tanh never reaches v_pref
+    wide, turn_wide = to_env_action(raw, v_pref, 1.0, speed_headroom=1.1)
+    torch.testing.assert_close(turn_wide, turn)  # heading untouched
+    torch.testing.assert_close(wide[:2], plain[:2] * 1.1)  # scaled below the cap ...
+    assert wide[2].item() == wide[3].item() == pytest.approx(0.2)  # ... v_pref from u0 = 1.6
+    with pytest.raises(ValueError, match="speed_headroom"):
+        ModelConfig(speed_headroom=0.9)

@@ -51,6 +51,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "without it, the new column starts with zero weights)",
     )
     g.add_argument(
+        "--speed-headroom", type=float, default=1.0, metavar="KAPPA",
+        help="speed command min((tanh u + 1) / 2 * KAPPA, 1) * v_pref: above 1, v_pref is "
+        "reached at a finite pre-squash u (the plain tanh, 1, reaches it only "
+        "asymptotically, where its gradient vanishes); in [1, 2]",
+    )
+    g.add_argument(
         "--hops", type=int, default=None,
         help="communication hops K (0 = none; default 2, and 0 for --model lstm)",
     )
@@ -129,6 +135,7 @@ def _model_config(args: argparse.Namespace):
         hierarchical=args.model != "non-hierar",
         intents=args.intents,
         own_intent=args.own_intent,
+        speed_headroom=args.speed_headroom,
         max_observed=args.max_observed,
     )
 
