@@ -169,6 +169,7 @@ class RobotNode(Node):
         self.stats = RobotNodeStats()
         self._key: tuple[int, int] | None = None  # (episode, step) being decided
         self._last_target: tuple[int, int] | None = None  # (episode, target) last commanded
+        self._own = -1  # the own_intent the decision in progress saw
         self._hop = 0
         self._state: PolicyState | None = None
         self._obs: dict | None = None
@@ -235,8 +236,8 @@ class RobotNode(Node):
         self._neighbour_identities = [f"robot_{j}" for j in sorted(self._expected)]
         self._forget_before(key)
         with torch.no_grad():
-            self._state = local_encoding(
-                self.model, local_observation(data, self._own_intent(key[0])))
+            self._own = self._own_intent(key[0])
+            self._state = local_encoding(self.model, local_observation(data, self._own))
         self._start_hop()
 
     def _own_intent(self, episode: int) -> int:
@@ -506,6 +507,7 @@ class RobotNode(Node):
         if self.train:  # the scene after the last step: the trainer bootstraps from it
             self._publish_transition({"data": data, "raw": np.zeros(2, np.float32),
                                       "speed": 0.0, "turn": 0.0, "target": -1,
+                                      "previous_target": self._own_intent(key[0]),
                                       "log_prob": 0.0, "entropy": 0.0, "value": 0.0,
                                       "version": self.training.version}, data)
         return False
@@ -514,7 +516,8 @@ class RobotNode(Node):
         self._pending = {
             "key": self._key, "data": self._obs, "raw": out.raw.numpy().astype(np.float32),
             "speed": float(np.float32(speed.item())), "turn": float(np.float32(turn.item())),
-            "target": int(out.target.item()), "log_prob": float(out.log_prob.item()),
+            "target": int(out.target.item()), "previous_target": self._own,
+            "log_prob": float(out.log_prob.item()),
             "entropy": float(objective_entropy(out, self.speed_entropy_weight).item()),
             "value": float(out.value.item()),
             "version": self.training.version,
@@ -527,7 +530,8 @@ class RobotNode(Node):
             "stamp_ns": step["data"]["stamp_ns"], "robot_id": self.robot_id,
             "policy_version": step["version"], "observation": step["data"],
             "raw_action": step["raw"], "speed": step["speed"], "heading_change": step["turn"],
-            "target_index": step["target"], "log_prob": step["log_prob"],
+            "target_index": step["target"], "previous_target": step["previous_target"],
+            "log_prob": step["log_prob"],
             "entropy": step["entropy"], "value": step["value"],
             "reward": float(outcome["reward"]), "done": bool(outcome["done"]),
             "truncated": bool(outcome["truncated"]),

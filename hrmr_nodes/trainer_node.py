@@ -134,12 +134,6 @@ class TrainerNode(Node):
         # never go back (robots ignore versions <= theirs; announced files must not change).
         start = self.output if self.output.is_file() else Path(p["policy"])
         self.trainer = Trainer.from_checkpoint(start, weights_only_ok=True)  # CheckpointError
-        if self.trainer.model_config.own_intent:
-            # its own_intent column is the robot's previous command, which a Transition does
-            # not carry: the trainer would rebuild a different observation than the robot saw
-            raise ValueError(f"{start}: a model with own_intent cannot be trained over ROS "
-                             "yet (a Transition lacks the robot's previous target); train it "
-                             "with hrmr train")
         if start == self.output:
             self.get_logger().info(f"resuming from its own last checkpoint {self.output}")
         if self.trainer.fresh_optimizer:
@@ -469,8 +463,9 @@ def _pad(x: torch.Tensor, rows: int) -> torch.Tensor:
 
 def scene_tensors(scenes: list[Scene], n: int, r: int, o: int, t: int) -> TorchObs:
     """Scenes -> TorchObs with leading (S, 1, n): robot i in row i, each row built from that
-    robot's own Observation by `local_observation` (the robot node's model input, through
-    `build_local_observation`), padded; comm_mask from the radio neighbour tables."""
+    robot's own Observation and previous target by `local_observation` (the robot node's
+    model input, through `build_local_observation`), padded; comm_mask from the radio
+    neighbour tables."""
     s = len(scenes)
     ego = torch.zeros((s, n, EGO_DIM))
     robots = torch.zeros((s, n, r, ROBOT_DIM))
@@ -482,7 +477,7 @@ def scene_tensors(scenes: list[Scene], n: int, r: int, o: int, t: int) -> TorchO
     for k, scene in enumerate(scenes):
         for i, data in scene.transitions.items():
             obs = data["observation"]
-            lo = local_observation(obs)
+            lo = local_observation(obs, int(data["previous_target"]))
             ego[k, i] = lo.ego
             robots[k, i], robots_mask[k, i] = _pad(lo.robots, r), _pad(lo.robots_mask, r)
             obst[k, i], obst_mask[k, i] = _pad(lo.obstacles, o), _pad(lo.obstacles_mask, o)

@@ -26,7 +26,7 @@ def tiny_policy(tmp_path: Path) -> Path:
     scenario = ScenarioConfig.builtin("square_crossing").replace(
         num_robots=2, num_targets=None, num_obstacles=0)
     path = tmp_path / "init.pt"
-    Trainer(scenario, ModelConfig(hidden=32), MEPPOConfig(),
+    Trainer(scenario, ModelConfig(hidden=32, intents=True, own_intent=True), MEPPOConfig(),
             RunConfig(num_envs=1, steps_per_update=8)).save(path)
     return path
 
@@ -382,29 +382,35 @@ def test_robots_report_the_entropy_of_their_policys_recipe(tmp_path, ros_domain)
         rclpy.try_shutdown(context=context)
 
 
-def test_trainer_refuses_an_own_intent_model(tmp_path, ros_domain):
-    """A Transition lacks the robot's previous target, so the trainer could not rebuild what
-    an own_intent model saw: it must say so at start, not train on different inputs."""
-    import rclpy
-    from rclpy.parameter import Parameter
 
-    from hrmr_nodes.trainer_node import TrainerNode
-    from policies.checkpoint import save_checkpoint
-    from policies.config import ModelConfig, to_dict
-    from policies.model import HRMRNavi
+def test_trainer_rebuilds_the_own_intent_the_robots_saw():
+    """The trainer rebuilds each robot's model input from its Transition: the own_intent
+    column comes from the Transition's previous_target (through the real message), and the
+    whole rebuilt observation equals the batched core's."""
+    import numpy as np
 
-    config = ModelConfig(hidden=16, intents=True, own_intent=True)
-    policy = tmp_path / "own.pt"
-    save_checkpoint(policy, {"model": HRMRNavi(config).state_dict(),
-                             "model_config": to_dict(config), "meppo_config": {},
-                             "run_config": {}, "scenario": {},
-                             "counters": {"update": 0, "global_step": 0, "log_alpha": -4.6,
-                                          "wall_s": 0.0}})
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=ros_domain)
-    try:
-        with pytest.raises(ValueError, match="own_intent cannot be trained over ROS"):
-            TrainerNode([Parameter("policy", value=str(policy)),
-                         Parameter("output", value=str(tmp_path / "out.pt"))], context=context)
-    finally:
-        rclpy.try_shutdown(context=context)
+    from hrmr_msgs_py.convert import from_msg, to_msg
+    from hrmr_msgs_py.samples import message_class
+    from hrmr_nodes.trainer_node import Scene, scene_tensors
+    from sim_node.env import BatchedNavEnv
+    from sim_node.ros_node import observation_data
+
+    n = 3
+    config = ScenarioConfig.builtin("square_crossing").replace(num_robots=n, num_obstacles=2)
+    env = BatchedNavEnv(config, 1, seed=5, auto_reset=False)
+    env.reset(episode_ids=np.array([0]))
+    core = env.step(np.full((1, n), 0.1), np.zeros((1, n)), np.array([[2, 0, 2]])).obs
+    assert core.targets[0, :, :, 6].tolist() == [[0, 0, 1], [1, 0, 0], [0, 0, 1]]
+    frame = {k: np.asarray(v)[0] if np.ndim(v) else v for k, v in env.world_state().items()}
+    observations = observation_data(frame, config, episode=0, step=1, stamp_ns=0)
+    scene = Scene()
+    for i, obs in observations.items():
+        msg = to_msg(message_class("Transition"), {
+            "stamp_ns": 0, "robot_id": i, "policy_version": 0, "observation": obs,
+            "raw_action": np.zeros(2, np.float32), "speed": 0.1, "heading_change": 0.0,
+            "target_index": 0, "previous_target": int(env.intent[0, i]), "log_prob": 0.0,
+            "entropy": 0.0, "value": 0.0, "reward": 0.0, "done": False, "truncated": False})
+        scene.transitions[i] = from_msg(msg)
+    rebuilt = scene_tensors([scene], n, n - 1, 2, n)
+    np.testing.assert_allclose(rebuilt.targets[0, 0].numpy(), core.targets[0], atol=1e-5)
+    np.testing.assert_allclose(rebuilt.robots[0, 0].numpy(), core.robots[0], atol=1e-5)

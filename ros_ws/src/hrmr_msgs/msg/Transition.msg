@@ -10,6 +10,8 @@ float32[2] raw_action           # pre-squash Gaussian sample [speed, heading cha
 float64 speed                   # executed speed [m/s]
 float64 heading_change          # executed heading change [rad]
 int32 target_index              # chosen target
+int32 previous_target           # target of this robot's previous command in this episode, -1 before
+                                # its first (the model's own_intent column of what it saw)
 float32 log_prob                # log pi(a|s) of the whole action (motion + target)
 float32 entropy                 # entropy estimate of pi(.|s) [nats], for the MEPPO reward
 float32 value                   # critic estimate V(s)
