@@ -31,7 +31,10 @@ class ModelConfig:
     """kappa: the speed command is min((tanh u0 + 1) / 2 * kappa, 1) * v_pref
     (`model.to_env_action`).  1 is the plain tanh squash, which reaches v_pref only
     asymptotically; above 1 a finite u0 reaches it (measured on `hrmr-navi-v6`: its speed
-    mean sits at 0.96 v_pref in free space, where the tanh's slope is 0.07)."""
+    mean sits at 0.96 v_pref in free space, where the tanh's slope is 0.07).  Caveat: the
+    speed entropy (`model.squashed_entropy`) is that of the uncapped command, so above 1
+    train with `speed_entropy_weight` 0 (as `hrmr-navi-v7`), or the bonus pays for spread
+    above the cap that changes nothing the robot does."""
     log_std_min: float = -5.0
     """lower clamp of the Gaussian's log standard deviation (pre-squash)."""
     log_std_max: float = 1.0
