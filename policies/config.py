@@ -33,8 +33,8 @@ class ModelConfig:
     asymptotically; above 1 a finite u0 reaches it (measured on `hrmr-navi-v6`: its speed
     mean sits at 0.96 v_pref in free space, where the tanh's slope is 0.07).  Caveat: the
     speed entropy (`model.squashed_entropy`) is that of the uncapped command, so above 1
-    train with `speed_entropy_weight` 0 (as `hrmr-navi-v7`), or the bonus pays for spread
-    above the cap that changes nothing the robot does."""
+    the trainer requires `speed_entropy_weight` 0 (as `hrmr-navi-v7`): else the bonus would
+    pay for spread above the cap that changes nothing the robot does."""
     log_std_min: float = -5.0
     """lower clamp of the Gaussian's log standard deviation (pre-squash)."""
     log_std_max: float = 1.0

@@ -203,6 +203,13 @@ class Trainer:
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=self.meppo_config.learning_rate
         )
+        if self.model_config.speed_headroom > 1.0 and self.meppo_config.speed_entropy_weight > 0.0:
+            # the speed entropy is that of the uncapped command: above the cap its bonus would
+            # pay for spread that changes nothing the robot does
+            raise ValueError(
+                f"speed_headroom {self.model_config.speed_headroom} > 1 needs "
+                f"speed_entropy_weight 0 (got {self.meppo_config.speed_entropy_weight}): the "
+                "speed entropy is that of the uncapped command (--speed-entropy-weight 0)")
         if self.run_config.num_envs % workers.world:
             raise ValueError(f"num_envs {self.run_config.num_envs} does not split over "
                              f"{workers.world} workers")

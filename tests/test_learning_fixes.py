@@ -245,3 +245,17 @@ def test_speed_headroom_reaches_v_pref_at_a_finite_pre_squash_speed():
     assert wide[2].item() == wide[3].item() == pytest.approx(0.2)  # ... v_pref from u0 = 1.6
     with pytest.raises(ValueError, match="speed_headroom"):
         ModelConfig(speed_headroom=0.9)
+
+
+def test_trainer_refuses_a_speed_entropy_bonus_above_the_speed_cap():
+    """Above a headroom of 1 the speed entropy is that of the uncapped command, so its bonus
+    would reward spread the robot never executes (scal run V trained so by mistake)."""
+    from policies.config import MEPPOConfig, ModelConfig, RunConfig
+    from policies.trainer import Trainer
+
+    scenario = ScenarioConfig.from_dict({"num_robots": 1, "num_obstacles": 0})
+    run = RunConfig(num_envs=1, steps_per_update=4)
+    with pytest.raises(ValueError, match="speed_entropy_weight 0"):
+        Trainer(scenario, ModelConfig(speed_headroom=1.1), MEPPOConfig(), run)
+    Trainer(scenario, ModelConfig(speed_headroom=1.1), MEPPOConfig(speed_entropy_weight=0.0), run)
+    Trainer(scenario, ModelConfig(), MEPPOConfig(), run)  # the plain squash keeps the bonus
