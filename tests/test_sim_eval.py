@@ -265,3 +265,37 @@ def test_extra_time_tool_agrees_with_the_evaluation(monkeypatch):
     assert split["extra"][ok].mean() == pytest.approx(reference["extra_time_mean"], abs=1e-9)
     np.testing.assert_allclose(split["slow"] + split["detour"], split["extra"], atol=1e-9)
     assert (split["path"][ok] > 0).all() and (split["switches"][ok] == 0).all()
+
+
+def test_oracle_ceiling_bounds_what_a_real_controller_achieves(monkeypatch):
+    """tools/oracle_ceiling.py is an upper bound only if its relaxations are: every robot of an
+    episode ORCA wins must be able to reach some target alive no later than ORCA's robot did,
+    and an obstacle parked on the only target must make the episode unwinnable."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools"))
+    from oracle_ceiling import SpaceTimeGrid, earliest_arrivals, winnable
+
+    from sim_node.episodes import rollout_obstacles, sample_episode
+
+    cfg = ScenarioConfig.builtin("square_crossing").replace(num_robots=2, num_obstacles=2)
+    grid = SpaceTimeGrid(cfg, 0.02)
+    records = evaluate(OrcaController(cfg.robot_orca), cfg, 6, 777).records
+    won = [r for r in records if r["outcome"] == "success"]
+    assert len(won) >= 3
+    for rec in won:
+        spec = sample_episode(cfg, 777, rec["episode_id"])
+        arrive = earliest_arrivals(grid, cfg, spec, rollout_obstacles(cfg, spec)[0])
+        assert winnable(arrive)
+        steps = np.array(rec["arrival_time"]) / cfg.dt
+        assert (arrive.min(axis=1) <= steps + 1e-6).all()
+
+    one = cfg.replace(num_robots=1, num_obstacles=1)
+    spec = sample_episode(one, 777, 0)
+    parked = np.broadcast_to(spec.targets[0], (one.max_steps + 1, 1, 2))
+    assert not winnable(earliest_arrivals(SpaceTimeGrid(one, 0.02), one, spec, parked))
+    far = np.full((one.max_steps + 1, 1, 2), 10.0)
+    free_run = earliest_arrivals(SpaceTimeGrid(one, 0.02), one, spec, far)
+    straight = (np.linalg.norm(spec.targets[0] - spec.robot_start[0]) - one.d_min) / (
+        one.v_pref * one.dt)
+    assert winnable(free_run) and straight / 2 <= free_run[0, 0] <= straight + 1
