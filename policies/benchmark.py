@@ -45,6 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "updates each, the second counts): the old path (one process, "
                              "whole minibatches) beside today's (chunks, one worker per core); "
                              "about 5 minutes, with the cores otherwise idle")
+    parser.add_argument("--compare-allocator", action="store_true",
+                        help="also time one update epoch at 20/10 with glibc's default mmap "
+                             "threshold beside policies.allocator's (fresh processes; a few "
+                             "minutes)")
     parser.add_argument("--compare-steps", type=int, default=640, metavar="T",
                         help="steps per env of the old-vs-chunked update comparison at 5/5 "
                              "(640, as training; 0 = skip it)")
@@ -189,14 +193,14 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
     }
 
 
-def chunk_comparison(args: argparse.Namespace) -> dict:
-    """One update epoch at 5/5 and training size, whole minibatches (the old path) against
-    chunks of `--update-chunk`, each in a fresh process as a training run is (the allocator's
-    state depends on what the process did before: in this one, after the larger sizes, the old
-    path's page faults vanish), from the same weights, Adam state and generator; the two
-    paths alternate twice.  Per path the best wall time, with its system time and page
-    faults; the largest parameter difference between the two results; and the iteration's
-    overall rate (this rollout + every epoch) on each path."""
+def _fresh_process_updates(robots: int, obstacles: int, steps: int, args: argparse.Namespace,
+                           variants: dict[str, tuple[int, dict]]) -> dict:
+    """One update epoch of one rollout at this size, per variant (its chunk, its extra
+    environment variables) in a fresh process as a training run is (the allocator's state
+    depends on what the process did before), from the same weights, Adam state and generator;
+    the variants alternate twice.  Per variant the best wall time with its system time and
+    page faults, and the parameters it ends with."""
+    import os
     import subprocess
     import sys
     import tempfile
@@ -208,19 +212,19 @@ def chunk_comparison(args: argparse.Namespace) -> dict:
     from policies.trainer import Trainer, collect_rollout
     from sim_node import ScenarioConfig
 
-    scenario = ScenarioConfig.builtin("square_crossing").replace(num_robots=5, num_obstacles=5)
-    run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.compare_steps, seed=0,
+    name = "square_crossing" if robots <= 5 else "scalability"
+    scenario = ScenarioConfig.builtin(name).replace(num_robots=robots, num_obstacles=obstacles)
+    run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=steps, seed=0,
                         threads=args.threads)
-    epochs = MEPPOConfig().epochs
     model_cfg = ModelConfig(max_observed=args.max_observed)
     trainer = Trainer(scenario, model_cfg, MEPPOConfig(epochs=1), run_cfg)
     env = trainer._env_for(trainer.counts_at(0))
     start = time.perf_counter()
-    data = collect_rollout(env, trainer.model, env.reset(seed=1), args.compare_steps,
-                           trainer._max_turn, trainer.generator, trainer.meppo_config.gamma)[0]
+    data = collect_rollout(env, trainer.model, env.reset(seed=1), steps, trainer._max_turn,
+                           trainer.generator, trainer.meppo_config.gamma)[0]
     rollout_s = time.perf_counter() - start
     fields = {k: v for k, v in data.__dict__.items() if k != "obs" and v is not None}
-    paths: dict[int, list] = {0: [], args.update_chunk: []}
+    runs: dict[str, list] = {v: [] for v in variants}
     params = {}
     with tempfile.TemporaryDirectory() as tmp:
         job = Path(tmp) / "job.pt"
@@ -228,26 +232,77 @@ def chunk_comparison(args: argparse.Namespace) -> dict:
                     "adam": trainer.optimizer.state_dict(), "obs": data.obs.__dict__,
                     "rollout": fields, "threads": args.threads}, job)
         for _ in range(2):
-            for chunk in paths:
-                out = Path(tmp) / f"params_{chunk}.pt"
+            for k, (variant, (chunk, extra_env)) in enumerate(variants.items()):
+                out = Path(tmp) / f"params_{k}.pt"
                 done = subprocess.run(
                     [sys.executable, "-m", "policies.benchmark", "--update-worker", str(job),
-                     str(chunk), str(out)], capture_output=True, text=True, timeout=3600)
+                     str(chunk), str(out)], capture_output=True, text=True, timeout=3600,
+                    env={**os.environ, **extra_env})
                 if done.returncode != 0:
-                    raise RuntimeError(f"update worker (chunk {chunk}) failed:\n"
+                    raise RuntimeError(f"update worker ({variant}) failed:\n"
                                        f"{done.stderr[-2000:]}")
-                paths[chunk].append(tuple(float(x) for x in done.stdout.split()[-3:]))
-                params[chunk] = torch.load(out, weights_only=True)
-    steps = run_cfg.batch_steps
-    result = {"robots": 5, "obstacles": 5, "num_envs": args.num_envs,
-              "steps_per_update": args.compare_steps, "rollout_s": rollout_s, "epochs": epochs,
-              "max_param_diff": float((params[0] - params[args.update_chunk]).abs().max())}
-    for chunk, runs in paths.items():
-        wall, sys_s, faults = min(runs)
-        result["old_path" if chunk == 0 else "chunked"] = {
-            "chunk": chunk, "epoch_s": wall, "sys_s": sys_s, "page_faults": int(faults),
-            "env_steps_per_s": steps / (rollout_s + epochs * wall)}
+                runs[variant].append(tuple(float(x) for x in done.stdout.split()[-3:]))
+                params[variant] = torch.load(out, weights_only=True)
+    result = {"robots": robots, "obstacles": obstacles, "num_envs": args.num_envs,
+              "steps_per_update": steps, "rollout_s": rollout_s,
+              "env_steps": run_cfg.batch_steps, "params": params}
+    for variant, timed in runs.items():
+        wall, sys_s, faults = min(timed)
+        result[variant] = {"chunk": variants[variant][0], "epoch_s": wall, "sys_s": sys_s,
+                           "page_faults": int(faults)}
     return result
+
+
+def chunk_comparison(args: argparse.Namespace) -> dict:
+    """One update epoch at 5/5 and training size, whole minibatches (the old path) against
+    chunks of `--update-chunk` (`_fresh_process_updates`); the largest parameter difference
+    between the two results; and the iteration's overall rate (this rollout + every epoch) on
+    each path."""
+    from policies.config import MEPPOConfig
+
+    epochs = MEPPOConfig().epochs
+    result = _fresh_process_updates(5, 5, args.compare_steps, args, {
+        "old_path": (0, {}), "chunked": (args.update_chunk, {})})
+    params = result.pop("params")
+    result["epochs"] = epochs
+    result["max_param_diff"] = float((params["old_path"] - params["chunked"]).abs().max())
+    for path in ("old_path", "chunked"):
+        result[path]["env_steps_per_s"] = result["env_steps"] / (
+            result["rollout_s"] + epochs * result[path]["epoch_s"])
+    return result
+
+
+def allocator_comparison(args: argparse.Namespace) -> dict:
+    """One update epoch at 20/10 (the bench's envs x steps, chunks of `--update-chunk`) with
+    glibc's default mmap threshold against `policies.allocator`'s, each in fresh processes:
+    the robot-steps/s of the epoch, its system time and page faults; the parameters must come
+    out the same (the allocator changes where memory lives, not what is computed)."""
+    from policies.allocator import OPT_OUT
+
+    result = _fresh_process_updates(20, 10, args.steps_per_update, args, {
+        "glibc_default": (args.update_chunk, {OPT_OUT: "1"}),
+        "reuse_freed_blocks": (args.update_chunk, {})})
+    params = result.pop("params")
+    result["max_param_diff"] = float(
+        (params["glibc_default"] - params["reuse_freed_blocks"]).abs().max())
+    for variant in ("glibc_default", "reuse_freed_blocks"):
+        result[variant]["robot_steps_per_s"] = result["env_steps"] * 20 / result[variant][
+            "epoch_s"]
+    return result
+
+
+def _print_allocator_comparison(c: dict) -> None:
+    old, new = c["glibc_default"], c["reuse_freed_blocks"]
+
+    def variant(p):
+        return (f"{p['robot_steps_per_s']:.0f} robot-steps/s ({p['epoch_s']:.2f} s, system "
+                f"{p['sys_s']:.2f} s, {p['page_faults']:,} page faults)")
+
+    print(f"update at 20/10 ({c['num_envs']} envs x {c['steps_per_update']} steps, chunks of "
+          f"{old['chunk']}, one epoch, fresh processes, best of 2): glibc's mmap threshold "
+          f"{variant(old)}; freed blocks kept (policies.allocator) {variant(new)}: "
+          f"{old['epoch_s'] / new['epoch_s']:.2f}x; parameters differ by at most "
+          f"{c['max_param_diff']:.1e}", flush=True)
 
 
 def _update_worker(job_path: str, chunk: int, out_path: str) -> None:
@@ -258,10 +313,12 @@ def _update_worker(job_path: str, chunk: int, out_path: str) -> None:
 
     import torch
 
+    from policies.allocator import reuse_freed_blocks
     from policies.config import MEPPOConfig, model_config_of
     from policies.meppo import Rollout, update
     from policies.model import HRMRNavi, TorchObs
 
+    reuse_freed_blocks()  # as the Trainer does, unless the variant opted out
     job = torch.load(job_path, weights_only=True)
     torch.set_num_threads(int(job["threads"]))
     model = HRMRNavi(model_config_of(job["model_config"]))
@@ -391,8 +448,12 @@ def run(args: argparse.Namespace) -> dict:
     comparison = chunk_comparison(args) if args.compare_steps else None
     if comparison:
         _print_chunk_comparison(comparison)
+    allocator = allocator_comparison(args) if args.compare_allocator else None
+    if allocator:
+        _print_allocator_comparison(allocator)
     training = training_comparison(args) if args.compare_training else None
     return {"benchmark": "train", "chunk_comparison": comparison, "training": training,
+            "allocator_comparison": allocator,
             "update_chunk": args.update_chunk, "threads": args.threads, "num_envs": args.num_envs,
             "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
             "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from policies.allocator import reuse_freed_blocks
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, model_config_of, to_dict
 from policies.distributed import Workers
@@ -192,6 +193,7 @@ class Trainer:
         env_factory=make_env,
         workers: Workers = SINGLE,
     ):
+        reuse_freed_blocks()  # see policies.allocator: the update's activations page-fault
         self.scenario = scenario
         self.workers = workers
         self.model_config = model_config or ModelConfig()

@@ -16,6 +16,7 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
         [sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes", "2/1", "6/3",
          "--num-envs", "2", "--steps-per-update", "4", "--latency-repeats", "5",
          "--compare-steps", "8", "--update-chunk", "1", "--max-observed", "0",
+         "--compare-allocator",
          "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     figures = json.loads(out.read_text())
@@ -37,7 +38,41 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     assert comparison["max_param_diff"] < 1e-5
     assert comparison["old_path"]["epoch_s"] > 0 and comparison["chunked"]["epoch_s"] > 0
     assert "whole minibatches (old path)" in done.stdout
+    # the allocator changes where the update's memory lives, not what it computes
+    allocator = figures["allocator_comparison"]
+    assert allocator["robots"] == 20 and allocator["max_param_diff"] < 1e-6
+    assert allocator["glibc_default"]["robot_steps_per_s"] > 0
+    assert "freed blocks kept" in done.stdout
 
     bad = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes",
                           "5x5"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--sizes: '5x5' is not ROBOTS/OBSTACLES" in bad.stderr
+
+
+_REFAULTS = """
+import resource, sys
+import torch
+from policies.allocator import reuse_freed_blocks
+applied = reuse_freed_blocks()
+torch.empty(16 << 20).fill_(1.0)  # 64 MiB, freed at once
+before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+torch.empty(16 << 20).fill_(1.0)
+print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+"""
+
+
+def test_freed_large_blocks_are_reused_without_page_faults() -> None:
+    """The second 64 MiB tensor of a training process reuses the first one's pages; with
+    glibc's defaults (the opt-out) it faults in every page again (16,384 of 4 KiB)."""
+    import os
+
+    def refaults(extra_env: dict) -> tuple[str, int]:
+        done = subprocess.run([sys.executable, "-c", _REFAULTS], capture_output=True, text=True,
+                              timeout=120, env={**os.environ, **extra_env})
+        assert done.returncode == 0, done.stderr
+        applied, faults = done.stdout.split()
+        return applied, int(faults)
+
+    assert refaults({})[0] == "True" and refaults({})[1] < 1000
+    applied, faults = refaults({"HRMR_GLIBC_MALLOC": "1"})
+    assert applied == "False" and faults > 10000
