@@ -342,11 +342,18 @@ def communication_hop(
 
 
 def batched_hop(model: HRMRNavi, state: RobotState, comm_mask: torch.Tensor) -> RobotState:
-    """`communication_hop` for all robots of B envs: state (B, N, ...), comm_mask (B, N, N)."""
-    n = state.q.shape[-2]
-    q_nb = state.q.unsqueeze(-3).expand(*state.q.shape[:-2], n, n, state.q.shape[-1])
-    v_nb = state.v.unsqueeze(-3).expand_as(q_nb)
-    return _update(model, state, _attend(model, state.hop, state.k, q_nb, v_nb, comm_mask))
+    """`communication_hop` for all robots of B envs: state (B, N, ...), comm_mask (B, N, N),
+    [i, j] = robot i hears robot j.  The same sums as `_attend` over each robot's received
+    messages, as two (N x D) @ (D x N) products: broadcasting every robot's copy of the
+    team's messages made a (B, N, N, D) tensor, whose size grows as N^2 per env."""
+    d = state.k.shape[-1]
+    if model.config.architecture == "ta":
+        heard = comm_mask.to(state.v.dtype)
+        w = heard / heard.sum(-1, keepdim=True).clamp(min=1)
+    else:
+        logits = state.k @ state.q.transpose(-1, -2) / math.sqrt(d)  # [i, j] = K_i . Q_j
+        w = masked_softmax(logits, comm_mask)
+    return _update(model, state, model.w_out[state.hop](w @ state.v))
 
 
 def finish_hops(model: HRMRNavi, state: RobotState) -> RobotState:
