@@ -291,17 +291,20 @@ def allocator_comparison(args: argparse.Namespace) -> dict:
     return result
 
 
+def _epoch_figures(p: dict) -> str:
+    """An update epoch's system time and page faults, for a printed line."""
+    return f"system {p['sys_s']:.2f} s, {p['page_faults']:,} page faults"
+
+
 def _print_allocator_comparison(c: dict) -> None:
-    old, new = c["glibc_default"], c["reuse_freed_blocks"]
-
-    def variant(p):
-        return (f"{p['robot_steps_per_s']:.0f} robot-steps/s ({p['epoch_s']:.2f} s, system "
-                f"{p['sys_s']:.2f} s, {p['page_faults']:,} page faults)")
-
+    variants = [f"{name} {c[key]['robot_steps_per_s']:.0f} robot-steps/s "
+                f"({c[key]['epoch_s']:.2f} s, {_epoch_figures(c[key])})" for name, key in (
+                    ("glibc's mmap threshold", "glibc_default"),
+                    ("freed blocks kept (policies.allocator)", "reuse_freed_blocks"))]
+    speedup = c["glibc_default"]["epoch_s"] / c["reuse_freed_blocks"]["epoch_s"]
     print(f"update at 20/10 ({c['num_envs']} envs x {c['steps_per_update']} steps, chunks of "
-          f"{old['chunk']}, one epoch, fresh processes, best of 2): glibc's mmap threshold "
-          f"{variant(old)}; freed blocks kept (policies.allocator) {variant(new)}: "
-          f"{old['epoch_s'] / new['epoch_s']:.2f}x; parameters differ by at most "
+          f"{c['glibc_default']['chunk']}, one epoch, fresh processes, best of 2): "
+          f"{'; '.join(variants)}: {speedup:.2f}x; parameters differ by at most "
           f"{c['max_param_diff']:.1e}", flush=True)
 
 
@@ -376,8 +379,7 @@ def _print_chunk_comparison(c: dict) -> None:
     old, new = c["old_path"], c["chunked"]
 
     def path(p):
-        return (f"{p['epoch_s']:.2f} s (system {p['sys_s']:.2f} s, {p['page_faults']:,} page "
-                f"faults)")
+        return f"{p['epoch_s']:.2f} s ({_epoch_figures(p)})"
 
     print(f"update at training size (5/5, {c['num_envs']} envs x {c['steps_per_update']} "
           f"steps, one epoch, fresh processes, best of 2): whole minibatches (old path) "
