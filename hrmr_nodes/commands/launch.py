@@ -8,8 +8,9 @@ from pathlib import Path
 from hrmr_nodes.commands import CommandError, renamed_flag
 
 DEFAULT_POLICY_NAMES = (
-    "hrmr-navi-v7.pt", "hrmr-navi-v6.pt", "hrmr-navi-v5.pt", "hrmr-navi-v4.pt",
-    "hrmr-navi-v3.pt", "hrmr-navi-r5-v2.pt", "hrmr-navi-r5.pt", "hrmr-navi-r3.pt")
+    "hrmr-navi-v8.pt", "hrmr-navi-v7.pt", "hrmr-navi-v6.pt", "hrmr-navi-v5.pt",
+    "hrmr-navi-v4.pt", "hrmr-navi-v3.pt", "hrmr-navi-r5-v2.pt", "hrmr-navi-r5.pt",
+    "hrmr-navi-r3.pt")
 
 
 def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,

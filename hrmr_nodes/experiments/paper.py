@@ -71,10 +71,10 @@ for _key in ("hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"):
     TABLE6_SUCCESS[_key] = TABLE6_SUCCESS["hrmr-r5"]
     TABLE6_EXTRA[_key] = TABLE6_EXTRA["hrmr-r5"]
 
-# hrmr-navi-r5-v2 and hrmr-navi-v3 to v7 (issue 10) are compared with the paper's
+# hrmr-navi-r5-v2 and hrmr-navi-v3 to v8 (issue 10) are compared with the paper's
 # HRMR-Navi row of each table they are in: the 3-robot policy's in Tables II and V, the
 # 5-robot policy's in IV.
-for _key in ("hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2"):
+for _key in ("hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2"):
     for _table in (TABLE2_SUCCESS, TABLE2_EXTRA, TABLE5_SUCCESS, TABLE5_EXTRA):
         _table[_key] = _table["hrmr"]
     TABLE4_SUCCESS[_key] = TABLE4_SUCCESS["hrmr-r5"]

@@ -51,6 +51,8 @@ METHODS = {m.key: m for m in [
     Method("hrmr-1m", "HRMR-Navi, 1M steps", "hrmr-navi-1m-r3.pt", "3 robots, 1.0M steps"),
     Method("hrmr-r5", "HRMR-Navi (5-robot)", "hrmr-navi-r5.pt",
            "3-robot run at 2.35M steps + 215k steps on 5 robots"),
+    Method("hrmr-v8", "HRMR-Navi v8 (1-5 robots)", "hrmr-navi-v8.pt",
+           "v7 + 922k steps of the same cycle at gamma 0.99 (issue 10)"),
     Method("hrmr-v7", "HRMR-Navi v7 (1-5 robots)", "hrmr-navi-v7.pt",
            "v6 + 998k steps of the same cycle, speed headroom 1.1, gamma 0.98 (issue 10)"),
     Method("hrmr-v6", "HRMR-Navi v6 (1-5 robots)", "hrmr-navi-v6.pt",
@@ -114,10 +116,10 @@ def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
     return params
 
 
-OURS = ["hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr", "hrmr-r5",
-        "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"]
+OURS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
+        "hrmr-r5", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"]
 """our HRMR-Navi rows: the text under each table compares each with ORCA and with the paper."""
-ALL_METHODS = ["hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
+ALL_METHODS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
                "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca",
                "orca-nearest"]
 
@@ -143,7 +145,7 @@ TABLES = {t.name: t for t in [
         "table4", "Table IV / Fig. 7b: the 5-robot policies on other robot counts (M = N)",
         [Column(f"{lab} = {n}", _square(n)) for lab, n in
          [("N-4", 1), ("N-2", 3), ("N-1", 4), ("N", 5), ("N+1", 6), ("N+2", 7), ("N+3", 8)]],
-        ["hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr-r5",
+        ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr-r5",
          "non-hierar-r5"],
         paper_success=paper.TABLE4_SUCCESS, figure="fig7b",
     ),
