@@ -3,12 +3,13 @@
 glibc serves every allocation above its mmap threshold (at most 32 MB when left dynamic) with
 a fresh mmap and returns it to the kernel on free; the next allocation of the same size then
 touches new pages, one fault per 4 KiB.  An update pass's activations at 20 robots are
-tensors of rows x robots x hidden (the radio attention and the target rows), over that size:
-measured at 20/10, 24 envs x 64 steps, chunks of 480 env-steps, one thread, one update
-epoch: 12M page faults and 18-19 s of its 46 s of CPU in the kernel (`hrmr bench train
---compare-allocator` prints this beside the fix).  Raising the mmap and trim thresholds
-keeps those blocks in the heap for reuse; the process keeps its peak memory instead of
-giving it back.
+tensors of rows x robots x hidden (the target rows; before `model.batched_hop` used matrix
+products, the radio attention too), over that size.  Measured at 20/10, 24 envs x 64 steps,
+chunks of 480 env-steps, one thread, one update epoch: 12M page faults and 18-19 s of its
+46 s of CPU in the kernel before that change, 2.4M and 3.3 s of 8.7 s after it, none with
+the thresholds raised (`hrmr bench train --compare-allocator`).  Raising the mmap and trim
+thresholds keeps those blocks in the heap for reuse; the process keeps its peak memory
+instead of giving it back.
 """
 
 from __future__ import annotations

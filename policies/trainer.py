@@ -199,12 +199,6 @@ class Trainer:
         self.model_config = model_config or ModelConfig()
         self.meppo_config = meppo_config or MEPPOConfig()
         self.run_config = run_config or RunConfig()
-        self.env_factory = env_factory
-        torch.manual_seed(self.run_config.seed)
-        self.model = HRMRNavi(self.model_config).eval()
-        self.optimizer = torch.optim.Adam(
-            self.model.parameters(), lr=self.meppo_config.learning_rate
-        )
         if self.model_config.speed_headroom > 1.0 and self.meppo_config.speed_entropy_weight > 0.0:
             # the speed entropy is that of the uncapped command: above the cap its bonus would
             # pay for spread that changes nothing the robot does
@@ -212,6 +206,12 @@ class Trainer:
                 f"speed_headroom {self.model_config.speed_headroom} > 1 needs "
                 f"speed_entropy_weight 0 (got {self.meppo_config.speed_entropy_weight}): the "
                 "speed entropy is that of the uncapped command (--speed-entropy-weight 0)")
+        self.env_factory = env_factory
+        torch.manual_seed(self.run_config.seed)
+        self.model = HRMRNavi(self.model_config).eval()
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=self.meppo_config.learning_rate
+        )
         if self.run_config.num_envs % workers.world:
             raise ValueError(f"num_envs {self.run_config.num_envs} does not split over "
                              f"{workers.world} workers")
