@@ -50,20 +50,25 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
 
 
 _REFAULTS = """
-import resource, sys
+import resource
 import torch
 from policies.allocator import reuse_freed_blocks
 applied = reuse_freed_blocks()
-torch.empty(16 << 20).fill_(1.0)  # 64 MiB, freed at once
+first = torch.empty(16 << 20)  # 64 MiB
+first.fill_(1.0)
+del first
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-torch.empty(16 << 20).fill_(1.0)
+second = torch.empty(8 << 20)  # 32 MiB
+second.fill_(1.0)
 print(applied, resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
 """
 
 
 def test_freed_large_blocks_are_reused_without_page_faults() -> None:
-    """The second 64 MiB tensor of a training process reuses the first one's pages; with
-    glibc's defaults (the opt-out) it faults in every page again (16,384 of 4 KiB)."""
+    """A 32 MiB tensor after a freed 64 MiB one reuses its pages (a block of the same size
+    need not fit again: torch asks for 64-byte alignment, and glibc wants room to align in);
+    with glibc's defaults (the opt-out) it is a fresh mmap that faults in every page (8,192
+    of 4 KiB)."""
     import os
 
     def refaults(extra_env: dict) -> tuple[str, int]:
@@ -73,6 +78,7 @@ def test_freed_large_blocks_are_reused_without_page_faults() -> None:
         applied, faults = done.stdout.split()
         return applied, int(faults)
 
-    assert refaults({})[0] == "True" and refaults({})[1] < 1000
+    applied, faults = refaults({})
+    assert applied == "True" and faults < 500
     applied, faults = refaults({"HRMR_GLIBC_MALLOC": "1"})
-    assert applied == "False" and faults > 10000
+    assert applied == "False" and faults > 6000
