@@ -31,11 +31,13 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from analysis_setup import scenario_and_controller  # noqa: E402
+import torch  # noqa: E402
 
+from policies.controller import load_controller  # noqa: E402
 from sim_node.config import ScenarioConfig  # noqa: E402
 from sim_node.episodes import rollout_obstacles, sample_episode  # noqa: E402
 from sim_node.evaluate import evaluate  # noqa: E402
+from sim_node.orca_baseline import OrcaController  # noqa: E402
 
 MARGIN = 0.5
 """how far outside the arena the grid reaches [m] (robots are not walled in)"""
@@ -138,7 +140,10 @@ def winnable(arrive: np.ndarray) -> bool:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--robots", type=int, required=True, help="N (and M = N obstacles)")
+    parser.add_argument("--robots", type=int, required=True, help="N robots")
+    parser.add_argument("--obstacles", type=int, default=None,
+                        help="M moving obstacles (default: M = N, as in Tables II and V; "
+                             "Table VI's scalability scenario has 10)")
     parser.add_argument("--scenario", default="square_crossing",
                         help="built-in scenario (square_crossing = Table II, hybrid = Table V)")
     parser.add_argument("--episodes", type=int, default=500)
@@ -149,20 +154,22 @@ def main() -> int:
     args = parser.parse_args()
     if not 0 < args.cell <= 0.05:
         parser.error(f"--cell must be in (0, 0.05] m, got {args.cell}")
+    obstacles = args.robots if args.obstacles is None else args.obstacles
     cfg = ScenarioConfig.builtin(args.scenario).replace(
-        num_robots=args.robots, num_obstacles=args.robots)
+        num_robots=args.robots, num_obstacles=obstacles)
     grid = SpaceTimeGrid(cfg, args.cell)
     lost = [k for k in tqdm(range(args.episodes), desc=f"N = {args.robots}", leave=False)
             if not episode_is_winnable(grid, cfg, k, args.seed)]
     ceiling = 1 - len(lost) / args.episodes
-    print(f"{args.scenario}, N = {args.robots}, seed {args.seed}: {len(lost)} of "
+    print(f"{args.scenario}, N = {args.robots}, M = {obstacles}, seed {args.seed}: {len(lost)} of "
           f"{args.episodes} episodes cannot be won by any policy (cell {args.cell} m): "
           f"success <= {ceiling:.3f}")
     if lost:
         print("  episodes: " + " ".join(map(str, lost)))
     if args.policy:
-        args.robots, args.policy = cfg.num_robots, args.policy
-        _, controller = scenario_and_controller(args)
+        torch.set_num_threads(1)
+        controller = (OrcaController(cfg.robot_orca) if args.policy == "orca"
+                      else load_controller(args.policy))
         records = evaluate(controller, cfg, args.episodes, args.seed).records
         failed = [r["episode_id"] for r in records if r["outcome"] != "success"]
         beyond = sorted(set(failed) & set(lost))
