@@ -94,5 +94,11 @@ def join(rank: int, world: int, port: int, timeout_s: float = 600.0) -> Workers:
 
 
 def leave(workers: Workers) -> None:
+    """Leave together: rank 0 hosts the group's TCP store, and a rank still tearing down when
+    it exits dies in gloo's threads ("terminate called without an active exception", seen
+    under load), so every rank first waits at a barrier for the others."""
     if workers.world > 1 and torch.distributed.is_initialized():
-        torch.distributed.destroy_process_group()
+        try:
+            torch.distributed.barrier()
+        finally:
+            torch.distributed.destroy_process_group()
