@@ -286,8 +286,8 @@ def allocator_comparison(args: argparse.Namespace) -> dict:
     result["max_param_diff"] = float(
         (params["glibc_default"] - params["reuse_freed_blocks"]).abs().max())
     for variant in ("glibc_default", "reuse_freed_blocks"):
-        result[variant]["robot_steps_per_s"] = result["env_steps"] * 20 / result[variant][
-            "epoch_s"]
+        result[variant]["robot_steps_per_s"] = (
+            result["env_steps"] * result["robots"] / result[variant]["epoch_s"])
     return result
 
 

@@ -304,6 +304,12 @@ def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotS
     return RobotState(h_hat, h_hat, q, k, v, target_enc, target_emb, valid, hop=0)
 
 
+def _mean_weights(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """Equal weights over the received messages (all zero when none was received)."""
+    heard = mask.to(dtype)
+    return heard / heard.sum(-1, keepdim=True).clamp(min=1)
+
+
 def _attend(model, hop, k_own, q_nb, v_nb, mask):
     """w_ij = softmax_j(Q_j . K_i / sqrt(d_k)) over received messages; V' = W_out sum_j w_ij V_j.
 
@@ -311,7 +317,7 @@ def _attend(model, hop, k_own, q_nb, v_nb, mask):
     """
     d = k_own.shape[-1]
     if model.config.architecture == "ta":  # learned messages, mean-aggregated (no attention)
-        w = mask.to(v_nb.dtype) / mask.sum(-1, keepdim=True).clamp(min=1).to(v_nb.dtype)
+        w = _mean_weights(mask, v_nb.dtype)
     else:
         logits = (q_nb @ k_own.unsqueeze(-1)).squeeze(-1) / math.sqrt(d)
         w = masked_softmax(logits, mask)
@@ -348,8 +354,7 @@ def batched_hop(model: HRMRNavi, state: RobotState, comm_mask: torch.Tensor) -> 
     team's messages made a (B, N, N, D) tensor, whose size grows as N^2 per env."""
     d = state.k.shape[-1]
     if model.config.architecture == "ta":
-        heard = comm_mask.to(state.v.dtype)
-        w = heard / heard.sum(-1, keepdim=True).clamp(min=1)
+        w = _mean_weights(comm_mask, state.v.dtype)
     else:
         logits = state.k @ state.q.transpose(-1, -2) / math.sqrt(d)  # [i, j] = K_i . Q_j
         w = masked_softmax(logits, comm_mask)

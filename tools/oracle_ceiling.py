@@ -53,11 +53,9 @@ class SpaceTimeGrid:
         self.x, self.y = np.meshgrid(centres, centres, indexing="xy")
         self.slack = cell * math.sqrt(2) / 2
         reach = cfg.v_pref * cfg.dt + 2 * self.slack
-        k = int(math.ceil(reach / cell))
-        off = np.arange(-k, k + 1) * cell
-        ox, oy = np.meshgrid(off, off, indexing="xy")
-        self.move = np.hypot(ox, oy) <= reach
         self.reach_cells = reach / cell
+        self.margin = int(math.ceil(self.reach_cells))
+        """cells around the alive ones that one step can reach"""
 
     def index(self, p: np.ndarray) -> tuple[int, int]:
         col = int(np.argmin(np.abs(self.x[0] - p[0])))
@@ -74,10 +72,10 @@ class SpaceTimeGrid:
         origin, r = self.x[0, 0], self.cfg.robot_radius
         for (cx, cy), ro in zip(centres, radii, strict=True):
             reach = r + ro - self.slack
-            lo_c, hi_c = np.clip(np.floor((np.array([cx, cy]) - reach - origin) / self.cell)
-                                 .astype(int), 0, None), \
-                np.ceil((np.array([cx, cy]) + reach - origin) / self.cell).astype(int) + 1
-            rows, cols = slice(lo_c[1], hi_c[1]), slice(lo_c[0], hi_c[0])
+            c0, r0 = np.clip(np.floor((np.array([cx, cy]) - reach - origin) / self.cell), 0, None)
+            c1, r1 = np.clip(np.ceil((np.array([cx, cy]) + reach - origin) / self.cell) + 1, 0,
+                             None)
+            rows, cols = slice(int(r0), int(r1)), slice(int(c0), int(c1))
             ok[rows, cols] &= np.hypot(self.x[rows, cols] - cx,
                                        self.y[rows, cols] - cy) >= reach
         return ok
@@ -86,7 +84,7 @@ class SpaceTimeGrid:
         """Every cell one step of travel from an alive cell, computed on the alive cells'
         bounding box only (an exact Euclidean distance transform there)."""
         rows, cols = np.nonzero(alive.any(axis=1))[0], np.nonzero(alive.any(axis=0))[0]
-        k = self.move.shape[0] // 2
+        k = self.margin
         r0, r1 = max(rows[0] - k, 0), min(rows[-1] + k + 1, alive.shape[0])
         c0, c1 = max(cols[0] - k, 0), min(cols[-1] + k + 1, alive.shape[1])
         out = np.zeros_like(alive)
