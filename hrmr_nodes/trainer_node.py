@@ -222,7 +222,8 @@ class TrainerNode(Node):
         scene.present |= {int(j) for j in obs["present_ids"]} | {robot}
         if not obs["terminal"]:
             scene.min_version = min(scene.min_version, int(data["policy_version"]))
-        self._progress()
+        # No `_progress` here: it sorts and scans every buffered scene, so calling it per
+        # message made intake quadratic in steps_per_update; the 10 Hz timer judges them.
 
     def _drop_one(self, group: int, reason: str, detail=None) -> None:
         self.accounting.dropped[reason] += 1

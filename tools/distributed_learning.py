@@ -1,0 +1,181 @@
+"""Does distributed training over ROS 2 learn as well as `hrmr train`? (issue 15's learning proof)
+
+    .venv/bin/python tools/distributed_learning.py [--groups 4] [--updates 40] [--out-dir DIR]
+
+Both branches start from one `hrmr train` checkpoint (weights, Adam state, counters and the
+MEPPO and scenario settings: a single update of 1,024 steps from `--init`), so that "the same
+settings" is one file rather than two sets of flags:
+
+- local: `hrmr train --resume START --total-steps ...`, `--updates` more updates of 4 envs x
+  256 steps, a snapshot after every update;
+- ROS: `hrmr launch --train --groups K` in processes mode (K simulators, K x N robot
+  processes, one trainer node; the trainer keeps every announced version), `--updates`
+  updates of 1,024 complete steps taken from the K groups together.
+
+Then every branch's policy after the same number of environment steps is evaluated on the
+validation seed (777, `--eval-episodes` episodes of square_crossing N/N), beside the start.
+Why the start is `hrmr-navi-scal-v3` on 3/3: it was trained for another arena and radius,
+so it starts at about 0.66 and measurably improves within 40k steps; from a converged policy
+both branches would stay flat and the comparison would show nothing; from scratch the
+3-robot task needs ~600k steps, hours over ROS on two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+HRMR = str(Path(sys.executable).with_name("hrmr"))
+SCENARIO_SETS = {"reward.progress": "own", "reward.distance_coef": "0",
+                 "reward.target_switch": "charged"}
+"""the scenario settings of the recipe (as in the scalability and 5-robot fine-tunes)"""
+LOCAL_ENVS, LOCAL_STEPS = 4, 256
+"""one update = 4 x 256 = 1,024 env steps, as the trainer node's 1,024 complete steps"""
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--init", type=Path,
+                        default=ROOT / "policies/checkpoints/hrmr-navi-scal-v3.pt",
+                        help="weights both branches start from (default: %(default)s)")
+    parser.add_argument("--groups", type=int, default=4, help="simulator groups (%(default)s)")
+    parser.add_argument("--robots", type=int, default=3, help="robots = obstacles (%(default)s)")
+    parser.add_argument("--updates", type=int, default=40, help="updates per branch (%(default)s)")
+    parser.add_argument("--episodes-per-group", type=int, default=0,
+                        help="ROS episodes per group (0: enough for --updates at ~60 steps "
+                        "an episode, plus 15%%)")
+    parser.add_argument("--eval-episodes", type=int, default=500)
+    parser.add_argument("--seed", type=int, default=5, help="training seed (%(default)s)")
+    parser.add_argument("--out-dir", type=Path, default=ROOT / "runs/distributed_learning")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    parser.add_argument("--skip-training", action="store_true",
+                        help="only evaluate what an earlier run left in --out-dir")
+    args = parser.parse_args()
+    if args.groups < 1 or args.updates < 1 or args.robots < 1:
+        parser.error("--groups, --updates and --robots must be >= 1")
+    out = args.out_dir
+    out.mkdir(parents=True, exist_ok=True)
+    step = LOCAL_ENVS * LOCAL_STEPS
+    start = out / "start.pt"
+    timing = {}
+    if not args.skip_training:
+        timing["start_s"] = _timed(_train_start, args, start)
+        timing["local_s"] = _timed(_train_local, args, start, out / "local.pt")
+        timing["ros_s"], ros_line = _timed_ros(args, start, out)
+        (out / "ros_trainer_summary.txt").write_text(ros_line + "\n")
+    final_version = 1 + args.updates
+    ros_final = out / f"ros.v{final_version}.pt"
+    if not ros_final.is_file():
+        versions = sorted(int(p.stem.split(".v")[1]) for p in out.glob("ros.v*.pt"))
+        print(f"the ROS run stopped at version {max(versions, default=1)}, before "
+              f"{final_version}: raise --episodes-per-group", file=sys.stderr)
+        return 1
+    rows = []
+    for updates in sorted({0, args.updates // 2, args.updates}):
+        version = 1 + updates
+        local = start if updates == 0 else out / f"local_u{version}.pt"
+        ros = start if updates == 0 else out / f"ros.v{version}.pt"
+        row = {"updates": updates, "env_steps": updates * step,
+               "local": _evaluate(args, local, out), "ros": _evaluate(args, ros, out)}
+        rows.append(row)
+        print(f"after {updates:3d} updates ({updates * step:6d} env steps): hrmr train "
+              f"{row['local']:.3f}, ROS {args.groups} groups {row['ros']:.3f}", flush=True)
+    gap = abs(rows[-1]["local"] - rows[-1]["ros"])
+    verdict = (f"at {rows[-1]['env_steps']} env steps: |ROS - local| = {gap:.3f}; goal <= 0.03: "
+               f"{'met' if gap <= 0.03 else 'NOT met'} (start {rows[0]['local']:.3f})")
+    print(verdict)
+    result = {"tool": "distributed_learning", "groups": args.groups, "robots": args.robots,
+              "init": str(args.init), "seed": args.seed, "eval_seed": 777,
+              "eval_episodes": args.eval_episodes, "steps_per_update": step, "rows": rows,
+              "verdict": verdict, "timing_s": timing,
+              "ros_trainer": (out / "ros_trainer_summary.txt").read_text().strip()
+              if (out / "ros_trainer_summary.txt").is_file() else None}
+    if args.json:
+        tmp = args.json.with_name(args.json.name + ".tmp")
+        tmp.write_text(json.dumps(result, indent=1) + "\n")
+        os.replace(tmp, args.json)
+    return 0
+
+
+def _timed(fn, *a) -> float:
+    t0 = time.perf_counter()
+    fn(*a)
+    return round(time.perf_counter() - t0, 1)
+
+
+def _train_flags(args) -> list[str]:
+    sets = [x for k, v in SCENARIO_SETS.items() for x in ("--set", f"{k}={v}")]
+    return ["--robots", str(args.robots), "--obstacles", str(args.robots), *sets,
+            "--threads", "1", "--no-progress"]
+
+
+def _train_start(args, start: Path) -> None:
+    """One update from --init: the shared checkpoint (settings, optimiser, counters)."""
+    _run([HRMR, "train", "--init-from", str(args.init), "--intents", "--gamma", "0.95",
+          "--lr", "1e-4", "--num-envs", str(LOCAL_ENVS), "--steps-per-update",
+          str(LOCAL_STEPS), "--total-steps", str(LOCAL_ENVS * LOCAL_STEPS),
+          "--seed", str(args.seed), "--out", str(start), *_train_flags(args)])
+
+
+def _train_local(args, start: Path, local: Path) -> None:
+    shutil.copyfile(start, local)
+    total = (1 + args.updates) * LOCAL_ENVS * LOCAL_STEPS
+    _run([HRMR, "train", "--resume", str(local), "--total-steps", str(total),
+          "--snapshot-every", "1", "--threads", "1", "--no-progress"])
+
+
+def _timed_ros(args, start: Path, out: Path) -> tuple[float, str]:
+    from hrmr_nodes.launcher import LaunchConfig, launch
+
+    step = LOCAL_ENVS * LOCAL_STEPS
+    episodes = args.episodes_per_group or math.ceil(
+        1.15 * (1 + args.updates) * step / args.groups / 60)
+    params = out / "trainer_params.yaml"
+    params.write_text("/trainer:\n  ros__parameters:\n    max_version_lag: 1\n"
+                      f"    keep_versions: {args.updates + 10}\n")
+    overrides = {"reward": {k.split(".")[1]: (float(v) if v[0].isdigit() else v)
+                            for k, v in SCENARIO_SETS.items()}}
+    cfg = LaunchConfig(policy=start, robots=args.robots, obstacles=args.robots,
+                       scenario_overrides=overrides, episodes=episodes, seed=args.seed,
+                       train=True, groups=args.groups, steps_per_update=step,
+                       train_output=out / "ros.pt", params_file=params, quiet=True,
+                       timeout_s=5400.0, log_dir=out / "ros_logs")
+    print(f"ROS: {args.groups} groups x {episodes} episodes, {step} steps per update",
+          flush=True)
+    t0 = time.perf_counter()
+    result = launch(cfg)
+    line = next((r for r in result.node_reports if r.startswith("trainer:")), "")
+    print(line, flush=True)
+    if result.failures:
+        print(f"node failures: {result.failures}", file=sys.stderr)
+    return round(time.perf_counter() - t0, 1), line
+
+
+def _evaluate(args, policy: Path, out: Path) -> float:
+    report = out / f"eval_{policy.stem}.json"
+    if not report.is_file():
+        _run([HRMR, "eval", "--policy", str(policy), "--robots", str(args.robots),
+              "--obstacles", str(args.robots), "--episodes", str(args.eval_episodes),
+              "--seed", "777", "--json", str(report), "--no-progress"])
+    return float(json.loads(report.read_text())["success_rate"])
+
+
+def _run(cmd: list[str]) -> None:
+    print("$", " ".join(cmd), flush=True)
+    done = subprocess.run(cmd, cwd=ROOT, stdout=subprocess.DEVNULL)
+    if done.returncode != 0:
+        raise SystemExit(f"failed ({done.returncode}): {' '.join(cmd)}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
