@@ -268,8 +268,15 @@ class TrainerNode(Node):
             ):
                 self._close(key, "incomplete step")
         ready = self._ready_scenes()
-        if len(ready) >= int(self.params["steps_per_update"]):
-            self._update(ready)
+        size = int(self.params["steps_per_update"])
+        if len(ready) >= size:
+            # Exactly `size` scenes, oldest policy first: an update of every ready scene grew
+            # with the backlog (2,861 steps in one update of a 1,024-step run), which changes
+            # the step size per transition; the rest wait for the next update.  Within an
+            # episode this order is step order (versions only grow), so a chosen scene's
+            # successor is chosen or still buffered.
+            ready.sort(key=lambda k: (self.scenes[k].min_version, self.scenes[k].first_seen, k))
+            self._update(ready[:size])
 
     def _needs(self, key: tuple) -> tuple[bool, bool]:
         """(needs the next scene, needs the terminal scene) for the values after `key`."""

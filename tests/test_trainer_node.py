@@ -60,6 +60,8 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
     line = next(r for r in result.node_reports if r.startswith("trainer:"))
     updates = int(re.search(r"trainer: (\d+) updates", line).group(1))
     assert updates >= 1, line
+    steps_used = int(re.search(r"updates, version \d+, (\d+) steps", line).group(1))
+    assert steps_used == 16 * updates, line  # each update exactly steps_per_update steps
     assert "(adds up)" in line, line
     received = int(re.search(r"received (\d+)", line).group(1))
     used = int(re.search(r"used (\d+)", line).group(1))
