@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -51,9 +51,9 @@ def main() -> int:
     parser.add_argument("--groups", type=int, default=4, help="simulator groups (%(default)s)")
     parser.add_argument("--robots", type=int, default=3, help="robots = obstacles (%(default)s)")
     parser.add_argument("--updates", type=int, default=40, help="updates per branch (%(default)s)")
-    parser.add_argument("--episodes-per-group", type=int, default=0,
-                        help="ROS episodes per group (0: enough for --updates at ~60 steps "
-                        "an episode, plus 15%%)")
+    parser.add_argument("--episodes-per-group", type=int, default=2000,
+                        help="ROS episodes per group at most; the run is stopped once the "
+                        "trainer announces its last version (%(default)s)")
     parser.add_argument("--eval-episodes", type=int, default=500)
     parser.add_argument("--seed", type=int, default=5, help="training seed (%(default)s)")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "runs/distributed_learning")
@@ -132,33 +132,46 @@ def _train_local(args, start: Path, local: Path) -> None:
     total = (1 + args.updates) * LOCAL_ENVS * LOCAL_STEPS
     _run([HRMR, "train", "--resume", str(local), "--total-steps", str(total),
           "--snapshot-every", "1", "--threads", "1", "--no-progress"])
+    last = local.with_name(f"local_u{1 + args.updates}.pt")  # the run's end is no snapshot
+    if not last.is_file():
+        shutil.copyfile(local, last)
 
 
 def _timed_ros(args, start: Path, out: Path) -> tuple[float, str]:
-    from hrmr_nodes.launcher import LaunchConfig, launch
-
+    """`hrmr launch --train` until the trainer announces version 1 + updates, then SIGTERM
+    (an orderly stop). Why not a fixed episode count: the groups produce several times what
+    the trainer can take on two cores (the surplus is dropped as stale), so the episodes
+    the trainer needs are not known in advance."""
     step = LOCAL_ENVS * LOCAL_STEPS
-    episodes = args.episodes_per_group or math.ceil(
-        1.15 * (1 + args.updates) * step / args.groups / 60)
+    final = out / f"ros.v{1 + args.updates}.pt"
     params = out / "trainer_params.yaml"
     params.write_text("/trainer:\n  ros__parameters:\n    max_version_lag: 1\n"
                       f"    keep_versions: {args.updates + 10}\n")
-    overrides = {"reward": {k.split(".")[1]: (float(v) if v[0].isdigit() else v)
-                            for k, v in SCENARIO_SETS.items()}}
-    cfg = LaunchConfig(policy=start, robots=args.robots, obstacles=args.robots,
-                       scenario_overrides=overrides, episodes=episodes, seed=args.seed,
-                       train=True, groups=args.groups, steps_per_update=step,
-                       train_output=out / "ros.pt", params_file=params, quiet=True,
-                       timeout_s=5400.0, log_dir=out / "ros_logs")
-    print(f"ROS: {args.groups} groups x {episodes} episodes, {step} steps per update",
-          flush=True)
+    sets = [x for k, v in SCENARIO_SETS.items() for x in ("--set", f"{k}={v}")]
+    cmd = [HRMR, "launch", "--train", "--policy", str(start), "--robots", str(args.robots),
+           "--obstacles", str(args.robots), *sets, "--groups", str(args.groups),
+           "--episodes", str(args.episodes_per_group), "--seed", str(args.seed),
+           "--steps-per-update", str(step), "--train-output", str(out / "ros.pt"),
+           "--ros-params", str(params), "--no-progress"]
+    print("$", " ".join(cmd), flush=True)
+    log = out / "ros_launch.log"
     t0 = time.perf_counter()
-    result = launch(cfg)
-    line = next((r for r in result.node_reports if r.startswith("trainer:")), "")
+    with open(log, "wb") as sink:
+        child = subprocess.Popen(cmd, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT)
+        while child.poll() is None and not final.is_file():
+            time.sleep(2.0)
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+            try:
+                child.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+    wall = round(time.perf_counter() - t0, 1)
+    line = next((x for x in log.read_text(errors="replace").splitlines()
+                 if x.startswith("trainer:")), "")
     print(line, flush=True)
-    if result.failures:
-        print(f"node failures: {result.failures}", file=sys.stderr)
-    return round(time.perf_counter() - t0, 1), line
+    return wall, line
 
 
 def _evaluate(args, policy: Path, out: Path) -> float:
