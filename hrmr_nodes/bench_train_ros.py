@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "%(default)s; 0 1 compares on-policy with lag 1)")
     parser.add_argument("--policy", type=Path, default=None,
                         help="checkpoint to train from (default: the shipped 3-robot policy)")
+    parser.add_argument("--unpaced", action="store_true",
+                        help="simulators step on without waiting for the trainer's next "
+                        "version (the launch's --unpaced; default: paced)")
     parser.add_argument("--timeout", type=float, default=600.0,
                         help="wall limit of one launch [s] (%(default)s)")
 
@@ -59,6 +62,7 @@ def run(args: argparse.Namespace) -> dict:
                     episodes=args.episodes, train=True, groups=k,
                     steps_per_update=args.steps_per_update,
                     train_output=Path(tmp) / f"k{k}_lag{lag}.pt", params_file=params,
+                    paced=not args.unpaced,
                     quiet=True, timeout_s=args.timeout, log_dir=Path(tmp) / f"logs_k{k}_{lag}")
                 result = launch(cfg)
                 line = next((r for r in result.node_reports if r.startswith("trainer:")), "")
@@ -72,6 +76,7 @@ def run(args: argparse.Namespace) -> dict:
     for text in goals:
         print(text)
     return {"benchmark": "train-ros", "machine": machine_info(), "runs": runs, "goals": goals,
+            "paced": not args.unpaced,
             "robots": args.robots, "obstacles": args.obstacles,
             "episodes_per_group": args.episodes, "steps_per_update": args.steps_per_update}
 
@@ -94,6 +99,9 @@ def parse_trainer_line(line: str) -> dict:
         "dropped_share": round(dropped / received, 4) if received else None,
         "dropped_by_reason": _int_dict(reasons.group(1)) if reasons else {},
         "transitions_per_s": number(r"([\d.]+) while they flowed"),
+        # what the updates took in per second of flow (the learning throughput)
+        "used_per_s": round(used / flowed, 1) if (flowed := number(
+            r"while they flowed \(([\d.]+) s\)")) else None,
         "ms_per_update": number(r"(\d+) ms per update"),
         "used_by_lag": lags,
         "mean_lag": round(sum(k * v for k, v in lags.items()) / used, 3) if used else None,
@@ -124,6 +132,7 @@ def goals_of(runs: list[dict]) -> list[str]:
 
 _COLUMNS = [("groups", "K"), ("max_version_lag", "lag"), ("episodes", "episodes"),
             ("received", "received"), ("transitions_per_s", "transitions/s"),
+            ("used_per_s", "used/s"),
             ("dropped_share", "dropped share"), ("dropped_by_reason", "dropped by reason"),
             ("updates", "updates"), ("ms_per_update", "ms/update"),
             ("used_by_lag", "used by lag"), ("adds_up", "adds up"), ("wall_s", "wall s")]

@@ -90,6 +90,10 @@ class LaunchConfig:
     foxglove_port: int | None = None
     """serve the run to Foxglove over WebSocket on this port (None: no live view)"""
     foxglove_host: str = "127.0.0.1"
+    paced: bool = True
+    """training: each simulator waits for the trainer's next version once it has stepped its
+    share of an update (`steps_per_version`).  Unpaced, 4 groups of 3 robots on 2 cores made
+    5x what the trainer took in (the rest dropped as stale) and starved its updates"""
 
     def resolved_log_dir(self) -> Path:
         if self.log_dir is not None:
@@ -138,7 +142,15 @@ class LaunchConfig:
             "train": self.train,
             "keyring": self.keyring_param(),
             "run_id": self.run_id,
+            "steps_per_version": self.steps_per_version(),
         }
+
+    def steps_per_version(self) -> int:
+        """Paced training: each group's share of an update, plus the step whose successor
+        makes the last one ready and one spare; 0 when not paced."""
+        if not (self.train and self.paced):
+            return 0
+        return -(-self.steps_per_update // max(self.groups, 1)) + 2
 
     def resolved_scenario(self):
         """The scenario this launch runs (built-in, file, counts, --set): what the summary

@@ -192,7 +192,15 @@ def report_line(node) -> str | None:
                 f"{stats.messages_resent} resent, dropped "
                 f"{dict(stats.dropped)}{_training(node)}{_auth(node)}")
     return (f"simulator: {stats.steps} steps{_stepping(stats)}, {stats.robots_held} robot-steps "
-            f"held, commands dropped {stats.commands_dropped}{_auth(node)}{_window(stats)}")
+            f"held, commands dropped {stats.commands_dropped}{_paced(stats)}{_auth(node)}"
+            f"{_window(stats)}")
+
+
+def _paced(stats) -> str:
+    if not stats.waits_for_trainer:
+        return ""
+    return (f", waited {stats.waits_for_trainer} x for the trainer's next version "
+            f"({stats.waited_for_trainer_s:.1f} s)")
 
 
 def _training(node) -> str:

@@ -412,7 +412,7 @@ class TrainerNode(Node):
             "sha256": sha, "uri": "" if inline else announced.resolve().as_uri(),
             "checkpoint": np.frombuffer(blob, dtype=np.uint8) if inline
             else np.zeros(0, np.uint8),
-        }), self.auth.robots()))
+        }), [*self.auth.robots(), "simulator"]))  # simulators pace on it
         return sha, len(blob)
 
     # ---- reporting ---------------------------------------------------------------------------

@@ -19,7 +19,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from hrmr_msgs.msg import EpisodeResult, Observation, RobotCommand, RobotState, WorldState
+from hrmr_msgs.msg import (
+    EpisodeResult,
+    Observation,
+    PolicyUpdate,
+    RobotCommand,
+    RobotState,
+    WorldState,
+)
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
@@ -29,7 +36,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from hrmr_msgs_py import topics
 from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, stamp_ns_from_seconds, to_msg
-from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, RESULT_QOS, STATE_QOS
+from hrmr_msgs_py.qos import CLOCK_QOS, CONTROL_QOS, POLICY_QOS, RESULT_QOS, STATE_QOS
 from hrmr_msgs_py.throttle import ThrottledWarnings
 from sim_node.config import ConfigError, ScenarioConfig
 from sim_node.env import BatchedNavEnv
@@ -68,6 +75,11 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                      "observation that carries that step's reward (closes its transition)"),
     "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
     "run_id": (0, "the launch's id in every Auth block (0: the keyring's own run id)"),
+    "steps_per_version": (0, "training: after this many steps under one policy version, wait "
+                             "for the trainer's next PolicyUpdate before the next step (0: "
+                             "never wait); keeps the groups from outrunning the trainer"),
+    "version_wait_timeout": (120.0, "training: wall seconds to wait for a PolicyUpdate before "
+                                    "stepping on anyway (a trainer that stalled or died)"),
 }
 
 
@@ -83,6 +95,8 @@ class SimulatorStats:
     commands_used: int = 0
     commands_dropped: dict[str, int] = field(default_factory=dict)
     robots_held: int = 0
+    waits_for_trainer: int = 0
+    waited_for_trainer_s: float = 0.0
     step_wall_s: list[float] = field(default_factory=list)
     run_started: float | None = None  # time.monotonic() of the first step's observations
     run_finished: float | None = None  # time.monotonic() when the last episode ended
@@ -105,7 +119,7 @@ class SimulatorNode(Node):
         for name in ("episodes", "step_deadline", "rate", "startup_timeout"):
             if not p[name] > 0:
                 raise ConfigError(f"{name}: must be > 0, got {p[name]}")
-        for name in ("result_readers", "clock_readers"):
+        for name in ("result_readers", "clock_readers", "steps_per_version"):
             if p[name] < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {p[name]}")
         self.params = p
@@ -153,6 +167,16 @@ class SimulatorNode(Node):
         self._commands: dict[int, tuple[float, float, int]] = {}
         self._outcome: dict | None = None  # reward/done of the last step, for the observations
         self._step_started = 0.0
+        self._version = -1  # the newest policy version the trainer announced
+        self._steps_this_version = 0
+        self._waiting_since: float | None = None  # paced: waiting for the next version
+        if p["train"] and int(p["steps_per_version"]) > 0:
+            if not p["version_wait_timeout"] > 0:
+                raise ConfigError("version_wait_timeout: must be > 0, got "
+                                  f"{p['version_wait_timeout']}")
+            self.auth.subscribe(self, PolicyUpdate, topics.POLICY_UPDATE,
+                                self._on_policy_update, POLICY_QOS)
+            self.create_timer(1.0, self._check_wait, clock=self.wall)
         # Event-driven: commands advance the step; timers only for start-up and deadlines.
         self._startup_timer = self.create_timer(0.05, self._try_start, clock=self.wall)
         period = (float(p["step_deadline"]) if p["mode"] == "lockstep"
@@ -353,6 +377,12 @@ class SimulatorNode(Node):
                 for key, value in world.items()}
 
     def _publish_step(self) -> None:
+        if self._waiting_since is None and 0 < int(self.params["steps_per_version"]) <= (
+                self._steps_this_version):
+            self._waiting_since = time.monotonic()  # _on_policy_update publishes this step
+            self.stats.waits_for_trainer += 1
+            return
+        self._steps_this_version += 1
         frame = self._frame()
         self.frames.append(frame)
         stamp_ns = self._stamp(float(frame["time"]))
@@ -378,6 +408,33 @@ class SimulatorNode(Node):
         self._step_started = time.monotonic()
         self._step_timer.reset()
 
+
+    def _on_policy_update(self, msg) -> None:
+        """Paced training: a new version opens the next `steps_per_version` steps."""
+        if self.auth.check(msg, "trainer", "policy update") is not None:
+            self.stats.drop("unauthenticated policy update")
+            return
+        if int(msg.version) <= self._version:
+            return
+        self._version = int(msg.version)
+        self._steps_this_version = 0
+        self._resume()
+
+    def _check_wait(self) -> None:
+        if self._waiting_since is not None and time.monotonic() - self._waiting_since > float(
+                self.params["version_wait_timeout"]):
+            self._warn.warn("no version", f"no PolicyUpdate for "
+                            f"{self.params['version_wait_timeout']} s; stepping on")
+            self._steps_this_version = 0
+            self._resume()
+
+    def _resume(self) -> None:
+        if self._waiting_since is None:
+            return
+        self.stats.waited_for_trainer_s += time.monotonic() - self._waiting_since
+        self._waiting_since = None
+        if self._phase == "running":
+            self._publish_step()
 
     def _publish_terminal(self, robots: list[int], frame: dict | None = None) -> None:
         """Training: the observation after a robot's last step of the episode, flagged terminal

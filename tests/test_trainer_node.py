@@ -62,6 +62,10 @@ def test_distributed_training_processes(ros_domain, tiny_policy, short_episodes,
     assert updates >= 1, line
     steps_used = int(re.search(r"updates, version \d+, (\d+) steps", line).group(1))
     assert steps_used == 16 * updates, line  # each update exactly steps_per_update steps
+    # paced (the default): the simulator stopped after its share, 16 + 2 steps, for a version
+    sim_line = next(r for r in result.node_reports if r.startswith("simulator"))
+    assert cfg.steps_per_version() == 18 and "x for the trainer's next version" in sim_line, (
+        sim_line)
     assert "(adds up)" in line, line
     received = int(re.search(r"received (\d+)", line).group(1))
     used = int(re.search(r"used (\d+)", line).group(1))
@@ -416,3 +420,17 @@ def test_trainer_rebuilds_the_own_intent_the_robots_saw():
     rebuilt = scene_tensors([scene], n, n - 1, 2, n)
     np.testing.assert_allclose(rebuilt.targets[0, 0].numpy(), core.targets[0], atol=1e-5)
     np.testing.assert_allclose(rebuilt.robots[0, 0].numpy(), core.robots[0], atol=1e-5)
+
+
+def test_paced_share_of_an_update_per_group(tmp_path):
+    """Each group steps ceil(steps_per_update / K) + 2 per version; unpaced or not training,
+    the simulators never wait."""
+    from hrmr_nodes.launcher import LaunchConfig
+
+    cfg = LaunchConfig(policy=tmp_path / "p.pt", train=True, steps_per_update=1024, groups=4)
+    assert cfg.steps_per_version() == 258
+    assert cfg.simulator_parameters(0)["steps_per_version"] == 258
+    assert LaunchConfig(policy=tmp_path / "p.pt", train=True, steps_per_update=10,
+                        groups=3).steps_per_version() == 6
+    assert LaunchConfig(policy=tmp_path / "p.pt", train=True, paced=False).steps_per_version() == 0
+    assert LaunchConfig(policy=tmp_path / "p.pt").steps_per_version() == 0

@@ -61,6 +61,7 @@ def main() -> int:
     parser.add_argument("--skip-training", action="store_true",
                         help="only evaluate what an earlier run left in --out-dir")
     args = parser.parse_args()
+    signal.signal(signal.SIGTERM, _stop)
     if args.groups < 1 or args.updates < 1 or args.robots < 1:
         parser.error("--groups, --updates and --robots must be >= 1")
     out = args.out_dir
@@ -105,6 +106,10 @@ def main() -> int:
         tmp.write_text(json.dumps(result, indent=1) + "\n")
         os.replace(tmp, args.json)
     return 0
+
+
+def _stop(signum, _frame) -> None:
+    raise SystemExit(128 + signum)  # unwinds through _timed_ros's clean-up
 
 
 def _timed(fn, *a) -> float:
@@ -158,15 +163,17 @@ def _timed_ros(args, start: Path, out: Path) -> tuple[float, str]:
     t0 = time.perf_counter()
     with open(log, "wb") as sink:
         child = subprocess.Popen(cmd, cwd=ROOT, stdout=sink, stderr=subprocess.STDOUT)
-        while child.poll() is None and not final.is_file():
-            time.sleep(2.0)
-        if child.poll() is None:
-            child.send_signal(signal.SIGTERM)
-            try:
-                child.wait(timeout=120)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+        try:
+            while child.poll() is None and not final.is_file():
+                time.sleep(2.0)
+        finally:  # also when this tool is stopped: the launch and its nodes go with it
+            if child.poll() is None:
+                child.send_signal(signal.SIGTERM)
+                try:
+                    child.wait(timeout=120)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+                    child.wait()
     wall = round(time.perf_counter() - t0, 1)
     line = next((x for x in log.read_text(errors="replace").splitlines()
                  if x.startswith("trainer:")), "")

@@ -110,6 +110,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="--train: K simulator groups (a simulator and its robots each, "
                         "topics under /env_<k>) feed the one trainer; group k runs episodes "
                         "k * --episodes onwards (1: no /env_<k> prefix)")
+    parser.add_argument("--unpaced", action="store_true",
+                        help="--train: simulators step on without waiting for the trainer "
+                        "(default: each waits for the next policy version once it has "
+                        "stepped its share, steps-per-update / K + 2, of an update)")
     hosts = parser.add_argument_group(
         "training across hosts", "one trainer host and one host per simulator group, on one "
         "ROS domain: the same --keyring, --run-id, --groups and --episodes everywhere; start "
@@ -204,7 +208,8 @@ def _train_options(args: argparse.Namespace) -> dict:
         raise CommandError("--groups > 1 runs one process per node: leave out --single-process")
     return {"train": True, "steps_per_update": args.steps_per_update,
             "train_output": args.train_output, "groups": args.groups,
-            "trainer_only": args.trainer_only, "only_group": args.group, "run_id": args.run_id}
+            "trainer_only": args.trainer_only, "only_group": args.group, "run_id": args.run_id,
+            "paced": not args.unpaced}
 
 
 def launch_and_report(cfg, results_path: Path | None):

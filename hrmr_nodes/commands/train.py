@@ -103,7 +103,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument(
         "--snapshot-every", type=int, default=0, metavar="UPDATES",
         help="also keep OUT_u<update>.pt every this many updates, to pick one afterwards on a "
-        "validation seed (0 = none)",
+        "validation seed (0 = none; with --resume, given, it replaces the checkpoint's)",
     )
     g.add_argument("--threads", type=int, default=1,
                    help="torch threads, as in every subcommand (1: the model's small batched "
@@ -220,9 +220,11 @@ def _handler(args: argparse.Namespace) -> int:
     log = args.log or args.out.with_suffix(".csv")
     try:
         if args.resume is not None:
+            # --snapshot-every given on resume replaces the checkpoint's (0: keep it)
+            snapshots = {"snapshot_every": args.snapshot_every} if args.snapshot_every else {}
             trainer = Trainer.from_checkpoint(
                 args.resume, total_steps=args.total_steps, threads=threads,
-                update_chunk=args.update_chunk, workers=workers,
+                update_chunk=args.update_chunk, workers=workers, **snapshots,
             )
         else:
             curriculum = _curriculum(args.curriculum)
