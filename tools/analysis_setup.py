@@ -13,7 +13,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from policies.controller import load_controller  # noqa: E402
-from sim_node.config import ScenarioConfig  # noqa: E402
+from sim_node.config import ConfigError, ScenarioConfig  # noqa: E402
 from sim_node.orca_baseline import OrcaController  # noqa: E402
 
 
@@ -24,15 +24,25 @@ def policy_parser(doc: str, episodes: int) -> argparse.ArgumentParser:
     parser.add_argument("--robots", type=int, required=True)
     parser.add_argument("--episodes", type=int, default=episodes)
     parser.add_argument("--seed", type=int, default=777)
+    parser.add_argument("--scenario", default="square_crossing",
+                        help="built-in scenario (%(default)s; e.g. scalability for Table VI)")
+    parser.add_argument("--obstacles", type=int, default=None,
+                        help="moving obstacles (default: as many as robots on square_crossing, "
+                        "else the scenario's)")
     return parser
 
 
 def scenario_and_controller(args: argparse.Namespace):
-    """Table II's scenario at N = M = args.robots and the controller of args.policy, on one
-    torch thread (the tools run beside training)."""
+    """The scenario (Table II's at N = M = args.robots unless --scenario / --obstacles) and
+    the controller of args.policy, on one torch thread (the tools run beside training)."""
     torch.set_num_threads(1)
-    cfg = ScenarioConfig.builtin("square_crossing").replace(
-        num_robots=args.robots, num_obstacles=args.robots)
+    try:
+        base = ScenarioConfig.builtin(args.scenario)
+    except ConfigError as err:
+        raise SystemExit(f"--scenario: {err}") from err
+    obstacles = args.obstacles if args.obstacles is not None else (
+        args.robots if args.scenario == "square_crossing" else base.num_obstacles)
+    cfg = base.replace(num_robots=args.robots, num_obstacles=obstacles)
     if args.policy == "orca":
         return cfg, OrcaController(cfg.robot_orca)
     return cfg, load_controller(args.policy)

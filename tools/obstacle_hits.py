@@ -1,14 +1,17 @@
 """Where a policy's robots hit moving obstacles (issue 10's failure analysis).
 
     .venv/bin/python tools/obstacle_hits.py POLICY.pt --robots N [--episodes 500] [--seed 777]
+        [--scenario scalability] [--obstacles M]
 
 For every robot-obstacle collision of the seeded evaluation episodes (deterministic actions,
-M = N obstacles, square_crossing): how far the robot was from its selected target, and whether
-the obstacle was ahead of it (cos > 0.3 between its heading and the obstacle), beside or
-behind.  With --reaction it also asks how much the obstacle changed the robot's action: at
-every step with an obstacle within 0.6 m, the action is computed again with the obstacles
-masked out of the observation, and the mean heading and speed differences are printed, for
-obstacles ahead and closing and for the rest, by distance.
+M = N obstacles on square_crossing unless --scenario / --obstacles): how far the robot was
+from its selected target, whether the obstacle was ahead of it (cos > 0.3 between its
+heading and the obstacle), beside or behind, and who closed the gap in the last step (the
+obstacle's and the robot's speed towards each other).  With --reaction it also asks how
+much the obstacle changed the robot's action: at every step with an obstacle within 0.6 m,
+the action is computed again with the obstacles masked out of the observation, and the mean
+heading and speed differences are printed, for obstacles ahead and closing and for the rest,
+by distance.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ def main() -> int:
             if args.reaction:
                 reactions += _reactions(controller, env, obs, speed, turn)
             was_active, pos, theta = env.active.copy(), env.pos.copy(), env.theta.copy()
+            opos_before, ovel, _ = env.obstacle_state()
             obs = env.step(speed, turn, target).obs
             opos, _, orad = env.obstacle_state()
             d_ro = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1)
@@ -50,16 +54,23 @@ def main() -> int:
                 goal = env.targets[b, env.selected[b, i]]
                 rel = opos[b, o] - pos[b, i]
                 heading = np.array([np.cos(theta[b, i]), np.sin(theta[b, i])])
+                towards = (opos_before[b, o] - pos[b, i]) / np.linalg.norm(
+                    opos_before[b, o] - pos[b, i])
+                robot_vel = (env.pos[b, i] - pos[b, i]) / cfg.dt
                 hits.append((np.linalg.norm(goal - pos[b, i]),
-                             rel @ heading / np.linalg.norm(rel)))
-    h = np.array(hits).reshape(-1, 2)
-    print(f"{args.policy}, N = {args.robots}: {len(h)} robot-obstacle hits in "
-          f"{args.episodes} episodes (seed {args.seed})")
+                             rel @ heading / np.linalg.norm(rel),
+                             -(ovel[b, o] @ towards), robot_vel @ towards))
+    h = np.array(hits).reshape(-1, 4)
+    print(f"{args.policy}, {cfg.scenario} N = {args.robots}, M = {cfg.num_obstacles}: {len(h)} "
+          f"robot-obstacle hits in {args.episodes} episodes (seed {args.seed})")
     d, front = h[:, 0], h[:, 1]
     print(f"  distance to the selected target: < 0.3 m {int((d < 0.3).sum())}, 0.3-0.6 m "
           f"{int(((d >= 0.3) & (d < 0.6)).sum())}, >= 0.6 m {int((d >= 0.6).sum())}")
     print(f"  obstacle ahead {int((front > 0.3).sum())}, beside {int((abs(front) <= 0.3).sum())}"
           f", behind {int((front < -0.3).sum())}")
+    if len(h):
+        print(f"  closing speed in the last step [m/s]: obstacle {h[:, 2].mean():.3f}, robot "
+              f"{h[:, 3].mean():.3f}; the robot closed more in {int((h[:, 3] > h[:, 2]).sum())}")
     if args.reaction:
         _print_reactions(np.array(reactions).reshape(-1, 4))
     return 0
