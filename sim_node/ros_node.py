@@ -78,8 +78,10 @@ PARAMETERS: dict[str, tuple[object, str]] = {
     "steps_per_version": (0, "training: after this many steps under one policy version, wait "
                              "for the trainer's next PolicyUpdate before the next step (0: "
                              "never wait); keeps the groups from outrunning the trainer"),
-    "version_wait_timeout": (120.0, "training: wall seconds to wait for a PolicyUpdate before "
-                                    "stepping on anyway (a trainer that stalled or died)"),
+    "version_wait_timeout": (10.0, "training: wall seconds to wait for a PolicyUpdate before "
+                                   "stepping on anyway: a trainer that stalled or died, or the "
+                                   "other groups done, so that this group's share cannot fill "
+                                   "an update (a paced update takes ~1-3 s here)"),
 }
 
 

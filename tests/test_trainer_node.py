@@ -287,7 +287,8 @@ def test_an_update_does_not_stop_the_run(ros_domain, tiny_policy, short_episodes
     """Issue 15: in one process the update runs in its own thread, so the simulator and the
     robots go on stepping meanwhile; what arrives during an update is used by the next one
     (policy lag 1, the PPO ratio corrects it), where max_version_lag 0 drops it as stale.
-    The accounting adds up either way."""
+    The accounting adds up either way.  Unpaced: paced, the simulator waits for each update
+    by design."""
     from hrmr_nodes.launcher import LaunchConfig, launch
 
     figures = {}
@@ -297,7 +298,7 @@ def test_an_update_does_not_stop_the_run(ros_domain, tiny_policy, short_episodes
         cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
                            scenario_file=short_episodes, episodes=3, train=True,
                            steps_per_update=8, train_output=tmp_path / f"t{lag}.pt",
-                           domain_id=ros_domain, quiet=True, timeout_s=90,
+                           paced=False, domain_id=ros_domain, quiet=True, timeout_s=90,
                            single_process=True, params_file=params)
         result = launch(cfg)
         assert result.exit_code == 0, (result.failures, result.node_reports)
