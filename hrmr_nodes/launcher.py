@@ -148,8 +148,8 @@ class LaunchConfig:
     def steps_per_version(self) -> int:
         """Paced training: each group's share of an update, plus the step whose successor
         makes the last one ready and one spare; 0 when not paced."""
-        if not (self.train and self.paced):
-            return 0
+        if not (self.train and self.paced) or self.mode != "lockstep":
+            return 0  # a real-time simulator steps on its clock: it cannot wait
         return -(-self.steps_per_update // max(self.groups, 1)) + 2
 
     def resolved_scenario(self):

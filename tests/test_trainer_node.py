@@ -435,3 +435,5 @@ def test_paced_share_of_an_update_per_group(tmp_path):
                         groups=3).steps_per_version() == 6
     assert LaunchConfig(policy=tmp_path / "p.pt", train=True, paced=False).steps_per_version() == 0
     assert LaunchConfig(policy=tmp_path / "p.pt").steps_per_version() == 0
+    assert LaunchConfig(policy=tmp_path / "p.pt", train=True,
+                        mode="realtime").steps_per_version() == 0

@@ -155,8 +155,8 @@ TABLES = {t.name: t for t in [
         "table6",
         "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, d_min 0.1 m, 400 steps",
         [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
-        ["hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta",
-         "lstm", "orca", "orca-nearest"],
+        ["hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal", "hrmr-r5", "hrmr", "ppo2",
+         "non-hierar", "ta", "lstm", "orca", "orca-nearest"],
         episodes=100, paper_success=paper.TABLE6_SUCCESS, paper_extra=paper.TABLE6_EXTRA,
     ),
 ]}
