@@ -172,10 +172,10 @@ class SimulatorNode(Node):
         self._version = -1  # the newest policy version the trainer announced
         self._steps_this_version = 0
         self._waiting_since: float | None = None  # paced: waiting for the next version
-        if p["train"] and int(p["steps_per_version"]) > 0 and p["mode"] != "lockstep":
-            raise ConfigError("steps_per_version: pacing needs mode lockstep (a real-time "
-                              "simulator steps on its clock), set it to 0")
         if p["train"] and int(p["steps_per_version"]) > 0:
+            if p["mode"] != "lockstep":
+                raise ConfigError("steps_per_version: pacing needs mode lockstep (a real-time "
+                                  "simulator steps on its clock), set it to 0")
             if not p["version_wait_timeout"] > 0:
                 raise ConfigError("version_wait_timeout: must be > 0, got "
                                   f"{p['version_wait_timeout']}")
@@ -412,7 +412,6 @@ class SimulatorNode(Node):
                                                        [f"robot_{robot}"]))
         self._step_started = time.monotonic()
         self._step_timer.reset()
-
 
     def _on_policy_update(self, msg) -> None:
         """Paced training: a new version opens the next `steps_per_version` steps."""

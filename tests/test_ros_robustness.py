@@ -562,10 +562,14 @@ def test_launch_rejects_bad_parameters_in_one_line(tmp_path, ros_domain, args, n
     ("simulator", "episodes:=-1", "episodes"),
     ("simulator", "clock_readers:=-1", "clock_readers"),
     ("robot", "policy:=''", "policy"),
+    ("simulator", "train:=true mode:=realtime steps_per_version:=5", "steps_per_version"),
+    ("simulator", "train:=true steps_per_version:=5 version_wait_timeout:=0.0",
+     "version_wait_timeout"),
 ])
 def test_node_process_rejects_bad_parameter_in_one_line(ros_domain, kind, param, name):
+    params = [arg for p in param.split() for arg in ("-p", p)]
     done = subprocess.run(
-        [sys.executable, "-m", "hrmr_nodes.node_main", kind, "--ros-args", "-p", param],
+        [sys.executable, "-m", "hrmr_nodes.node_main", kind, "--ros-args", *params],
         capture_output=True, text=True, timeout=60)
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
