@@ -139,12 +139,32 @@ def test_cli_quick_look_leaves_docs_alone():
     assert all(m["episodes"] == 2 for m in raw["results"]["hrmr-r5"])
 
 
+def test_cli_some_methods_of_a_table_leave_docs_alone():
+    before = report.RESULTS_MD.read_text()
+    out = _hrmr("table6", "--methods", "orca,hrmr-scal-v4", "--episodes", "2")
+    assert out.returncode == 0, out.stderr
+    assert "| HRMR-Navi scal-v4" in out.stdout and "| ORCA (oracle" in out.stdout
+    assert "| ORCA (nearest" not in out.stdout
+    assert "`hrmr experiments table6 --episodes 2 --methods orca,hrmr-scal-v4`" in out.stdout
+    assert report.RESULTS_MD.read_text() == before
+    raw = json.loads((specs.REPO / "runs/experiments/table6_2ep_orca+hrmr-scal-v4.json")
+                     .read_text())
+    assert sorted(raw["results"]) == ["hrmr-scal-v4", "orca"]
+    assert raw["command"] == "hrmr experiments table6 --episodes 2 --methods orca,hrmr-scal-v4"
+
+
 def test_cli_errors_are_one_line():
     out = _hrmr("table9")
     assert out.returncode == 2
     assert "unknown experiment" in out.stderr and "Traceback" not in out.stderr
     out = _hrmr("table2", "--episodes", "0")
     assert out.returncode == 2 and "--episodes must be >= 1" in out.stderr
+    for args, message in [(("table6", "--methods", "nope"), "unknown method(s) ['nope']"),
+                          (("table3", "--methods", "orca"), "['orca'] not in table3"),
+                          (("fig4", "--methods", "orca"), "tables only")]:
+        out = _hrmr(*args)
+        assert out.returncode == 2 and message in out.stderr, out.stderr
+        assert len(out.stderr.strip().splitlines()) == 1
 
 
 def test_each_hrmr_row_is_compared_with_orca_and_the_paper():

@@ -40,6 +40,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="episodes per cell instead of the table's own (a quick look: the result is printed "
         "and written under runs/experiments/, docs/ stays as it is)",
     )
+    parser.add_argument(
+        "--methods", default=None, metavar="KEY[,KEY...]",
+        help="only these methods of a table (keys from --list; e.g. more episodes for the rows "
+        "that matter): the result is printed and written under runs/experiments/, docs/ stays "
+        "as it is",
+    )
     parser.add_argument("--fresh", action="store_true", help="ignore cached evaluations")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.set_defaults(handler=run)
@@ -61,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"unknown experiment(s) {unknown}; choose from {EXPERIMENTS} or all")
     if args.episodes is not None and args.episodes < 1:
         raise CommandError("--episodes must be >= 1")
+    args.methods = _methods(args.methods, names, METHODS)
     import torch
 
     torch.set_num_threads(max(1, args.threads))
@@ -74,6 +81,22 @@ def run(args: argparse.Namespace) -> int:
             _trajectories(name, to_docs=args.episodes is None)
         print(f"{name}: done in {time.perf_counter() - start:.0f} s", flush=True)
     return 0
+
+
+def _methods(text: str | None, names: list[str], known: dict) -> list[str] | None:
+    """--methods narrows tables only: a figure's methods are fixed by what it draws."""
+    if text is None:
+        return None
+    keys = [k.strip() for k in text.split(",") if k.strip()]
+    if not keys:
+        raise CommandError("--methods: name at least one method key (`hrmr experiments --list`)")
+    unknown = [k for k in keys if k not in known]
+    if unknown:
+        raise CommandError(f"--methods: unknown method(s) {unknown}; `hrmr experiments --list` "
+                           "lists the keys")
+    if any(not n.startswith("table") for n in names):
+        raise CommandError("--methods applies to tables only, not to figures")
+    return keys
 
 
 def _table(name: str, args: argparse.Namespace) -> None:
@@ -91,8 +114,14 @@ def _table(name: str, args: argparse.Namespace) -> None:
     from hrmr_nodes.experiments.specs import EVAL_SEED, METHODS, REPO, TABLES
 
     table = TABLES[name]
+    if args.methods is not None:
+        absent = [k for k in args.methods if k not in table.methods]
+        if absent:
+            raise CommandError(f"--methods: {absent} not in {name}, whose methods are "
+                               f"{table.methods}")
+        table = dataclasses.replace(table, methods=args.methods)
     episodes = args.episodes or table.episodes
-    to_docs = episodes == table.episodes
+    to_docs = episodes == table.episodes and args.methods is None
     committed = report.RAW / f"{name}.json"
     if not args.fresh and committed.is_file():
         seeded = seed_cache_from_committed(json.loads(committed.read_text()))
@@ -117,20 +146,29 @@ def _table(name: str, args: argparse.Namespace) -> None:
         if method.path is not None:
             checkpoints[method.policy] = file_sha256(method.path)
     bar.close()
-    markdown = report.table_markdown(dataclasses.replace(table, episodes=episodes),
-                                     results, missing, checkpoints)
+    command, out = f"hrmr experiments {name}", None
+    if not to_docs:
+        command += f" --episodes {episodes}"
+        suffix = ""
+        if args.methods is not None:
+            command += f" --methods {','.join(args.methods)}"
+            suffix = "_" + "+".join(args.methods)
+        out = REPO / "runs" / "experiments" / f"{name}_{episodes}ep{suffix}.json"
+    markdown = report.table_markdown(
+        dataclasses.replace(table, episodes=episodes), results, missing, checkpoints,
+        command=command, raw_path=None if out is None else str(out.relative_to(REPO)))
     print(markdown)
     raw = {"table": name, "title": table.title, "seed": EVAL_SEED, "episodes": episodes,
            "columns": [dict(c.__dict__, resolved=resolved_scenario(c.scenario))
                        for c in table.columns],
            "checkpoints": checkpoints,
            "missing": missing, "results": results,
-           "command": f"hrmr experiments {name}"}
-    if not to_docs:
-        out = REPO / "runs" / "experiments" / f"{name}_{episodes}ep.json"
+           "command": command}
+    if out is not None:
         write_json_atomic(out, raw)
-        print(f"--episodes {episodes} differs from the table's {table.episodes}: wrote {out}, "
-              "docs/ unchanged")
+        why = ("a part of its methods" if args.methods is not None else
+               f"--episodes {episodes} differs from the table's {table.episodes}")
+        print(f"{why}: wrote {out}, docs/ unchanged")
         return
     write_json_atomic(report.RAW / f"{name}.json", raw)
     report.replace_section(name, markdown)

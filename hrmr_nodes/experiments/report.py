@@ -57,8 +57,11 @@ def _collision_cell(metrics: dict) -> str:
     return f"{_num(metrics['collision_rate'])} ({parts})"
 
 
-def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict) -> str:
-    """results: method -> [metrics per column]; missing: method -> reason."""
+def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict,
+                   command: str | None = None, raw_path: str | None = None) -> str:
+    """results: method -> [metrics per column]; missing: method -> reason. command and raw_path
+    name how a quick look (other episodes, some methods) was made, when it is not the table's
+    own."""
     heads = [c.header for c in table.columns]
     head = "| method | trained | " + " | ".join(heads) + " |\n|" + "---|" * (len(heads) + 2)
     out = [f"### {table.title}", ""]
@@ -94,8 +97,8 @@ def table_markdown(table: Table, results: dict, missing: dict, checkpoints: dict
         f"Episodes {table.episodes} per cell, `default_rng([{EVAL_SEED}, k])`, "
         f"k = 0..{table.episodes - 1}, deterministic actions. Checkpoints (sha256 prefix): "
         f"{ckpts}.",
-        f"Regenerate: `hrmr experiments {table.name}`; raw numbers in "
-        f"`docs/results/{table.name}.json`.",
+        f"Regenerate: `{command or f'hrmr experiments {table.name}'}`; raw numbers in "
+        f"`{raw_path or f'docs/results/{table.name}.json'}`.",
         "",
     ]
     return "\n".join(out)
