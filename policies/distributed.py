@@ -96,9 +96,14 @@ def join(rank: int, world: int, port: int, timeout_s: float = 600.0) -> Workers:
 def leave(workers: Workers) -> None:
     """Leave together: rank 0 hosts the group's TCP store, and a rank still tearing down when
     it exits dies in gloo's threads ("terminate called without an active exception", seen
-    under load), so every rank first waits at a barrier for the others."""
+    under load), so every rank first waits at a barrier for the others.  Rank 0 may pass the
+    barrier and close the store while another rank's barrier is still answering it; that rank
+    then reads "Connection closed by peer" (seen after a SIGTERM with --workers 2), which only
+    says that the others have left too."""
     if workers.world > 1 and torch.distributed.is_initialized():
         try:
             torch.distributed.barrier()
+        except RuntimeError:
+            pass
         finally:
             torch.distributed.destroy_process_group()

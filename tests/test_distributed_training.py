@@ -156,7 +156,7 @@ def test_sigterm_stops_training_between_updates_with_a_checkpoint(tmp_path: Path
         if train.poll() is None:
             train.kill()
     assert train.returncode == 0, output
-    assert "stopped (SIGTERM) after update" in output
+    assert "stopped (SIGTERM) after update" in output and "Traceback" not in output, output
     state = torch.load(out, weights_only=True)
     with open(log) as f:
         rows = list(csv.DictReader(f))
