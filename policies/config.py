@@ -131,6 +131,15 @@ class MEPPOConfig:
     """gradient-norm clip."""
     normalize_advantages: bool = True
     """standardise advantages per minibatch."""
+    near_obstacle_weight: float = 0.0
+    """extra loss weight of a robot's step whose nearest observed obstacle is closer than
+    `near_obstacle_gap` (surface to surface): such a step counts 1 + this in every mean of
+    the update.  At 20 robots the failures are head-on obstacle encounters, about one per 150
+    robot-episodes, whose steps are too few to steer an unweighted mean; the weighting
+    changes which states the update attends to, not the advantage of any of them (0 = the
+    plain mean)."""
+    near_obstacle_gap: float = 0.2
+    """surface gap [m] below which a step counts as near an obstacle."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
@@ -141,6 +150,11 @@ class MEPPOConfig:
         if not 0.0 <= self.speed_entropy_weight <= 1.0:
             raise ValueError(
                 f"speed_entropy_weight must be in [0, 1], got {self.speed_entropy_weight}")
+        if not self.near_obstacle_weight >= 0.0:
+            raise ValueError(
+                f"near_obstacle_weight must be >= 0, got {self.near_obstacle_weight}")
+        if not self.near_obstacle_gap > 0.0:
+            raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
 
 
 @dataclass

@@ -86,7 +86,8 @@ def ppo_loss(
     value_coef: float,
     alpha: float,
 ) -> dict[str, torch.Tensor]:
-    """Loss to minimise = -(surrogate + alpha H) + value_coef * (V - R)^2, means over `valid`.
+    """Loss to minimise = -(surrogate + alpha H) + value_coef * (V - R)^2, means over `valid`
+    (0/1, or each entry's weight: `sample_weights`).
 
     Both algorithms carry the entropy term in the loss (Eq. 18); MEPPO also has it in the
     reward (`augment_rewards`).  Returns loss and its parts (policy, value, entropy, clip
@@ -165,6 +166,22 @@ class Rollout:
     """(T, B, N) gamma * V(s_final) of robots cut off by the step limit (added to the reward)."""
 
 
+def sample_weights(obs: TorchObs, valid: torch.Tensor, cfg: MEPPOConfig) -> torch.Tensor:
+    """Each robot-step's weight in the update's means: 0 if invalid, 1 + near_obstacle_weight
+    if its nearest observed obstacle's surface gap is below near_obstacle_gap, else 1.
+
+    Observed obstacles are sorted nearest first (`sim_node.observation`), so row 0 is the
+    nearest; a padded row (mask False) is no obstacle.
+    """
+    w = valid.to(torch.float32)
+    if cfg.near_obstacle_weight == 0.0 or obs.obstacles.shape[-2] == 0:
+        return w
+    nearest = obs.obstacles[..., 0, :]
+    gap = nearest[..., 5] - nearest[..., 4] - obs.ego[..., 2]
+    near = obs.obstacles_mask[..., 0] & (gap < cfg.near_obstacle_gap)
+    return w * (1.0 + cfg.near_obstacle_weight * near.to(torch.float32))
+
+
 def stack_obs(steps: list[TorchObs]) -> TorchObs:
     """(B, N, ...) observations of T steps -> one TorchObs with leading (T, B, N)."""
     fields = steps[0].__dict__.keys()
@@ -208,6 +225,7 @@ def update(
     b_obs = rollout.obs.map(flat)
     b_raw, b_target, b_logp = flat(rollout.raw), flat(rollout.target), flat(rollout.log_prob)
     b_adv, b_ret, b_valid = flat(adv), flat(ret), flat(rollout.valid)
+    b_weight = sample_weights(b_obs, b_valid, cfg)
     total = t_len * b
     mb_size = max(1, total // cfg.minibatches)
     step = chunk if chunk > 0 else mb_size
@@ -222,13 +240,14 @@ def update(
             mb_adv = b_adv[idx]
             if cfg.normalize_advantages:
                 mb_adv = normalize(mb_adv, mb_valid, workers)
-            mb_count = max(workers.total(mb_valid.sum()), 1.0)
+            mb_weight = b_weight[idx]
+            mb_count = max(workers.total(mb_weight.sum()), 1.0)
             optimizer.zero_grad()
             mb_parts: dict[str, float] = {}
             for c in range(0, mb_size, step):
                 cidx = idx[c : c + step]
-                c_valid = mb_valid[c : c + step]
-                weight = float(c_valid.sum()) / mb_count
+                c_weight = mb_weight[c : c + step]
+                weight = float(c_weight.sum()) / mb_count
                 if weight == 0.0:
                     continue
                 out = batched_forward(model, b_obs.map(lambda x, i=cidx: x[i]),
@@ -240,7 +259,7 @@ def update(
                     b_ret[cidx],
                     out.value,
                     objective_entropy(out, cfg.speed_entropy_weight),
-                    c_valid,
+                    c_weight,
                     cfg.clip,
                     cfg.value_coef,
                     alpha,

@@ -14,6 +14,7 @@ from policies.meppo import (
     augment_rewards,
     compute_gae,
     ppo_loss,
+    sample_weights,
     stack_obs,
     update,
     update_log_alpha,
@@ -117,7 +118,8 @@ def test_update_on_tiny_batch_runs_finite(algo):
         assert math.isfinite(stats[key])
 
 
-def test_chunked_update_is_the_same_update():
+@pytest.mark.parametrize("near_weight", [0.0, 3.0])
+def test_chunked_update_is_the_same_update(near_weight):
     """Accumulating a minibatch's gradient over chunks (each weighted by its share of the
     valid entries) must give the parameters and loss parts of the one-pass update, also when
     the chunks hold different numbers of valid robots and one chunk holds none."""
@@ -130,7 +132,7 @@ def test_chunked_update_is_the_same_update():
         torch.manual_seed(0)
         model = HRMRNavi(ModelConfig(hidden=16)).eval()
         rollout = _tiny_rollout(model, t_len, b, n, valid)
-        cfg = MEPPOConfig(epochs=2, minibatches=2)
+        cfg = MEPPOConfig(epochs=2, minibatches=2, near_obstacle_weight=near_weight)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
         stats = update(model, opt, rollout, cfg, alpha=0.01,
                        generator=torch.Generator().manual_seed(0), chunk=chunk)
@@ -141,3 +143,64 @@ def test_chunked_update_is_the_same_update():
         assert torch.allclose(params, whole, atol=1e-6), f"chunk {chunk} changed the update"
         for key in ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl"):
             assert stats[key] == pytest.approx(whole_stats[key], abs=1e-6), (chunk, key)
+
+
+def _one_robot_obs(gaps: list[float], mask: list[bool]) -> TorchObs:
+    """Four robots (B = 1), each with one observed obstacle of radius 0.05 at the given surface
+    gap (robot radius 0.1), masked as given."""
+    rng = np.random.default_rng(0)
+    obs = TorchObs.from_numpy(random_observation(rng, 1, len(gaps), 1))
+    obs.obstacles[0, :, 0, 4] = 0.05
+    obs.obstacles[0, :, 0, 5] = torch.tensor(gaps) + 0.05 + 0.1
+    obs.obstacles_mask[0, :, 0] = torch.tensor(mask)
+    obs.ego[0, :, 2] = 0.1
+    return obs
+
+
+def test_sample_weights_count_near_obstacle_steps_more():
+    obs = _one_robot_obs([0.05, 0.19, 0.25, 0.05], [True, True, True, False])
+    valid = torch.tensor([[True, True, True, True]])
+    cfg = MEPPOConfig(near_obstacle_weight=3.0, near_obstacle_gap=0.2)
+    # near, near, far, padded row (no obstacle) -> 4, 4, 1, 1
+    assert sample_weights(obs, valid, cfg).tolist() == [[4.0, 4.0, 1.0, 1.0]]
+    valid[0, 0] = False  # an invalid step weighs nothing, near or not
+    assert sample_weights(obs, valid, cfg).tolist() == [[0.0, 4.0, 1.0, 1.0]]
+    plain = sample_weights(obs, valid, MEPPOConfig())
+    torch.testing.assert_close(plain, valid.float())
+
+
+def test_weighted_loss_counts_a_step_as_its_weight():
+    """A step of weight 2 counts like the same step twice."""
+    new = torch.tensor([0.0, math.log(1.5), math.log(0.5)])
+    adv = torch.tensor([1.0, 2.0, -1.0])
+    ret, val, ent = torch.tensor([0.0, 0.0, 1.0]), torch.tensor([1.0, 0.0, 0.0]), torch.ones(3)
+    weighted = ppo_loss(new, torch.zeros(3), adv, ret, val, ent, torch.tensor([2.0, 1.0, 1.0]),
+                        clip=0.2, value_coef=0.5, alpha=0.1)
+    twice = torch.tensor([0, 0, 1, 2])
+    doubled = ppo_loss(new[twice], torch.zeros(4), adv[twice], ret[twice], val[twice],
+                       ent[twice], torch.ones(4, dtype=torch.bool),
+                       clip=0.2, value_coef=0.5, alpha=0.1)
+    for key in ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl"):
+        assert float(weighted[key]) == pytest.approx(float(doubled[key]), abs=1e-6), key
+
+
+def test_near_obstacle_weight_changes_the_update():
+    params = []
+    for near_weight in (0.0, 3.0):
+        torch.manual_seed(0)
+        model = HRMRNavi(ModelConfig(hidden=16)).eval()
+        rollout = _tiny_rollout(model)
+        assert bool((sample_weights(rollout.obs, rollout.valid,
+                                    MEPPOConfig(near_obstacle_weight=1.0)) > 1).any())
+        cfg = MEPPOConfig(epochs=1, minibatches=1, near_obstacle_weight=near_weight)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+        update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
+        params.append(torch.cat([p.detach().flatten() for p in model.parameters()]))
+    assert not torch.allclose(params[0], params[1])
+
+
+@pytest.mark.parametrize("field, value", [("near_obstacle_weight", -1.0),
+                                          ("near_obstacle_gap", 0.0)])
+def test_near_obstacle_settings_are_checked(field, value):
+    with pytest.raises(ValueError, match=field):
+        MEPPOConfig(**{field: value})

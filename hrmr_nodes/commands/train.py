@@ -79,6 +79,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "the rollout's mean H, so that it is no living cost a collision escapes)")
     g.add_argument("--auto-alpha", action="store_true", help="tune alpha to --target-entropy")
     g.add_argument("--target-entropy", type=float, default=-2.0)
+    g.add_argument("--near-obstacle-weight", type=float, default=0.0, metavar="W",
+                   help="count a step whose nearest obstacle is within --near-obstacle-gap "
+                   "1 + W times in the update's means, so that rare obstacle encounters weigh "
+                   "more (default 0: every step once)")
+    g.add_argument("--near-obstacle-gap", type=float, default=0.2, metavar="M",
+                   help="surface gap [m] below which a step is near an obstacle")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -238,6 +244,8 @@ def _handler(args: argparse.Namespace) -> int:
                     gamma=args.gamma,
                     alpha=args.alpha,
                     speed_entropy_weight=args.speed_entropy_weight,
+                    near_obstacle_weight=args.near_obstacle_weight,
+                    near_obstacle_gap=args.near_obstacle_gap,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
