@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim_node.config import ScenarioConfig
-from sim_node.episodes import rollout_obstacles, sample_episode
+from sim_node.episodes import ObstacleStepper, sample_episode
 from sim_node.observation import LocalObservation, build_local_observation
 
 OUTCOMES = ("running", "success", "collision", "timeout")
@@ -90,6 +90,8 @@ class StepResult:
         return out
 
 
+OBSTACLE_ROWS_AHEAD = 32
+"""RVO2 steps computed at a time, beyond the row an episode needs"""
 COLLISION_KINDS = ("robot", "parked robot", "obstacle")
 
 
@@ -141,6 +143,11 @@ class BatchedNavEnv:
         self.outcome = np.zeros(B, dtype=np.int64)  # index into OUTCOMES
         self.obstacle_traj = np.zeros((B, L + 1, M, 2))
         self.obstacle_traj_vel = np.zeros((B, L + 1, M, 2))
+        self.obstacle_rows_ready = np.zeros(B, dtype=np.int64)
+        """(B,) rows 0..this of obstacle_traj hold the episode's RVO2 motion; later rows are
+        computed as the episode reaches them (`ObstacleStepper`).  A test that writes the
+        whole trajectory by hand sets it to max_steps."""
+        self._obstacle_steppers: list[ObstacleStepper | None] = [None] * B
         self.obstacle_radius = np.zeros((B, M))
         self.static_pos = np.zeros((B, S, 2))
         self.static_radius = np.zeros((B, S))
@@ -186,7 +193,11 @@ class BatchedNavEnv:
         for b, k in zip(envs.tolist(), ids.tolist(), strict=True):
             spec = sample_episode(cfg, self.seed, k)
             self.specs[b] = spec
-            self.obstacle_traj[b], self.obstacle_traj_vel[b] = rollout_obstacles(cfg, spec)
+            stepper = ObstacleStepper(cfg, spec)
+            self._obstacle_steppers[b] = stepper
+            self.obstacle_traj[b, 0] = stepper.start
+            self.obstacle_traj_vel[b, 0] = 0.0
+            self.obstacle_rows_ready[b] = 0
             self.pos[b] = spec.robot_start
             self.start[b] = spec.robot_start
             self.theta[b] = spec.robot_theta
@@ -215,12 +226,21 @@ class BatchedNavEnv:
     def obstacle_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Moving then static obstacles now: positions (B, M+S, 2), velocities, radii (B, M+S)."""
         B = self.num_envs
+        self._compute_obstacle_rows()
         opos = self.obstacle_traj[self._env_index, self.t]
         ovel = self.obstacle_traj_vel[self._env_index, self.t]
         pos = np.concatenate([opos, self.static_pos], axis=1)
         vel = np.concatenate([ovel, np.zeros((B, self.num_static, 2))], axis=1)
         rad = np.concatenate([self.obstacle_radius, self.static_radius], axis=1)
         return pos, vel, rad
+
+    def _compute_obstacle_rows(self) -> None:
+        """Step RVO2 ahead for every env whose step count passed its computed rows."""
+        for b in np.flatnonzero(self.t > self.obstacle_rows_ready).tolist():
+            stepper = self._obstacle_steppers[b]
+            stepper.fill(self.obstacle_traj[b], self.obstacle_traj_vel[b],
+                         int(self.t[b]) + OBSTACLE_ROWS_AHEAD)
+            self.obstacle_rows_ready[b] = stepper.rows_done
 
     def world_state(self) -> dict[str, np.ndarray]:
         """World-frame arrays for plotting, baselines and the ROS node (copies)."""

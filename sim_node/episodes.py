@@ -1,8 +1,9 @@
 """Episode generation: seeded start/target placement and the RVO2 motion of the obstacles.
 
 Episode k of seed S is a pure function of (config, S, k): `sample_episode` draws it from
-`np.random.default_rng([S, k])`.  Moving obstacles never see robots (SPEC 3), so their whole
-trajectory is computed at reset by stepping RVO2 (`rollout_obstacles`); the batched step then
+`np.random.default_rng([S, k])`.  Moving obstacles never see robots (SPEC 3), so their
+trajectory is computed ahead by stepping RVO2 (`ObstacleStepper`, a few dozen steps at a time as
+the episode reaches them; `rollout_obstacles` runs it to the step limit); the batched step then
 only indexes it.  `obstacle_pref_velocity` is the one rule that drives them: the test that
 checks RVO2 equivalence steps pyrvo itself with the same rule.
 """
@@ -234,40 +235,72 @@ def make_obstacle_simulator(config: ScenarioConfig, spec: EpisodeSpec):
     return sim
 
 
+class ObstacleStepper:
+    """One episode's moving obstacles, stepped through RVO2 on demand.
+
+    Why on demand: an episode ends on success or collision long before the step limit (at
+    5 robots in about a quarter of it), and stepping RVO2 for all `max_steps` at reset was a
+    quarter of a training rollout.  The simulator object persists between calls, so rows
+    computed in pieces are exactly those of one run (`rollout_obstacles`).
+    """
+
+    def __init__(self, config: ScenarioConfig, spec: EpisodeSpec) -> None:
+        self.num_moving = len(spec.obstacle_start)
+        self.max_steps = config.max_steps
+        self.rows_done = 0
+        """rows 0..rows_done of the trajectory are computed"""
+        self._sim = make_obstacle_simulator(config, spec) if self.num_moving else None
+        self._tol = config.obstacle_orca.goal_tolerance
+        self._dt = config.dt
+        self._goal_idx = [0] * self.num_moving
+        self._goals = spec.obstacle_goals.tolist()
+        self._v_pref = spec.obstacle_v_pref.tolist()
+        # RVO2 stores float32: start from the positions it holds, not from the float64 draw
+        sim = self._sim
+        self._current = [(sim.get_agent_position(j).x, sim.get_agent_position(j).y)
+                         for j in range(self.num_moving)]
+        self.start = (np.asarray(self._current, dtype=float).reshape(self.num_moving, 2)
+                      if self.num_moving else spec.obstacle_start.astype(float))
+
+    def fill(self, pos: np.ndarray, vel: np.ndarray, upto: int) -> None:
+        """Compute rows rows_done + 1 .. min(upto, max_steps) into pos, vel (L + 1, M, 2).
+
+        Row t is the state after t steps.  Each step: an obstacle closer than
+        `goal_tolerance` to its goal moves on to the next goal, takes the preferred velocity
+        of `obstacle_pref_velocity`, then RVO2 does one step.
+        """
+        upto = min(upto, self.max_steps)
+        if self.num_moving == 0:
+            self.rows_done = max(self.rows_done, upto)
+            return
+        sim, goals, goal_idx, current = self._sim, self._goals, self._goal_idx, self._current
+        for t in range(self.rows_done + 1, upto + 1):
+            for j in range(self.num_moving):
+                g = goals[j][goal_idx[j] % NUM_OBSTACLE_GOALS]
+                if math.hypot(g[0] - current[j][0], g[1] - current[j][1]) < self._tol:
+                    goal_idx[j] += 1
+                    g = goals[j][goal_idx[j] % NUM_OBSTACLE_GOALS]
+                sim.set_agent_pref_velocity(
+                    j, obstacle_pref_velocity(current[j], g, self._v_pref[j], self._dt))
+            sim.do_step()
+            for j in range(self.num_moving):
+                p = sim.get_agent_position(j)
+                v = sim.get_agent_velocity(j)
+                current[j] = (p.x, p.y)
+                pos[t, j, 0], pos[t, j, 1] = p.x, p.y
+                vel[t, j, 0], vel[t, j, 1] = v.x, v.y
+        self.rows_done = max(self.rows_done, upto)
+
+
 def rollout_obstacles(config: ScenarioConfig, spec: EpisodeSpec) -> tuple[np.ndarray, np.ndarray]:
     """Step RVO2 for the whole episode: positions and velocities (max_steps + 1, M, 2).
 
-    Row t is the state after t steps (row 0: start, zero velocity).  Each step: an obstacle
-    closer than `goal_tolerance` to its goal moves on to the next goal, takes the preferred
-    velocity of `obstacle_pref_velocity`, then RVO2 does one step.
+    Row t is the state after t steps (row 0: start, zero velocity); see `ObstacleStepper`.
     """
     M, L = len(spec.obstacle_start), config.max_steps
     pos = np.zeros((L + 1, M, 2))
     vel = np.zeros((L + 1, M, 2))
-    pos[:] = spec.obstacle_start[None]
-    if M == 0:
-        return pos, vel
-    sim = make_obstacle_simulator(config, spec)
-    tol = config.obstacle_orca.goal_tolerance
-    dt = config.dt
-    goal_idx = [0] * M
-    goals = spec.obstacle_goals.tolist()
-    v_pref = spec.obstacle_v_pref.tolist()
-    # RVO2 stores float32: start from the positions it holds, not from the float64 draw
-    current = [(sim.get_agent_position(j).x, sim.get_agent_position(j).y) for j in range(M)]
-    pos[0] = current
-    for t in range(1, L + 1):
-        for j in range(M):
-            g = goals[j][goal_idx[j] % NUM_OBSTACLE_GOALS]
-            if math.hypot(g[0] - current[j][0], g[1] - current[j][1]) < tol:
-                goal_idx[j] += 1
-                g = goals[j][goal_idx[j] % NUM_OBSTACLE_GOALS]
-            sim.set_agent_pref_velocity(j, obstacle_pref_velocity(current[j], g, v_pref[j], dt))
-        sim.do_step()
-        for j in range(M):
-            p = sim.get_agent_position(j)
-            v = sim.get_agent_velocity(j)
-            current[j] = (p.x, p.y)
-            pos[t, j, 0], pos[t, j, 1] = p.x, p.y
-            vel[t, j, 0], vel[t, j, 1] = v.x, v.y
+    stepper = ObstacleStepper(config, spec)
+    pos[:] = stepper.start[None]
+    stepper.fill(pos, vel, L)
     return pos, vel

@@ -103,8 +103,8 @@ class OrcaController:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         cfg = env.config
         B, N, M = env.num_envs, env.num_robots, env.num_moving
-        opos = env.obstacle_traj[np.arange(B), env.t]
-        ovel = env.obstacle_traj_vel[np.arange(B), env.t]
+        opos, ovel, _ = env.obstacle_state()
+        opos, ovel = opos[:, :M], ovel[:, :M]
         want = np.zeros((B, N, 2))
         for b in np.flatnonzero(env.running):
             self._reassign(env, b)

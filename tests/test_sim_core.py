@@ -10,7 +10,15 @@ import pyrvo
 import pytest
 
 from sim_node import BatchedNavEnv, ScenarioConfig
-from sim_node.episodes import NUM_OBSTACLE_GOALS, obstacle_pref_velocity, static_polygon
+from sim_node.env import OBSTACLE_ROWS_AHEAD
+from sim_node.episodes import (
+    NUM_OBSTACLE_GOALS,
+    ObstacleStepper,
+    obstacle_pref_velocity,
+    rollout_obstacles,
+    sample_episode,
+    static_polygon,
+)
 
 
 def hand_env(num_robots=2, num_obstacles=0, **params) -> BatchedNavEnv:
@@ -21,6 +29,7 @@ def hand_env(num_robots=2, num_obstacles=0, **params) -> BatchedNavEnv:
     env.reset(0)
     env.obstacle_traj[:] = 10.0  # far outside the arena
     env.obstacle_traj_vel[:] = 0.0
+    env.obstacle_rows_ready[:] = env.config.max_steps  # the whole trajectory is set by hand
     return env
 
 
@@ -151,7 +160,6 @@ def test_same_episode_whatever_the_batch_size():
     four.reset()
     one.reset(episode_ids=[2])
     np.testing.assert_array_equal(one.pos[0], four.pos[2])
-    np.testing.assert_array_equal(one.obstacle_traj[0], four.obstacle_traj[2])
     rng = np.random.default_rng(0)
     for _ in range(20):
         s, h, t = four.random_actions(rng)
@@ -159,6 +167,10 @@ def test_same_episode_whatever_the_batch_size():
         r1 = one.step(s[2:3], h[2:3], t[2:3])
         np.testing.assert_array_equal(r1.reward[0], r4.reward[2])
         np.testing.assert_array_equal(r1.obs.robots[0], r4.obs.robots[2])
+    ready = int(one.obstacle_rows_ready[0])
+    assert ready == int(four.obstacle_rows_ready[2]) > 0
+    np.testing.assert_array_equal(one.obstacle_traj[0, :ready + 1],
+                                  four.obstacle_traj[2, :ready + 1])
     other_seed = BatchedNavEnv(cfg, 1, seed=8, auto_reset=False)
     other_seed.reset()
     assert not np.array_equal(other_seed.pos[0], four.pos[0])
@@ -219,6 +231,38 @@ def test_obstacles_move_exactly_as_rvo2():
                 got = np.array([[sim.get_agent_position(j).x, sim.get_agent_position(j).y]
                                 for j in range(4)])
                 np.testing.assert_array_equal(seen[t][b], got)
+
+
+def test_obstacle_rows_computed_in_pieces_are_one_rvo2_run():
+    """The env steps RVO2 only as far as its episodes get (ObstacleStepper): the rows it
+    computes piece by piece must be exactly the whole-episode run's, also across pieces."""
+    cfg = ScenarioConfig.from_dict({"scenario": "hybrid", "num_robots": 3, "num_obstacles": 4,
+                                    "collision_ends_episode": False, "max_steps": 120})
+    spec = sample_episode(cfg, 5, 0)
+    whole_pos, whole_vel = rollout_obstacles(cfg, spec)
+    L, M = cfg.max_steps, 4
+    pos, vel = np.zeros((L + 1, M, 2)), np.zeros((L + 1, M, 2))
+    stepper = ObstacleStepper(cfg, spec)
+    pos[0] = stepper.start
+    for upto in (1, 2, 2, 35, 36, 90, 500):  # repeated, short, long and past the limit
+        stepper.fill(pos, vel, upto)
+        done = stepper.rows_done
+        assert done == min(upto, L)
+        np.testing.assert_array_equal(pos[: done + 1], whole_pos[: done + 1])
+        np.testing.assert_array_equal(vel[: done + 1], whole_vel[: done + 1])
+    env = BatchedNavEnv(cfg, 2, seed=5, auto_reset=False)
+    env.reset()
+    assert env.obstacle_rows_ready.tolist() == [0, 0]  # nothing stepped ahead at reset
+    rng = np.random.default_rng(1)
+    for _ in range(100):
+        env.step(*env.random_actions(rng))
+        assert (env.obstacle_rows_ready >= env.t).all()
+        assert (env.obstacle_rows_ready <= np.minimum(env.t + OBSTACLE_ROWS_AHEAD, L)).all()
+    assert env.t.tolist() == [100, 100]
+    for b in range(2):
+        ready = int(env.obstacle_rows_ready[b])
+        np.testing.assert_array_equal(env.obstacle_traj[b, : ready + 1],
+                                      rollout_obstacles(cfg, env.specs[b])[0][: ready + 1])
 
 
 def test_training_option_collided_robot_done_episode_goes_on():
