@@ -174,9 +174,14 @@ class RelationalGCN(nn.Module):
         logits = self.w_theta(a) @ self.w_phi(a).transpose(-1, -2) * self.scale
         relation = masked_softmax(logits, mask.unsqueeze(-2))
         h = a
-        for layer in self.layers:
+        *inner, last = self.layers
+        for layer in inner:
             h = torch.relu(relation @ layer(h) + h)
-        return h[..., 0, :]
+        # Only row 0 of the last layer is used, and W^L has no bias: (R H) W = R (H W), so
+        # the last layer mixes first and multiplies one row, not all M of them (at k = 8 that
+        # was 13% of a decision's FLOPs).
+        mixed = (relation[..., :1, :] @ h).squeeze(-2)
+        return torch.relu(last(mixed) + h[..., 0, :])
 
 
 class HRMRNavi(nn.Module):

@@ -280,3 +280,23 @@ def test_a_new_default_never_changes_an_old_checkpoint():
     assert model_config_of(to_dict(ModelConfig(max_observed=5))).max_observed == 5
     with pytest.raises(ValueError, match="unknown"):
         model_config_of({**old, "hiden": 3})
+
+
+@pytest.mark.parametrize("layers", [1, 2, 3])
+def test_relational_gcn_is_eq_6_to_8_on_every_row(layers):
+    """The GCN multiplies only row 0 in its last layer; the output must be row 0 of Eq. 8
+    iterated on all rows, H <- relu(R H W^l + H), with padded rows masked as keys."""
+    from policies.model import RelationalGCN, masked_softmax
+
+    torch.manual_seed(layers)
+    gcn = RelationalGCN(16, layers)
+    a = torch.randn(5, 7, 9, 16)
+    mask = torch.rand(5, 7, 9) < 0.6
+    mask[..., 0] = True
+    with torch.no_grad():
+        logits = gcn.w_theta(a) @ gcn.w_phi(a).transpose(-1, -2) * gcn.scale
+        relation = masked_softmax(logits, mask.unsqueeze(-2))
+        h = a
+        for layer in gcn.layers:
+            h = torch.relu(relation @ layer(h) + h)
+        torch.testing.assert_close(gcn(a, mask), h[..., 0, :], atol=1e-5, rtol=1e-5)
