@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 DEFAULT_SIZES = ["5/5", "12/10", "20/10"]
 
@@ -45,6 +46,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "updates each, the second counts): the old path (one process, "
                              "whole minibatches) beside today's (chunks, one worker per core); "
                              "about 5 minutes, with the cores otherwise idle")
+    parser.add_argument("--baseline-checkout", type=Path, default=None, metavar="DIR",
+                        help="with --compare-training: also time `hrmr train` from the code in "
+                             "DIR (e.g. `git worktree add DIR c5228ed`, main on the day issue 11 "
+                             "was filed: k = all, one process, whole minibatches, obstacles "
+                             "stepped to the limit at reset), run with the same settings, and "
+                             "give today's speed-up over it")
     parser.add_argument("--compare-allocator", action="store_true",
                         help="also time one update epoch at 20/10 with glibc's default mmap "
                              "threshold beside policies.allocator's (fresh processes; a few "
@@ -341,38 +348,58 @@ def _update_worker(job_path: str, chunk: int, out_path: str) -> None:
     print(wall, after.ru_stime - before.ru_stime, after.ru_minflt - before.ru_minflt)
 
 
+def _checkout_label(path: Path) -> str:
+    """`path` and the commit it holds (for the printed row), or just the path."""
+    import subprocess
+
+    done = subprocess.run(["git", "-C", str(path), "rev-parse", "--short", "HEAD"],
+                          capture_output=True, text=True)
+    return f"{path} at {done.stdout.strip()}" if done.returncode == 0 else str(path)
+
+
 def training_comparison(args: argparse.Namespace) -> dict:
     """`hrmr train` at 5/5 for two updates, old path then today's, each in its own process
-    tree: env-steps/s of each one's second update (its CSV), and their ratio."""
+    tree: env-steps/s of each one's second update (its CSV), and their ratio.  With
+    `--baseline-checkout`, the old code itself runs first, from that directory."""
     import csv
     import os
     import subprocess
     import sys
     import tempfile
-    from pathlib import Path
 
     workers = max(1, os.cpu_count() or 1)
-    paths = {"old path (1 process, whole minibatches)": ["--update-chunk", "0"],
-             f"chunks of {args.update_chunk}, {workers} workers":
-                 ["--update-chunk", str(args.update_chunk), "--workers", str(workers)]}
+    here = Path(__file__).resolve().parent.parent
+    paths = {}
+    baseline = None
+    if args.baseline_checkout is not None:
+        root = args.baseline_checkout.resolve()
+        baseline = f"the code in {_checkout_label(root)} (1 process)"
+        paths[baseline] = (root, [])
+    paths["old path (1 process, whole minibatches)"] = (here, ["--update-chunk", "0"])
+    paths[f"chunks of {args.update_chunk}, {workers} workers"] = (
+        here, ["--update-chunk", str(args.update_chunk), "--workers", str(workers)])
     rates = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, flags in paths.items():
+        for name, (root, flags) in paths.items():
             out = Path(tmp) / f"{len(rates)}.pt"
+            env = {**os.environ, "PYTHONPATH": str(root)}
             done = subprocess.run(
                 [sys.executable, "-m", "hrmr_nodes.cli", "train", "--robots", "5",
                  "--obstacles", "5", "--intents", "--total-steps", str(2 * 24 * 640),
                  "--threads", str(args.threads), "--no-progress", "--out", str(out), *flags],
-                capture_output=True, text=True, timeout=3600)
+                capture_output=True, text=True, timeout=3600, cwd=root, env=env)
             if done.returncode != 0:
                 raise RuntimeError(f"hrmr train ({name}) failed:\n{done.stderr[-2000:]}")
             with open(out.with_suffix(".csv")) as f:
                 rates[name] = float(list(csv.DictReader(f))[-1]["steps_per_s"])
-    (old, old_rate), (new, new_rate) = rates.items()
-    print(f"hrmr train at 5/5 (24 envs x 640 steps, second update): {old} {old_rate:.0f} "
-          f"env-steps/s; {new} {new_rate:.0f}: {new_rate / old_rate:.2f}x (issue 11's goal: "
-          ">= 2x)", flush=True)
-    return {"env_steps_per_s": rates, "speedup": new_rate / old_rate, "workers": workers}
+    *_, (new, new_rate) = rates.items()
+    reference = baseline or next(iter(rates))
+    print("hrmr train at 5/5 (24 envs x 640 steps, second update), env-steps/s: " + "; ".join(
+        f"{name} {rate:.0f}" for name, rate in rates.items())
+        + f": {new_rate / rates[reference]:.2f}x over {reference.split(' (')[0]} "
+        "(issue 11's goal: >= 2x)", flush=True)
+    return {"env_steps_per_s": rates, "speedup": new_rate / rates[reference],
+            "speedup_over": reference, "workers": workers}
 
 
 def _print_chunk_comparison(c: dict) -> None:
@@ -404,6 +431,12 @@ def run(args: argparse.Namespace) -> dict:
         raise ValueError("--num-envs and --steps-per-update must be >= 1")
     if args.update_chunk < 1 or args.compare_steps < 0:
         raise ValueError("--update-chunk must be >= 1 and --compare-steps >= 0")
+    if args.baseline_checkout is not None and not args.compare_training:
+        raise ValueError("--baseline-checkout times `hrmr train`: give --compare-training too")
+    if args.baseline_checkout is not None and not (
+            args.baseline_checkout / "hrmr_nodes" / "cli.py").is_file():
+        raise ValueError(f"--baseline-checkout {args.baseline_checkout}: no hrmr_nodes/cli.py "
+                         "there (a checkout of this repository, e.g. `git worktree add`)")
     sizes = [_parse_size(text) for text in args.sizes]
     torch.set_num_threads(args.threads)
     print(machine_line())

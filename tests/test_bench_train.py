@@ -49,6 +49,17 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--sizes: '5x5' is not ROBOTS/OBSTACLES" in bad.stderr
 
 
+@pytest.mark.parametrize("flags, message", [
+    (["--baseline-checkout", "."], "give --compare-training too"),
+    (["--compare-training", "--baseline-checkout", "/nonexistent"],
+     "--baseline-checkout /nonexistent: no hrmr_nodes/cli.py there"),
+])
+def test_bench_train_baseline_checkout_is_checked_first(flags, message) -> None:
+    done = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", *flags],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and message in done.stderr and "matmul" not in done.stdout
+
+
 _REFAULTS = """
 import resource
 import torch
