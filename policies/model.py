@@ -166,12 +166,28 @@ class RelationalGCN(nn.Module):
         self.w_theta = nn.Linear(hidden, hidden, bias=False)
         self.w_phi = nn.Linear(hidden, hidden, bias=False)
         self.layers = nn.ModuleList(nn.Linear(hidden, hidden, bias=False) for _ in range(layers))
+        self._relation_cache: tuple[tuple, torch.Tensor] | None = None
+
+    def relation_weight(self) -> torch.Tensor:
+        """W_theta^T W_phi (D x D), so that the logits A W_theta^T W_phi A^T take one product
+        over A's rows instead of two (a sixth of a decision's FLOPs at k = 8).
+
+        Without a gradient to take it is kept while both weights are unchanged (their version
+        counters and storage): a robot's single decision would otherwise pay D^3 for it."""
+        wt, wp = self.w_theta.weight, self.w_phi.weight
+        if torch.is_grad_enabled() and (wt.requires_grad or wp.requires_grad):
+            return wt.t() @ wp
+        key = (wt._version, wp._version, wt.data_ptr(), wp.data_ptr(), wt.dtype)
+        if self._relation_cache is None or self._relation_cache[0] != key:
+            with torch.no_grad():
+                self._relation_cache = (key, wt.t() @ wp)
+        return self._relation_cache[1]
 
     def forward(self, a: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if not self.layers:
             w = mask.to(a.dtype).unsqueeze(-1)
             return (a * w).sum(-2) / w.sum(-2).clamp(min=1.0)
-        logits = self.w_theta(a) @ self.w_phi(a).transpose(-1, -2) * self.scale
+        logits = (a @ self.relation_weight()) @ a.transpose(-1, -2) * self.scale
         relation = masked_softmax(logits, mask.unsqueeze(-2))
         h = a
         *inner, last = self.layers

@@ -293,10 +293,27 @@ def test_relational_gcn_is_eq_6_to_8_on_every_row(layers):
     a = torch.randn(5, 7, 9, 16)
     mask = torch.rand(5, 7, 9) < 0.6
     mask[..., 0] = True
-    with torch.no_grad():
+
+    def eq_8(a):
         logits = gcn.w_theta(a) @ gcn.w_phi(a).transpose(-1, -2) * gcn.scale
         relation = masked_softmax(logits, mask.unsqueeze(-2))
         h = a
         for layer in gcn.layers:
             h = torch.relu(relation @ layer(h) + h)
-        torch.testing.assert_close(gcn(a, mask), h[..., 0, :], atol=1e-5, rtol=1e-5)
+        return h[..., 0, :]
+
+    with torch.no_grad():
+        torch.testing.assert_close(gcn(a, mask), eq_8(a), atol=1e-5, rtol=1e-5)
+        gcn.w_phi.weight.mul_(-2.0)  # an in-place change (an optimiser step) voids the cache
+        torch.testing.assert_close(gcn(a, mask), eq_8(a), atol=1e-5, rtol=1e-5)
+        gcn.load_state_dict({k: torch.randn_like(v) for k, v in gcn.state_dict().items()})
+        torch.testing.assert_close(gcn(a, mask), eq_8(a), atol=1e-4, rtol=1e-4)
+    # with a gradient, W_theta and W_phi get theirs as from the two products (float64: the
+    # random weights above make logits large enough for float32 rounding to show)
+    gcn, a = gcn.double(), a.double()
+    grads = []
+    for forward in (gcn, lambda a, mask: eq_8(a)):
+        gcn.zero_grad()
+        forward(a, mask).square().sum().backward()
+        grads.append(torch.cat([p.grad.flatten() for p in gcn.parameters()]))
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-8, rtol=1e-8)
