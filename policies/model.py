@@ -291,22 +291,43 @@ def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
     if cfg.architecture == "ta":
         h_hat = model.pool(ego, rob, obs.robots_mask, obst, obs.obstacles_mask)
     elif cfg.hierarchical:
-        a_r = torch.cat([ego_row, rob], dim=-2)
-        a_o = torch.cat([ego_row, obst], dim=-2)
-        h_r = model.gcn_robots(a_r, torch.cat([ones, obs.robots_mask], dim=-1))
-        h_o = model.gcn_obstacles(a_o, torch.cat([ones, obs.obstacles_mask], dim=-1))
-        groups = torch.stack([h_r, h_o], dim=-2)  # (..., 2, D)
-        present = torch.stack([obs.robots_mask.any(-1), obs.obstacles_mask.any(-1)], dim=-1)
-        present = present | ~present.any(-1, keepdim=True)  # nothing observed: both groups
-        query = model.group_query(ego)
-        logits = (model.group_key(groups) @ query.unsqueeze(-1)).squeeze(-1)
-        gamma = masked_softmax(logits / math.sqrt(cfg.hidden), present)  # Eq. 10
-        h_hat = (gamma.unsqueeze(-1) * groups).sum(-2)  # Eq. 9
+        h_hat, _ = _hierarchical(model, obs, ego, rob, obst)
     else:
         a = torch.cat([ego_row, rob, obst], dim=-2)
         mask = torch.cat([ones, obs.robots_mask, obs.obstacles_mask], dim=-1)
         h_hat = model.gcn_all(a, mask)
     return _with_targets(model, obs, h_hat)
+
+
+def _hierarchical(model: HRMRNavi, obs: TorchObs, ego: torch.Tensor, rob: torch.Tensor,
+                  obst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 6-10: a relational GCN per group (robots, obstacles), then the groups weighted by
+    the ego's attention: (h_hat (..., D), gamma (..., 2), the robot and obstacle weights)."""
+    ego_row = ego.unsqueeze(-2)
+    ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
+    h_r = model.gcn_robots(torch.cat([ego_row, rob], dim=-2),
+                           torch.cat([ones, obs.robots_mask], dim=-1))
+    h_o = model.gcn_obstacles(torch.cat([ego_row, obst], dim=-2),
+                              torch.cat([ones, obs.obstacles_mask], dim=-1))
+    groups = torch.stack([h_r, h_o], dim=-2)  # (..., 2, D)
+    present = torch.stack([obs.robots_mask.any(-1), obs.obstacles_mask.any(-1)], dim=-1)
+    present = present | ~present.any(-1, keepdim=True)  # nothing observed: both groups
+    query = model.group_query(ego)
+    logits = (model.group_key(groups) @ query.unsqueeze(-1)).squeeze(-1)
+    gamma = masked_softmax(logits / math.sqrt(model.config.hidden), present)  # Eq. 10
+    return (gamma.unsqueeze(-1) * groups).sum(-2), gamma  # Eq. 9
+
+
+def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
+    """gamma (..., 2) of Eq. 10, the weights a robot gives its robot and obstacle groups:
+    what failure analysis asks of a hierarchical model (`tools/obstacle_hits.py
+    --attention`)."""
+    if model.config.architecture != "hrmr" or not model.config.hierarchical:
+        raise ValueError("group attention exists only in the hierarchical hrmr model")
+    obs = model_columns(model, obs)
+    _, gamma = _hierarchical(model, obs, model.f_ego(obs.ego), model.f_r(obs.robots),
+                             model.f_o(obs.obstacles))
+    return gamma
 
 
 def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotState:

@@ -317,3 +317,19 @@ def test_relational_gcn_is_eq_6_to_8_on_every_row(layers):
         forward(a, mask).square().sum().backward()
         grads.append(torch.cat([p.grad.flatten() for p in gcn.parameters()]))
     torch.testing.assert_close(grads[0], grads[1], atol=1e-8, rtol=1e-8)
+
+
+def test_group_attention_is_the_weighting_of_eq_10():
+    from policies.model import group_attention
+
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(4), 3, 4, 3))
+    with torch.no_grad():
+        gamma = group_attention(model, obs)
+    assert gamma.shape == (3, 4, 2)
+    torch.testing.assert_close(gamma.sum(-1), torch.ones(3, 4))
+    only_robots = obs.robots_mask.any(-1) & ~obs.obstacles_mask.any(-1)
+    assert (gamma[..., 1][only_robots] == 0).all()  # no obstacle observed: no weight on them
+    with pytest.raises(ValueError, match="hierarchical"):
+        group_attention(HRMRNavi(ModelConfig(hidden=16, hierarchical=False)), obs)

@@ -11,7 +11,9 @@ obstacle's and the robot's speed towards each other).  With --reaction it also a
 much the obstacle changed the robot's action: at every step with an obstacle within 0.6 m,
 the action is computed again with the obstacles masked out of the observation, and the mean
 heading and speed differences are printed, for obstacles ahead and closing and for the rest,
-by distance.
+by distance.  With --attention it prints the weight the hierarchical model's Eq. 10 gives
+the obstacle group (gamma; the robot group gets 1 - gamma), by the nearest obstacle's surface
+gap, over every active robot that observes both groups.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import torch
 from analysis_setup import policy_parser, scenario_and_controller
 
 from sim_node.env import BatchedNavEnv
@@ -30,11 +33,17 @@ def main() -> int:
     parser = policy_parser(__doc__, episodes=500)
     parser.add_argument("--reaction", action="store_true",
                         help="also compare each action near an obstacle with the obstacle masked")
+    parser.add_argument("--attention", action="store_true",
+                        help="also print the obstacle group's attention weight by the nearest "
+                        "obstacle's gap (hierarchical hrmr checkpoints)")
     args = parser.parse_args()
-    if args.reaction and args.policy == "orca":
-        parser.error("--reaction asks the policy's model again: it needs a checkpoint")
+    if (args.reaction or args.attention) and args.policy == "orca":
+        parser.error("--reaction and --attention ask the policy's model: they need a checkpoint")
     cfg, controller = scenario_and_controller(args)
-    hits, reactions = [], []
+    if args.attention and not (controller.model.config.architecture == "hrmr"
+                               and controller.model.config.hierarchical):
+        parser.error("--attention: the checkpoint is not the hierarchical hrmr model")
+    hits, reactions, attention = [], [], []
     for first in range(0, args.episodes, BATCH):
         ids = np.arange(first, min(first + BATCH, args.episodes))
         env = BatchedNavEnv(cfg, len(ids), args.seed, auto_reset=False)
@@ -44,6 +53,8 @@ def main() -> int:
             speed, turn, target = controller.act(env, obs)
             if args.reaction:
                 reactions += _reactions(controller, env, obs, speed, turn)
+            if args.attention:
+                attention.append(_obstacle_attention(controller.model, obs, env, cfg))
             was_active, pos, theta = env.active.copy(), env.pos.copy(), env.theta.copy()
             opos_before, ovel, _ = env.obstacle_state()
             obs = env.step(speed, turn, target).obs
@@ -73,7 +84,32 @@ def main() -> int:
               f"{h[:, 3].mean():.3f}; the robot closed more in {int((h[:, 3] > h[:, 2]).sum())}")
     if args.reaction:
         _print_reactions(np.array(reactions).reshape(-1, 4))
+    if args.attention:
+        _print_attention(np.concatenate(attention) if attention else np.zeros((0, 2)))
     return 0
+
+
+def _obstacle_attention(model, obs, env, cfg) -> np.ndarray:
+    """(gap to the nearest obstacle, gamma of the obstacle group) of every active robot that
+    observes robots and obstacles at this step."""
+    from policies.model import TorchObs, group_attention
+
+    with torch.no_grad():
+        gamma = group_attention(model, TorchObs.from_numpy(obs))[..., 1].numpy()
+    nearest = obs.obstacles[:, :, 0]
+    both = (env.active & env.running[:, None] & obs.obstacles_mask[:, :, 0]
+            & obs.robots_mask.any(-1))
+    gap = nearest[..., 5] - nearest[..., 4] - cfg.robot_radius
+    return np.stack([gap[both], gamma[both]], axis=1)
+
+
+def _print_attention(a: np.ndarray) -> None:
+    print("  attention on the obstacle group (Eq. 10 gamma) by the nearest obstacle's gap:")
+    for low, high in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.4), (0.4, 0.7), (0.7, 9.0)):
+        m = (a[:, 0] >= low) & (a[:, 0] < high)
+        if m.any():
+            print(f"    {low:.1f}-{high:.1f} m: {int(m.sum()):6d} robot-steps, mean "
+                  f"{a[m, 1].mean():.3f}, 10th percentile {np.quantile(a[m, 1], 0.1):.3f}")
 
 
 def _reactions(controller, env, obs, speed, turn) -> list[tuple]:
