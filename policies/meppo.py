@@ -17,6 +17,7 @@ import torch
 from policies.config import MEPPOConfig
 from policies.distributed import Workers
 from policies.model import HRMRNavi, TorchObs, batched_forward
+from sim_node.observation import nearest_obstacle_gap
 
 SINGLE = Workers()
 
@@ -176,8 +177,7 @@ def sample_weights(obs: TorchObs, valid: torch.Tensor, cfg: MEPPOConfig) -> torc
     w = valid.to(torch.float32)
     if cfg.near_obstacle_weight == 0.0 or obs.obstacles.shape[-2] == 0:
         return w
-    nearest = obs.obstacles[..., 0, :]
-    gap = nearest[..., 5] - nearest[..., 4] - obs.ego[..., 2]
+    gap = nearest_obstacle_gap(obs.ego, obs.obstacles)
     near = obs.obstacles_mask[..., 0] & (gap < cfg.near_obstacle_gap)
     return w * (1.0 + cfg.near_obstacle_weight * near.to(torch.float32))
 

@@ -75,6 +75,14 @@ class LocalObservation:
         return int(self.ego.shape[1])
 
 
+def nearest_obstacle_gap(ego, obstacles):
+    """Surface gap [m] from each robot to its nearest observed obstacle: (..., ) from ego
+    (..., EGO_DIM) and obstacles (..., O, OBST_DIM), O >= 1, numpy or torch alike.  Rows are
+    sorted nearest first, so row 0 is the nearest; where its mask is False there is none."""
+    nearest = obstacles[..., 0, :]
+    return nearest[..., 5] - nearest[..., 4] - ego[..., 2]
+
+
 def build_local_observation(
     robot_states: np.ndarray,
     robot_arrived: np.ndarray,

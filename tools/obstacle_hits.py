@@ -25,6 +25,7 @@ import torch
 from analysis_setup import policy_parser, scenario_and_controller
 
 from sim_node.env import BatchedNavEnv
+from sim_node.observation import nearest_obstacle_gap
 
 BATCH = 100
 
@@ -54,7 +55,7 @@ def main() -> int:
             if args.reaction:
                 reactions += _reactions(controller, env, obs, speed, turn)
             if args.attention:
-                attention.append(_obstacle_attention(controller.model, obs, env, cfg))
+                attention.append(_obstacle_attention(controller.model, obs, env))
             was_active, pos, theta = env.active.copy(), env.pos.copy(), env.theta.copy()
             opos_before, ovel, _ = env.obstacle_state()
             obs = env.step(speed, turn, target).obs
@@ -89,17 +90,16 @@ def main() -> int:
     return 0
 
 
-def _obstacle_attention(model, obs, env, cfg) -> np.ndarray:
+def _obstacle_attention(model, obs, env) -> np.ndarray:
     """(gap to the nearest obstacle, gamma of the obstacle group) of every active robot that
     observes robots and obstacles at this step."""
     from policies.model import TorchObs, group_attention
 
     with torch.no_grad():
         gamma = group_attention(model, TorchObs.from_numpy(obs))[..., 1].numpy()
-    nearest = obs.obstacles[:, :, 0]
     both = (env.active & env.running[:, None] & obs.obstacles_mask[:, :, 0]
             & obs.robots_mask.any(-1))
-    gap = nearest[..., 5] - nearest[..., 4] - cfg.robot_radius
+    gap = nearest_obstacle_gap(obs.ego, obs.obstacles)
     return np.stack([gap[both], gamma[both]], axis=1)
 
 
@@ -108,7 +108,8 @@ def _print_attention(a: np.ndarray) -> None:
     for low, high in ((0.0, 0.1), (0.1, 0.2), (0.2, 0.4), (0.4, 0.7), (0.7, 9.0)):
         m = (a[:, 0] >= low) & (a[:, 0] < high)
         if m.any():
-            print(f"    {low:.1f}-{high:.1f} m: {int(m.sum()):6d} robot-steps, mean "
+            print(f"    {low:.1f}-{high:.1f} m: {int(m.sum()):6d} robot-steps "
+                  f"({100 * m.mean():4.1f}%), mean "
                   f"{a[m, 1].mean():.3f}, 10th percentile {np.quantile(a[m, 1], 0.1):.3f}")
 
 
