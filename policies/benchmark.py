@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-observed", type=int, default=8, metavar="K",
                         help="model option: encode at most K robots and K obstacles (8, the "
                              "model's default; 0: all in range, the old path)")
+    parser.add_argument("--max-targets", type=int, default=8, metavar="K",
+                        help="model option: encode at most K target rows (8, the model's "
+                             "default; 0: every target, as before)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
     parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",
@@ -164,8 +167,8 @@ def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
         num_robots=robots, num_obstacles=obstacles)
     run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.steps_per_update,
                         seed=0, threads=args.threads, update_chunk=args.update_chunk)
-    trainer = Trainer(scenario, ModelConfig(max_observed=args.max_observed), MEPPOConfig(),
-                      run_cfg)
+    model_cfg = ModelConfig(max_observed=args.max_observed, max_targets=args.max_targets)
+    trainer = Trainer(scenario, model_cfg, MEPPOConfig(), run_cfg)
     env = trainer._env_for(trainer.counts_at(0))
     cfg = trainer.meppo_config
 
@@ -227,7 +230,7 @@ def _fresh_process_updates(robots: int, obstacles: int, steps: int, args: argpar
     scenario = ScenarioConfig.builtin(name).replace(num_robots=robots, num_obstacles=obstacles)
     run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=steps, seed=0,
                         threads=args.threads)
-    model_cfg = ModelConfig(max_observed=args.max_observed)
+    model_cfg = ModelConfig(max_observed=args.max_observed, max_targets=args.max_targets)
     trainer = Trainer(scenario, model_cfg, MEPPOConfig(epochs=1), run_cfg)
     env = trainer._env_for(trainer.counts_at(0))
     start = time.perf_counter()
@@ -495,6 +498,7 @@ def run(args: argparse.Namespace) -> dict:
             "allocator_comparison": allocator,
             "update_chunk": args.update_chunk, "threads": args.threads, "num_envs": args.num_envs,
             "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
+            "max_targets": args.max_targets,
             "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],
             "decision_latency_us": latency, "sizes": rows,
             "machine": machine_info()}

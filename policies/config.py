@@ -48,6 +48,12 @@ class ModelConfig:
     "Bounded observation"): nothing is cut at 5 robots / 5 obstacles, 0.2% of decisions at
     12/10 (p99: 8 robots in range), 9.6% at 20/10; a 20/10 decision then costs 3.96 MFLOP
     instead of 5.96."""
+    max_targets: int = 8
+    """k_t: each robot encodes at most k_t target rows, unclaimed before claimed, nearest first
+    (`model.nearest_target_rows`), so that the target encoder's cost, the one part of a
+    decision that still grew with the team, stops growing with N; 0 = every target.  The
+    chosen target is still reported as its row of the observation.  Nothing is cut with up
+    to k_t targets (Table II's 1-5 robots; 8 of the scalability cycle's sizes)."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -65,6 +71,8 @@ class ModelConfig:
             )
         if self.architecture == "lstm" and self.hops != 0:
             raise ValueError("the lstm (GA3C-CADRL) baseline has no communication: hops must be 0")
+        if self.max_targets < 0:
+            raise ValueError(f"max_targets must be >= 0 (0 = all), got {self.max_targets}")
         if self.max_observed < 0:
             raise ValueError(f"max_observed must be >= 0 (0 = all), got {self.max_observed}")
         if self.architecture != "hrmr" and self.intents:
@@ -189,7 +197,7 @@ class RunConfig:
         return self.num_envs * self.steps_per_update
 
 
-LEGACY_MODEL_FIELDS = {"max_observed": 0, "intents": False, "own_intent": False,
+LEGACY_MODEL_FIELDS = {"max_observed": 0, "max_targets": 0, "intents": False, "own_intent": False,
                        "speed_headroom": 1.0}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""

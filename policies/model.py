@@ -103,7 +103,8 @@ class RobotState:
     h_hat: local encoding (Eq. 9); h: current embedding (h_hat before hop 0, then updated);
     q, k, v: the message this robot sends in hop `hop` (None after the last hop);
     target_enc: pooled target encoding; target_emb (..., T, D) + target_valid (..., T): the
-    per-target embeddings and which rows may be chosen.
+    per-target embeddings and which rows may be chosen; target_rows (..., T) the observation
+    row of each (None: all rows, in order; see `nearest_target_rows`).
     """
 
     h_hat: torch.Tensor
@@ -115,6 +116,7 @@ class RobotState:
     target_emb: torch.Tensor
     target_valid: torch.Tensor
     hop: int = 0
+    target_rows: torch.Tensor | None = None
 
     def message(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(Q, K, V) this robot sends to its in-range neighbours in the current hop."""
@@ -333,17 +335,41 @@ def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
 def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotState:
     """Target encoder (shared by every architecture) and the first hop's message."""
     cfg = model.config
-    target_emb = model.target_row(obs.targets)  # (..., T, D)
-    tmask = obs.targets_mask
+    rows = nearest_target_rows(obs.targets, obs.targets_mask, cfg.max_targets,
+                               cfg.mask_claimed_targets)
+    targets, tmask = obs.targets, obs.targets_mask
+    if rows is not None:
+        targets = targets.gather(-2, rows.unsqueeze(-1).expand(*rows.shape, targets.shape[-1]))
+        tmask = tmask.gather(-1, rows)
+    target_emb = model.target_row(targets)  # (..., T, D)
     w = tmask.to(target_emb.dtype).unsqueeze(-1)
     target_enc = model.target_pool((target_emb * w).sum(-2) / w.sum(-2).clamp(min=1.0))
     valid = tmask
     if cfg.mask_claimed_targets:
-        unclaimed = tmask & (obs.targets[..., 3] < 0.5)
+        unclaimed = tmask & (targets[..., 3] < 0.5)
         valid = torch.where(unclaimed.any(-1, keepdim=True), unclaimed, tmask)
     valid = valid | ~valid.any(-1, keepdim=True)  # no rows at all: keep the softmax finite
     q, k, v = _messages(model, h_hat, 0)
-    return RobotState(h_hat, h_hat, q, k, v, target_enc, target_emb, valid, hop=0)
+    return RobotState(h_hat, h_hat, q, k, v, target_enc, target_emb, valid, hop=0,
+                      target_rows=rows)
+
+
+def nearest_target_rows(targets: torch.Tensor, mask: torch.Tensor, k: int,
+                        claimed_last: bool) -> torch.Tensor | None:
+    """The k target rows a robot encodes (..., k), or None when it encodes them all (k = 0 or
+    at most k rows).  Order: observed before unobserved, then (with `claimed_last`) unclaimed
+    before claimed, then nearest first; ties keep the row order, so the rollout and the
+    update pick the same rows from the same observation.  Unclaimed first because a claimed
+    target is chosen only when no unclaimed one is observed: cutting a far free target for a
+    near claimed one would leave the robot nothing to head for."""
+    if not k or targets.shape[-2] <= k:
+        return None
+    rank = (~mask).to(torch.int64) * 2
+    if claimed_last:
+        rank = rank + (targets[..., 3] >= 0.5).to(torch.int64)
+    by_distance = torch.sort(targets[..., 2], dim=-1, stable=True).indices
+    by_rank = torch.sort(rank.gather(-1, by_distance), dim=-1, stable=True).indices
+    return by_distance.gather(-1, by_rank)[..., :k]
 
 
 def _mean_weights(mask: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -371,7 +397,8 @@ def _update(model: HRMRNavi, state: RobotState, v_agg: torch.Tensor) -> RobotSta
     h = model.update[hop](torch.cat([state.h, v_agg, state.target_enc], dim=-1))
     q, k, v = _messages(model, h, hop + 1)
     return RobotState(
-        state.h_hat, h, q, k, v, state.target_enc, state.target_emb, state.target_valid, hop + 1
+        state.h_hat, h, q, k, v, state.target_enc, state.target_emb, state.target_valid, hop + 1,
+        target_rows=state.target_rows,
     )
 
 
@@ -441,24 +468,38 @@ def act(
     t_logits = (state.target_emb @ query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
     t_logits = t_logits.masked_fill(~state.target_valid, _NEG)
     t_logp_all = torch.log_softmax(t_logits, dim=-1)
+    rows = state.target_rows
     if action is not None:
         raw, target = action
+        choice = target if rows is None else _row_position(rows, target)
     elif deterministic:
-        raw, target = mean, t_logits.argmax(-1)
+        raw, choice = mean, t_logits.argmax(-1)
     else:
         noise = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
         raw = mean + std * noise
         probs = t_logp_all.exp().reshape(-1, t_logp_all.shape[-1])
-        target = torch.multinomial(probs, 1, generator=generator).reshape(mean.shape[:-1])
+        choice = torch.multinomial(probs, 1, generator=generator).reshape(mean.shape[:-1])
+    if action is None:
+        target = choice if rows is None else rows.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
     z = (raw - mean) / std
     gauss_logp = (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     log_prob = gauss_logp - _log1m_tanh_sq(raw).sum(-1)
-    log_prob = log_prob + t_logp_all.gather(-1, target.unsqueeze(-1)).squeeze(-1)
+    log_prob = log_prob + t_logp_all.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
     p = t_logp_all.exp()
     cat_entropy = -(p * t_logp_all).sum(-1)
     parts = squashed_entropy(mean, log_std, z.detach(), per_component=True)
     entropy = parts.sum(-1) + cat_entropy
     return PolicyOutput(raw, target, log_prob, entropy, value, speed_entropy=parts[..., 0])
+
+
+def _row_position(rows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Where the observation row `target` sits among the encoded `rows` (scoring a stored
+    action): a row outside them was not chosen by this model from this observation."""
+    match = rows == target.unsqueeze(-1)
+    if not bool(match.any(-1).all()):
+        raise ValueError("an action's target is not among the model's max_targets encoded "
+                         "target rows for that observation (was it chosen from another one?)")
+    return match.to(torch.int8).argmax(-1)
 
 
 def squashed_entropy(mean: torch.Tensor, log_std: torch.Tensor, z: torch.Tensor,

@@ -268,15 +268,67 @@ def test_max_observed_bounds_the_rows_and_agrees_when_fewer_are_in_range():
         ModelConfig(max_observed=-1)
 
 
+def _gather_targets(obs: TorchObs, rows: torch.Tensor) -> TorchObs:
+    """obs with only the target rows `rows` (B, N, k), in that order."""
+    cols = obs.targets.shape[-1]
+    return TorchObs(**{**obs.__dict__,
+                       "targets": obs.targets.gather(-2, rows[..., None].expand(*rows.shape, cols)),
+                       "targets_mask": obs.targets_mask.gather(-1, rows)})
+
+
+def test_max_targets_encodes_unclaimed_nearest_rows_and_reports_observation_rows():
+    """k_t target rows: unobserved last, claimed after unclaimed, nearest first; the decision
+    is the full model's on exactly those rows, its target given as the observation's row,
+    and identical to the full model while there are at most k_t targets."""
+    from policies.model import nearest_target_rows
+
+    rng = np.random.default_rng(11)
+    obs = random_observation(rng, 3, 12, 3)
+    obs.targets[..., 3] = (rng.random(obs.targets.shape[:-1]) < 0.4).astype(np.float32)
+    obs.targets_mask[0, 0, :5] = False
+    tobs = TorchObs.from_numpy(obs)
+    rows = nearest_target_rows(tobs.targets, tobs.targets_mask, 5, claimed_last=True)
+    assert rows.shape == (3, 12, 5)
+    for b, i in [(0, 0), (1, 3), (2, 11)]:
+        t = obs.targets[b, i]
+        key = [(not obs.targets_mask[b, i, j], t[j, 3] >= 0.5, t[j, 2], j) for j in range(12)]
+        assert rows[b, i].tolist() == [k[-1] for k in sorted(key)[:5]]
+    assert nearest_target_rows(tobs.targets, tobs.targets_mask, 12, True) is None
+    assert nearest_target_rows(tobs.targets, tobs.targets_mask, 0, True) is None
+
+    full, bounded = _model(hidden=32), _model(hidden=32, max_targets=5)
+    bounded.load_state_dict(full.state_dict())
+    with torch.no_grad():
+        b = batched_forward(bounded, tobs, deterministic=True)
+        a = batched_forward(full, _gather_targets(tobs, rows), deterministic=True)
+        torch.testing.assert_close(b.raw, a.raw)
+        torch.testing.assert_close(b.value, a.value)
+        assert torch.equal(b.target, rows.gather(-1, a.target[..., None])[..., 0])
+        # a sampled action scores to the log-probability it was sampled with
+        gen = torch.Generator().manual_seed(3)
+        sampled = batched_forward(bounded, tobs, generator=gen)
+        scored = batched_forward(bounded, tobs, action=(sampled.raw, sampled.target))
+        torch.testing.assert_close(scored.log_prob, sampled.log_prob)
+        outside = torch.full_like(sampled.target, -1)
+        with pytest.raises(ValueError, match="max_targets"):
+            batched_forward(bounded, tobs, action=(sampled.raw, outside))
+        few = TorchObs.from_numpy(random_observation(np.random.default_rng(12), 2, 5, 3))
+        torch.testing.assert_close(batched_forward(full, few, deterministic=True).raw,
+                                   batched_forward(bounded, few, deterministic=True).raw)
+    with pytest.raises(ValueError, match="max_targets"):
+        ModelConfig(max_targets=-2)
+
+
 def test_a_new_default_never_changes_an_old_checkpoint():
     """Checkpoints saved before `max_observed` and `intents` existed load with what they were
     trained with (everything in range, no intent columns), not with today's defaults."""
     from policies.config import model_config_of, to_dict
 
     old = {k: v for k, v in to_dict(ModelConfig()).items()
-           if k not in ("max_observed", "intents")}
-    assert ModelConfig().max_observed == 8
+           if k not in ("max_observed", "max_targets", "intents")}
+    assert ModelConfig().max_observed == 8 and ModelConfig().max_targets == 8
     assert (model_config_of(old).max_observed, model_config_of(old).intents) == (0, False)
+    assert model_config_of(old).max_targets == 0
     assert model_config_of(to_dict(ModelConfig(max_observed=5))).max_observed == 5
     with pytest.raises(ValueError, match="unknown"):
         model_config_of({**old, "hiden": 3})

@@ -39,6 +39,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "per-decision cost then does not grow with the crowd); 0 = all in range",
     )
     g.add_argument(
+        "--max-targets", type=int, default=8, metavar="K",
+        help="encode at most K target rows, unclaimed before claimed, nearest first (the "
+        "target encoder's cost then does not grow with the team); 0 = every target",
+    )
+    g.add_argument(
         "--intents", action="store_true",
         help="the model reads the neighbours' intents (the target each observed robot heads "
         "for) for target deconfliction (hrmr only; with --init-from an older checkpoint its "
@@ -143,6 +148,7 @@ def _model_config(args: argparse.Namespace):
         own_intent=args.own_intent,
         speed_headroom=args.speed_headroom,
         max_observed=args.max_observed,
+        max_targets=args.max_targets,
     )
 
 
