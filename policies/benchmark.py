@@ -36,9 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-observed", type=int, default=8, metavar="K",
                         help="model option: encode at most K robots and K obstacles (8, the "
                              "model's default; 0: all in range, the old path)")
-    parser.add_argument("--max-targets", type=int, default=8, metavar="K",
-                        help="model option: encode at most K target rows (8, the model's "
-                             "default; 0: every target, as before)")
+    parser.add_argument("--max-targets", type=int, default=0, metavar="K",
+                        help="model option: encode at most K target rows (0: every target, "
+                             "the model's default)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
     parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",

@@ -48,12 +48,22 @@ class ModelConfig:
     "Bounded observation"): nothing is cut at 5 robots / 5 obstacles, 0.2% of decisions at
     12/10 (p99: 8 robots in range), 9.6% at 20/10; a 20/10 decision then costs 3.96 MFLOP
     instead of 5.96."""
-    max_targets: int = 8
+    max_targets: int = 0
     """k_t: each robot encodes at most k_t target rows, unclaimed before claimed, nearest first
-    (`model.nearest_target_rows`), so that the target encoder's cost, the one part of a
-    decision that still grew with the team, stops growing with N; 0 = every target.  The
-    chosen target is still reported as its row of the observation.  Nothing is cut with up
-    to k_t targets (Table II's 1-5 robots; 8 of the scalability cycle's sizes)."""
+    (`model.nearest_target_rows`); 0 = every target.  The chosen target is still reported as
+    its row of the observation.  0 by measurement (docs/results.md, "Benchmarks"): at 20/10,
+    k_t = 8 cuts a decision from 2.81 to 2.40 MFLOP but the update ran at 52 against 51
+    env-steps/s (the target rows are the large, efficient matmuls), and `hrmr-navi-scal-v5`
+    read with k_t = 8 fell from 0.875 to 0.63 success at 20 robots (seed 777, 200 episodes):
+    its pooled target encoding carries what it does near obstacles."""
+    obstacle_closing: bool = False
+    """also feed f_o, per obstacle row, what the robot's own observation says about the
+    encounter (`model.obstacle_closing_features`): the relative velocity, the closing speed,
+    the time to the closest approach and the surface gaps now and then.  Why: the paper's f_o
+    sees one obstacle row alone, without the robot's own velocity, so a head-on encounter
+    is told from a passing one only through Eq. 6-8's bilinear relations; at 20 robots the
+    failures are such encounters (`tools/obstacle_hits.py`).  A departure from the paper's
+    inputs, off by default: the features are functions of the same observation."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -75,6 +85,8 @@ class ModelConfig:
             raise ValueError(f"max_targets must be >= 0 (0 = all), got {self.max_targets}")
         if self.max_observed < 0:
             raise ValueError(f"max_observed must be >= 0 (0 = all), got {self.max_observed}")
+        if self.architecture != "hrmr" and self.obstacle_closing:
+            raise ValueError("obstacle_closing applies to the hrmr architecture only")
         if self.architecture != "hrmr" and self.intents:
             raise ValueError("intents apply to the hrmr architecture only")
         if not 1.0 <= self.speed_headroom <= 2.0:
@@ -197,8 +209,8 @@ class RunConfig:
         return self.num_envs * self.steps_per_update
 
 
-LEGACY_MODEL_FIELDS = {"max_observed": 0, "max_targets": 0, "intents": False, "own_intent": False,
-                       "speed_headroom": 1.0}
+LEGACY_MODEL_FIELDS = {"max_observed": 0, "max_targets": 0, "obstacle_closing": False,
+                       "intents": False, "own_intent": False, "speed_headroom": 1.0}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""
 

@@ -218,7 +218,7 @@ class HRMRNavi(nn.Module):
         else:
             self.f_ego = _mlp([EGO_DIM, d])
             self.f_r = _mlp([ROBOT_DIM if config.intents else ROBOT_DIM_BASE, d])
-            self.f_o = _mlp([OBST_DIM, d])
+            self.f_o = _mlp([OBST_DIM + (CLOSING_DIM if config.obstacle_closing else 0), d])
             if config.architecture == "ta":
                 self.pool = AttentionPoolEncoder(d)
             elif config.hierarchical:
@@ -289,7 +289,7 @@ def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
     ego_row = ego.unsqueeze(-2)
     ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
     rob = model.f_r(obs.robots)
-    obst = model.f_o(obs.obstacles)
+    obst = _obstacle_rows(model, obs)
     if cfg.architecture == "ta":
         h_hat = model.pool(ego, rob, obs.robots_mask, obst, obs.obstacles_mask)
     elif cfg.hierarchical:
@@ -328,8 +328,41 @@ def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
         raise ValueError("group attention exists only in the hierarchical hrmr model")
     obs = model_columns(model, obs)
     _, gamma = _hierarchical(model, obs, model.f_ego(obs.ego), model.f_r(obs.robots),
-                             model.f_o(obs.obstacles))
+                             _obstacle_rows(model, obs))
     return gamma
+
+
+CLOSING_DIM = 6
+CLOSING_HORIZON_S = 4.0
+"""time to the closest approach is clipped to this horizon (and divided by it)"""
+
+
+def obstacle_closing_features(ego: torch.Tensor, obstacles: torch.Tensor,
+                              mask: torch.Tensor) -> torch.Tensor:
+    """Per obstacle row (..., O, CLOSING_DIM): [relative vx, vy, closing speed, time to the
+    closest approach / horizon, surface gap at it, surface gap now], all from the robot's own
+    observation (its frame), zero on padded rows.  The closest approach is that of both
+    keeping their current velocities, within CLOSING_HORIZON_S."""
+    p = obstacles[..., 0:2]
+    rel_v = obstacles[..., 2:4] - ego[..., None, 0:2]
+    radii = obstacles[..., 4] + ego[..., None, 2]
+    dist = obstacles[..., 5]
+    approach = -(p * rel_v).sum(-1)  # > 0 while closing in
+    closing = approach / dist.clamp(min=1e-6)
+    t_ca = (approach / (rel_v * rel_v).sum(-1).clamp(min=1e-9)).clamp(0.0, CLOSING_HORIZON_S)
+    gap_ca = torch.linalg.vector_norm(p + rel_v * t_ca.unsqueeze(-1), dim=-1) - radii
+    feats = torch.cat([rel_v, torch.stack([closing, t_ca / CLOSING_HORIZON_S, gap_ca,
+                                           dist - radii], dim=-1)], dim=-1)
+    return feats * mask.unsqueeze(-1).to(feats.dtype)
+
+
+def _obstacle_rows(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
+    """f_o of the obstacle rows, with the closing features when the model reads them."""
+    rows = obs.obstacles
+    if model.config.obstacle_closing:
+        rows = torch.cat([rows, obstacle_closing_features(obs.ego, rows, obs.obstacles_mask)],
+                         dim=-1)
+    return model.f_o(rows)
 
 
 def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotState:

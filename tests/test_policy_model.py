@@ -319,6 +319,47 @@ def test_max_targets_encodes_unclaimed_nearest_rows_and_reports_observation_rows
         ModelConfig(max_targets=-2)
 
 
+def test_obstacle_closing_features_describe_the_encounter():
+    """Head-on, passing and receding obstacles: the closing speed, the time to the closest
+    approach and the gap then are what constant velocities give; padded rows are zero."""
+    from policies.model import CLOSING_HORIZON_S, obstacle_closing_features
+
+    ego = torch.tensor([[0.2, 0.0, 0.05, 0.2, 0.0, 0.0]])  # robot at 0.2 m/s along x
+    obstacles = torch.tensor([[
+        [1.0, 0.0, -0.2, 0.0, 0.05, 1.0],   # head-on: closing at 0.4 m/s, meets in 2.5 s
+        [1.0, 0.5, -0.2, 0.0, 0.05, 5 ** 0.5 / 2],  # passes 0.5 m to the left after 2.5 s
+        [-1.0, 0.0, -0.2, 0.0, 0.05, 1.0],  # behind and moving away (relative)
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],     # padding
+    ]])
+    mask = torch.tensor([[True, True, True, False]])
+    f = obstacle_closing_features(ego, obstacles, mask)[0]
+    torch.testing.assert_close(f[0], torch.tensor([-0.4, 0.0, 0.4, 2.5 / CLOSING_HORIZON_S,
+                                                   -0.1, 0.9]))
+    torch.testing.assert_close(f[1, 3:5], torch.tensor([2.5 / CLOSING_HORIZON_S, 0.4]))
+    assert f[2, 2] < 0 and f[2, 3] == 0 and torch.isclose(f[2, 4], torch.tensor(0.9))
+    assert torch.equal(f[3], torch.zeros(6))
+
+
+def test_obstacle_closing_widened_from_an_older_policy_starts_as_that_policy():
+    """--init-from with --obstacle-closing: the zero-padded f_o computes what the old one
+    did, and the new columns change the decision once their weights are not zero."""
+    from policies.checkpoint import widen_input_columns
+
+    old, new = _model(hidden=32), _model(hidden=32, obstacle_closing=True)
+    new.load_state_dict(widen_input_columns(old.state_dict(), new))
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(5), 2, 6, 4))
+    with torch.no_grad():
+        a = batched_forward(old, obs, deterministic=True)
+        b = batched_forward(new, obs, deterministic=True)
+        torch.testing.assert_close(a.raw, b.raw)
+        torch.testing.assert_close(a.value, b.value)
+        new.f_o[0].weight[:, -6:] = 0.5
+        c = batched_forward(new, obs, deterministic=True)
+    assert not torch.allclose(a.raw, c.raw)
+    with pytest.raises(ValueError, match="obstacle_closing"):
+        ModelConfig(architecture="ta", obstacle_closing=True)
+
+
 def test_a_new_default_never_changes_an_old_checkpoint():
     """Checkpoints saved before `max_observed` and `intents` existed load with what they were
     trained with (everything in range, no intent columns), not with today's defaults."""
@@ -326,7 +367,7 @@ def test_a_new_default_never_changes_an_old_checkpoint():
 
     old = {k: v for k, v in to_dict(ModelConfig()).items()
            if k not in ("max_observed", "max_targets", "intents")}
-    assert ModelConfig().max_observed == 8 and ModelConfig().max_targets == 8
+    assert ModelConfig().max_observed == 8 and ModelConfig().max_targets == 0
     assert (model_config_of(old).max_observed, model_config_of(old).intents) == (0, False)
     assert model_config_of(old).max_targets == 0
     assert model_config_of(to_dict(ModelConfig(max_observed=5))).max_observed == 5

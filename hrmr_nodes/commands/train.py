@@ -39,9 +39,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "per-decision cost then does not grow with the crowd); 0 = all in range",
     )
     g.add_argument(
-        "--max-targets", type=int, default=8, metavar="K",
+        "--max-targets", type=int, default=0, metavar="K",
         help="encode at most K target rows, unclaimed before claimed, nearest first (the "
-        "target encoder's cost then does not grow with the team); 0 = every target",
+        "target encoder's FLOPs then do not grow with the team); 0 = every target (the "
+        "default: at 20 robots 8 saves 15%% of the FLOPs but no measurable time)",
+    )
+    g.add_argument(
+        "--obstacle-closing", action="store_true",
+        help="hrmr: f_o also reads, per obstacle, the relative velocity, closing speed, time "
+        "to the closest approach and the surface gaps now and then (from the robot's own "
+        "observation; a departure from the paper's inputs; with --init-from a checkpoint "
+        "without them, the new columns start with zero weights)",
     )
     g.add_argument(
         "--intents", action="store_true",
@@ -145,6 +153,7 @@ def _model_config(args: argparse.Namespace):
         hops=hops,
         hierarchical=args.model != "non-hierar",
         intents=args.intents,
+        obstacle_closing=args.obstacle_closing,
         own_intent=args.own_intent,
         speed_headroom=args.speed_headroom,
         max_observed=args.max_observed,
@@ -281,7 +290,8 @@ def _handler(args: argparse.Namespace) -> int:
             )
 
             state = load_checkpoint(args.init_from)["model"]
-            if trainer.model_config.intents:  # an older policy learns to read intents
+            if trainer.model_config.intents or trainer.model_config.obstacle_closing:
+                # an older policy learns to read the new columns, starting from zero weights
                 state = widen_input_columns(state, trainer.model)
             load_model_state(args.init_from, trainer.model, state)
             print(f"initialised from the weights of {args.init_from}", flush=True)
