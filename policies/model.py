@@ -334,25 +334,31 @@ def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
 
 CLOSING_DIM = 6
 CLOSING_HORIZON_S = 4.0
-"""time to the closest approach is clipped to this horizon (and divided by it)"""
+"""the time to the closest approach is clipped to this horizon"""
 
 
 def obstacle_closing_features(ego: torch.Tensor, obstacles: torch.Tensor,
                               mask: torch.Tensor) -> torch.Tensor:
     """Per obstacle row (..., O, CLOSING_DIM): [relative vx, vy, closing speed, time to the
-    closest approach / horizon, surface gap at it, surface gap now], all from the robot's own
+    closest approach, surface gap at it, surface gap now], all from the robot's own
     observation (its frame), zero on padded rows.  The closest approach is that of both
-    keeping their current velocities, within CLOSING_HORIZON_S."""
+    keeping their current velocities, within CLOSING_HORIZON_S.  Units are the robot's own:
+    speeds in v_pref, times in s, gaps in s at v_pref.  Why not m and m/s: a first layer's
+    Adam step moves a weight by about the step size whatever the input's scale, so columns
+    of 0.1-0.3 (m/s at v_pref 0.2) learn several times slower than these; zero-widened from
+    a trained policy, such columns' weights grew to 0.0014 in 40 updates (run G9)."""
     p = obstacles[..., 0:2]
     rel_v = obstacles[..., 2:4] - ego[..., None, 0:2]
     radii = obstacles[..., 4] + ego[..., None, 2]
     dist = obstacles[..., 5]
+    v_pref = ego[..., None, 3].clamp(min=1e-3)
     approach = -(p * rel_v).sum(-1)  # > 0 while closing in
     closing = approach / dist.clamp(min=1e-6)
     t_ca = (approach / (rel_v * rel_v).sum(-1).clamp(min=1e-9)).clamp(0.0, CLOSING_HORIZON_S)
     gap_ca = torch.linalg.vector_norm(p + rel_v * t_ca.unsqueeze(-1), dim=-1) - radii
-    feats = torch.cat([rel_v, torch.stack([closing, t_ca / CLOSING_HORIZON_S, gap_ca,
-                                           dist - radii], dim=-1)], dim=-1)
+    feats = torch.cat([rel_v / v_pref.unsqueeze(-1),
+                       torch.stack([closing / v_pref, t_ca, gap_ca / v_pref,
+                                    (dist - radii) / v_pref], dim=-1)], dim=-1)
     return feats * mask.unsqueeze(-1).to(feats.dtype)
 
 

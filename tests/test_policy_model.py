@@ -333,10 +333,13 @@ def test_obstacle_closing_features_describe_the_encounter():
     ]])
     mask = torch.tensor([[True, True, True, False]])
     f = obstacle_closing_features(ego, obstacles, mask)[0]
-    torch.testing.assert_close(f[0], torch.tensor([-0.4, 0.0, 0.4, 2.5 / CLOSING_HORIZON_S,
-                                                   -0.1, 0.9]))
-    torch.testing.assert_close(f[1, 3:5], torch.tensor([2.5 / CLOSING_HORIZON_S, 0.4]))
-    assert f[2, 2] < 0 and f[2, 3] == 0 and torch.isclose(f[2, 4], torch.tensor(0.9))
+    # in the robot's units (v_pref 0.2 m/s): speeds / v_pref, times in s, gaps / v_pref
+    torch.testing.assert_close(f[0], torch.tensor([-2.0, 0.0, 2.0, 2.5, -0.5, 4.5]))
+    torch.testing.assert_close(f[1, 3:5], torch.tensor([2.5, 2.0]))
+    assert f[2, 2] < 0 and f[2, 3] == 0 and torch.isclose(f[2, 4], torch.tensor(4.5))
+    far = obstacles.clone()
+    far[0, 0, 0] = far[0, 0, 5] = 10.0  # meets in 25 s: clipped to the horizon
+    assert obstacle_closing_features(ego, far, mask)[0, 0, 3] == CLOSING_HORIZON_S
     assert torch.equal(f[3], torch.zeros(6))
 
 
