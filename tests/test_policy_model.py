@@ -30,7 +30,8 @@ BASELINES = [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}]
 
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 20])
 @pytest.mark.parametrize(
-    "kw", [{}, {"hierarchical": False}, {"gcn_layers": 0}, {"hops": 0}, *BASELINES]
+    "kw", [{}, {"hierarchical": False}, {"gcn_layers": 0}, {"hops": 0}, *BASELINES,
+           {"obstacle_closing": True}, {"max_targets": 3}]
 )
 def test_shapes_and_no_nan(n, kw):
     model = _model(hidden=32, **kw)
@@ -111,7 +112,8 @@ def _decentralised(model, tobs, b, n, raw, target):
 
 
 @pytest.mark.parametrize(
-    "kw", [{}, {"hops": 0}, {"hierarchical": False}, {"hops": 3}, *BASELINES]
+    "kw", [{}, {"hops": 0}, {"hierarchical": False}, {"hops": 3}, *BASELINES,
+           {"obstacle_closing": True}, {"max_targets": 3}]
 )
 def test_decentralised_equals_batched(kw):
     model = _model(**kw)
@@ -215,7 +217,8 @@ def test_baseline_configs_are_checked():
         ModelConfig(architecture="ta", gcn_layers=0)
 
 
-@pytest.mark.parametrize("kw", [{}, {"hierarchical": False}, *BASELINES])
+@pytest.mark.parametrize("kw", [{}, {"hierarchical": False}, *BASELINES,
+                                {"obstacle_closing": True}, {"max_targets": 3}])
 def test_a_robot_that_observes_nobody_still_acts(kw):
     """The robot node passes only the rows it observed: zero robots and zero obstacles."""
     model = _model(hidden=16, **kw)
