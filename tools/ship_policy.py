@@ -42,6 +42,9 @@ def main() -> int:
     parser.add_argument("--table", action="append", default=[], metavar="JSON:METHOD",
                         help="add this method's cells of a `hrmr experiments` raw table")
     parser.add_argument("--note", action="append", default=[], help="a line for the card")
+    parser.add_argument("--machine", default=None,
+                        help="what the run trained on (default: this machine, where the run "
+                             "is assumed to have trained, with the run's threads)")
     parser.add_argument("--card-only", action="store_true",
                         help="keep the shipped .pt, rewrite the card only")
     args = parser.parse_args()
@@ -79,7 +82,7 @@ def main() -> int:
         "steps": data["counters"].get("global_step"),
         "updates": data["counters"].get("update"),
         "wall_time_s": round(float(data["counters"].get("wall_s", 0.0)), 1),
-        "machine": "2-core Intel Xeon, 24 GiB, CPU only (torch 2.13.0, 1 thread)",
+        "machine": args.machine or _this_machine(data["run_config"]),
         "model_config": data["model_config"],
         "meppo_config": data["meppo_config"],
         "run_config": data["run_config"],
@@ -94,6 +97,18 @@ def main() -> int:
     tmp.replace(card_path)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {card_path}")
     return 0
+
+
+def _this_machine(run_config: dict) -> str:
+    """This machine in the card's words: CPU, cores, memory, torch and the run's threads."""
+    import torch
+
+    from hrmr_nodes.machine import machine_info
+
+    info = machine_info()
+    return (f"{info['cpu']}, {info['cores']} cores, {info['memory_gib']} GiB, CPU only "
+            f"(torch {torch.__version__.split('+')[0]}, {run_config.get('threads', 1)} "
+            "thread(s) per process)")
 
 
 if __name__ == "__main__":
