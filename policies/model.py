@@ -346,7 +346,7 @@ def obstacle_closing_features(ego: torch.Tensor, obstacles: torch.Tensor,
     speeds in v_pref, times in s, gaps in s at v_pref.  Why not m and m/s: a first layer's
     Adam step moves a weight by about the step size whatever the input's scale, so columns
     of 0.1-0.3 (m/s at v_pref 0.2) learn several times slower than these; zero-widened from
-    a trained policy, such columns' weights grew to 0.0014 in 40 updates (run G9)."""
+    a trained policy, such columns' weights grew to a mean |w| of 0.0012 in 40 updates (run G9)."""
     p = obstacles[..., 0:2]
     rel_v = obstacles[..., 2:4] - ego[..., None, 0:2]
     radii = obstacles[..., 4] + ego[..., None, 2]
