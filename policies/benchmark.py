@@ -10,6 +10,9 @@ timed in its two halves:
   untimed update of the same rollout) divided by its time: the update's achieved GFLOP/s;
 - beside them, the GFLOP/s of a plain fp32 matmul on this machine with the same threads,
   measured in the same run: the peak the update is compared with (issue 11).
+Each size's iteration runs `--repeats` times, the sizes taking turns, and the best of each is
+reported with the median beside it: with one timing per size, sizes one after the other, two
+runs of one configuration gave 20/10 : 5/5 ratios 0.08 apart.
 Also the median latency of one robot's decision at the first size, and the update at the
 training's own size (5/5, 24 envs x 640 steps) on the old path (one forward/backward per
 minibatch) beside today's chunked one, from the same weights: at that size the old path's
@@ -39,6 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-targets", type=int, default=0, metavar="K",
                         help="model option: encode at most K target rows (0: every target, "
                              "the model's default)")
+    parser.add_argument("--repeats", type=int, default=3, metavar="R",
+                        help="timed iterations per size, the sizes taking turns; the best of "
+                             "each is reported, the median beside it (3: with one timing per "
+                             "size, two runs gave 20/10 : 5/5 ratios 0.08 apart)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
     parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",
@@ -153,58 +160,91 @@ def _in_range(data, k: int) -> dict:
             "share_cut_at_k": cut}
 
 
-def measure_size(robots: int, obstacles: int, args: argparse.Namespace) -> dict:
-    """Rollout and update of one iteration at this size, timed apart; FLOPs of both."""
-    import torch
-    from torch.utils.flop_counter import FlopCounterMode
+class _Size:
+    """One size's trainer and env, warmed up, and the timings of its repeats."""
 
-    from policies.config import MEPPOConfig, ModelConfig, RunConfig
-    from policies.trainer import Trainer, collect_rollout
-    from sim_node import ScenarioConfig
+    def __init__(self, robots: int, obstacles: int, args: argparse.Namespace):
+        from policies.config import MEPPOConfig, ModelConfig, RunConfig
+        from policies.trainer import Trainer
+        from sim_node import ScenarioConfig
 
-    scenario_name = "square_crossing" if robots <= 5 else "scalability"
-    scenario = ScenarioConfig.builtin(scenario_name).replace(
-        num_robots=robots, num_obstacles=obstacles)
-    run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.steps_per_update,
-                        seed=0, threads=args.threads, update_chunk=args.update_chunk)
-    model_cfg = ModelConfig(max_observed=args.max_observed, max_targets=args.max_targets)
-    trainer = Trainer(scenario, model_cfg, MEPPOConfig(), run_cfg)
-    env = trainer._env_for(trainer.counts_at(0))
-    cfg = trainer.meppo_config
+        self.robots, self.obstacles = robots, obstacles
+        self.scenario = "square_crossing" if robots <= 5 else "scalability"
+        scenario = ScenarioConfig.builtin(self.scenario).replace(
+            num_robots=robots, num_obstacles=obstacles)
+        self.run_cfg = RunConfig(num_envs=args.num_envs, steps_per_update=args.steps_per_update,
+                                 seed=0, threads=args.threads, update_chunk=args.update_chunk)
+        model_cfg = ModelConfig(max_observed=args.max_observed, max_targets=args.max_targets)
+        self.trainer = Trainer(scenario, model_cfg, MEPPOConfig(), self.run_cfg)
+        self.env = self.trainer._env_for(self.trainer.counts_at(0))
+        self.rollout_s: list[float] = []
+        self.update_s: list[float] = []
+        self.data = None
+        self.trainer.apply_update(self._rollout(), self.run_cfg.batch_steps)  # warm-up
 
-    def rollout():
-        obs = env.reset(seed=1 + trainer.update_index)
-        return collect_rollout(env, trainer.model, obs, run_cfg.steps_per_update,
-                               trainer._max_turn, trainer.generator, cfg.gamma)[0]
+    def _rollout(self):
+        from policies.trainer import collect_rollout
 
-    trainer.apply_update(rollout(), run_cfg.batch_steps)  # warm-up (allocator, lazy set-up)
-    start = time.perf_counter()
-    data = rollout()
-    rollout_s = time.perf_counter() - start
-    start = time.perf_counter()
-    trainer.apply_update(data, run_cfg.batch_steps)
-    update_s = time.perf_counter() - start
-    with FlopCounterMode(display=False) as counter:  # the same work again, counted
-        trainer.apply_update(data, run_cfg.batch_steps)
-    update_flops = int(counter.get_total_flops())
-    in_range = _in_range(data, args.max_observed)
-    obs = env.reset(seed=1)
-    steps = run_cfg.batch_steps
-    torch.set_num_threads(args.threads)
-    return {
-        "robots": robots, "obstacles": obstacles, "scenario": scenario_name,
-        "env_steps": steps,
-        "rollout_s": rollout_s, "update_s": update_s,
-        "rollout_env_steps_per_s": steps / rollout_s,
-        "update_env_steps_per_s": steps / update_s,
-        "env_steps_per_s": steps / (rollout_s + update_s),
-        "robot_steps_per_s": steps * robots / (rollout_s + update_s),
-        "decision_flops": decision_flops(trainer.model, obs),
-        "update_flops": update_flops,
-        "update_gflops_per_s": update_flops / update_s / 1e9,
-        **in_range,
-        "_model": trainer.model, "_obs": obs,
-    }
+        t = self.trainer
+        obs = self.env.reset(seed=1 + t.update_index)
+        return collect_rollout(self.env, t.model, obs, self.run_cfg.steps_per_update,
+                               t._max_turn, t.generator, t.meppo_config.gamma)[0]
+
+    def time_iteration(self) -> None:
+        """One more training iteration, its rollout and update timed apart."""
+        start = time.perf_counter()
+        self.data = self._rollout()
+        self.rollout_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        self.trainer.apply_update(self.data, self.run_cfg.batch_steps)
+        self.update_s.append(time.perf_counter() - start)
+
+    def figures(self, args: argparse.Namespace) -> dict:
+        """Best-of-repeats rates (whatever else runs on the machine only slows a run down), the
+        medians beside them, and FLOPs counted on an untimed update of the last rollout."""
+        import numpy as np
+        import torch
+        from torch.utils.flop_counter import FlopCounterMode
+
+        with FlopCounterMode(display=False) as counter:
+            self.trainer.apply_update(self.data, self.run_cfg.batch_steps)
+        update_flops = int(counter.get_total_flops())
+        steps = self.run_cfg.batch_steps
+        rollout_s, update_s = min(self.rollout_s), min(self.update_s)
+        median_total = float(np.median(np.add(self.rollout_s, self.update_s)))
+        obs = self.env.reset(seed=1)
+        torch.set_num_threads(args.threads)
+        return {
+            "robots": self.robots, "obstacles": self.obstacles, "scenario": self.scenario,
+            "env_steps": steps, "repeats": len(self.update_s),
+            "rollout_s": rollout_s, "update_s": update_s,
+            "rollout_s_each": self.rollout_s, "update_s_each": self.update_s,
+            "rollout_env_steps_per_s": steps / rollout_s,
+            "update_env_steps_per_s": steps / update_s,
+            "env_steps_per_s": steps / (rollout_s + update_s),
+            "robot_steps_per_s": steps * self.robots / (rollout_s + update_s),
+            "robot_steps_per_s_median": steps * self.robots / median_total,
+            "decision_flops": decision_flops(self.trainer.model, obs),
+            "update_flops": update_flops,
+            "update_gflops_per_s": update_flops / update_s / 1e9,
+            "update_gflops_per_s_median": update_flops / float(np.median(self.update_s)) / 1e9,
+            **_in_range(self.data, args.max_observed),
+            "_model": self.trainer.model, "_obs": obs,
+        }
+
+
+def measure_sizes(sizes: list[tuple[int, int]], args: argparse.Namespace,
+                  peaks: list[float]) -> list[dict]:
+    """Every size's iteration `--repeats` times, the sizes taking turns, with a short matmul
+    peak before each (appended to `peaks`).  Why turns and best-of: a slow spell of the
+    machine then slows every size's median alike instead of one size's only timing, and the
+    best of each is the code's own speed."""
+    runs = [_Size(robots, obstacles, args) for robots, obstacles in sizes]
+    for _ in range(args.repeats):
+        for run in runs:
+            peaks.append(matmul_peak_gflops(args.threads, repeats=5))
+            run.time_iteration()
+    return [run.figures(args) for run in runs]
 
 
 def _fresh_process_updates(robots: int, obstacles: int, steps: int, args: argparse.Namespace,
@@ -434,8 +474,8 @@ def run(args: argparse.Namespace) -> dict:
 
     if args.threads < 1:
         raise ValueError("--threads must be >= 1")
-    if args.num_envs < 1 or args.steps_per_update < 1:
-        raise ValueError("--num-envs and --steps-per-update must be >= 1")
+    if args.num_envs < 1 or args.steps_per_update < 1 or args.repeats < 1:
+        raise ValueError("--num-envs, --steps-per-update and --repeats must be >= 1")
     if args.update_chunk < 1 or args.compare_steps < 0:
         raise ValueError("--update-chunk must be >= 1 and --compare-steps >= 0")
     if args.baseline_checkout is not None and not args.compare_training:
@@ -449,30 +489,35 @@ def run(args: argparse.Namespace) -> dict:
     print(machine_line())
     peak_before = matmul_peak_gflops(args.threads)
     print(f"matmul peak (fp32 1024 x 1024, {args.threads} thread(s)): {peak_before:.1f} "
-          "GFLOP/s (measured again at the end; the higher one is the peak)")
+          f"GFLOP/s; measured again before each timed iteration and at the end, the highest "
+          f"is the peak; each size's iteration {args.repeats} times, the sizes taking turns",
+          flush=True)
+    peaks = [peak_before]
+    rows = measure_sizes(sizes, args, peaks)
+    peaks.append(matmul_peak_gflops(args.threads))
+    peak = max(peaks)
     print(f"{'robots/obst':>11} {'rollout':>9} {'update':>9} {'overall':>9} {'robot':>9} "
-          f"{'MFLOP per':>10} {'update':>8} {'of peak':>8}  (peak at the start)")
+          f"{'MFLOP per':>10} {'update':>8} {'of peak':>8}  (best of {args.repeats}; "
+          f"median in brackets)")
     print(f"{'':>11} {'env st/s':>9} {'env st/s':>9} {'env st/s':>9} {'steps/s':>9} "
           f"{'decision':>10} {'GFLOP/s':>8} {'':>8}")
-    rows = []
-    for robots, obstacles in sizes:
-        row = measure_size(robots, obstacles, args)
-        rows.append(row)
-        share = row["update_gflops_per_s"] / peak_before
-        print(f"{robots:>6}/{obstacles:<4} {row['rollout_env_steps_per_s']:>9.0f} "
-              f"{row['update_env_steps_per_s']:>9.0f} {row['env_steps_per_s']:>9.0f} "
-              f"{row['robot_steps_per_s']:>9.0f} {row['decision_flops'] / 1e6:>10.2f} "
-              f"{row['update_gflops_per_s']:>8.1f} {100 * share:>7.0f}%  in range: robots "
-              f"mean {row['robots_in_range_mean']:.1f} p99 {row['robots_in_range_p99']:.0f}, "
-              f"obstacles p99 {row['obstacles_in_range_p99']:.0f}; decisions cut at k = "
-              f"{args.max_observed or 'all'}: {100 * row['share_cut_at_k']:.1f}%",
-              flush=True)
-    peak_after = matmul_peak_gflops(args.threads)
-    peak = max(peak_before, peak_after)
     for row in rows:
         row["update_share_of_peak"] = row["update_gflops_per_s"] / peak
-    print(f"matmul peak at the end: {peak_after:.1f} GFLOP/s; update share of the peak "
-          f"({peak:.1f}): " + ", ".join(
+        print(f"{row['robots']:>6}/{row['obstacles']:<4} {row['rollout_env_steps_per_s']:>9.0f} "
+              f"{row['update_env_steps_per_s']:>9.0f} {row['env_steps_per_s']:>9.0f} "
+              f"{row['robot_steps_per_s']:>9.0f} {row['decision_flops'] / 1e6:>10.2f} "
+              f"{row['update_gflops_per_s']:>8.1f} {100 * row['update_share_of_peak']:>7.0f}%  "
+              f"(robot-steps/s {row['robot_steps_per_s_median']:.0f}, update "
+              f"{row['update_gflops_per_s_median']:.1f} GFLOP/s; update s "
+              + "/".join(f"{t:.1f}" for t in row["update_s_each"])
+              + f") in range: robots mean {row['robots_in_range_mean']:.1f} p99 "
+              f"{row['robots_in_range_p99']:.0f}, obstacles p99 "
+              f"{row['obstacles_in_range_p99']:.0f}; decisions cut at k = "
+              f"{args.max_observed or 'all'}: {100 * row['share_cut_at_k']:.1f}%", flush=True)
+    shared = ("; the machine was shared: compare this run's sizes with each other only"
+              if min(peaks) < 0.85 * peak else "")
+    print(f"matmul peak over the run: {min(peaks):.1f}-{peak:.1f} GFLOP/s ({len(peaks)} "
+          f"measurements{shared}); update share of the peak ({peak:.1f}): " + ", ".join(
               f"{r['robots']}/{r['obstacles']} {100 * r['update_share_of_peak']:.0f}%"
               for r in rows))
     first = rows[0]
@@ -483,8 +528,11 @@ def run(args: argparse.Namespace) -> dict:
           f"encoding + hops + act): {latency:.0f} us median")
     by_size = {(r["robots"], r["obstacles"]): r for r in rows}
     if (5, 5) in by_size and (20, 10) in by_size:
-        ratio = by_size[(20, 10)]["robot_steps_per_s"] / by_size[(5, 5)]["robot_steps_per_s"]
-        print(f"robot-steps/s at 20/10 over 5/5: {ratio:.2f} (issue 11's goal: >= 0.7)")
+        big, small = by_size[(20, 10)], by_size[(5, 5)]
+        ratio = big["robot_steps_per_s"] / small["robot_steps_per_s"]
+        median_ratio = big["robot_steps_per_s_median"] / small["robot_steps_per_s_median"]
+        print(f"robot-steps/s at 20/10 over 5/5: {ratio:.2f} best of {args.repeats}, "
+              f"{median_ratio:.2f} of the medians (issue 11's goal: >= 0.7)")
     print(f"update efficiency goal (issue 11): >= 50% of the matmul peak; "
           f"{args.num_envs} envs x {args.steps_per_update} steps per iteration")
     comparison = chunk_comparison(args) if args.compare_steps else None
@@ -499,7 +547,7 @@ def run(args: argparse.Namespace) -> dict:
             "update_chunk": args.update_chunk, "threads": args.threads, "num_envs": args.num_envs,
             "steps_per_update": args.steps_per_update, "max_observed": args.max_observed,
             "max_targets": args.max_targets,
-            "matmul_peak_gflops": peak, "matmul_peak_gflops_start_end": [peak_before, peak_after],
+            "matmul_peak_gflops": peak, "matmul_peaks_gflops": peaks, "repeats": args.repeats,
             "decision_latency_us": latency, "sizes": rows,
             "machine": machine_info()}
 

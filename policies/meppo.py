@@ -251,7 +251,7 @@ def update(
                 if weight == 0.0:
                     continue
                 out = batched_forward(model, b_obs.map(lambda x, i=cidx: x[i]),
-                                      action=(b_raw[cidx], b_target[cidx]))
+                                      action=(b_raw[cidx], b_target[cidx]), packed=True)
                 parts = ppo_loss(
                     out.log_prob,
                     b_logp[cidx],

@@ -273,10 +273,12 @@ def model_columns(model: HRMRNavi, obs: TorchObs) -> TorchObs:
                     obs.targets[..., :target_cols], obs.targets_mask, obs.active, obs.comm_mask)
 
 
-def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
+def local_encoding(model: HRMRNavi, obs: TorchObs, packed: bool = False) -> RobotState:
     """Steps 1-5 of Algorithm 1 for one robot (or all, leading dims `...`): obs -> h_hat, Q/K/V.
 
-    Only the robot's own observation is used (its frame, its sensing range).
+    Only the robot's own observation is used (its frame, its sensing range).  `packed`: the
+    hierarchical model's group GCNs run on each robot's observed rows only
+    (`_packed_group`), the same numbers up to float summation order.
     """
     cfg = model.config
     obs = model_columns(model, obs)
@@ -288,6 +290,9 @@ def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
     ego = model.f_ego(obs.ego)  # W_theta x_i, (..., D)
     ego_row = ego.unsqueeze(-2)
     ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
+    if cfg.architecture == "hrmr" and cfg.hierarchical and packed and _rows_are_prefixes(obs):
+        h_hat, _ = _hierarchical(model, obs, ego, rob=None, obst=None)
+        return _with_targets(model, obs, h_hat)
     rob = model.f_r(obs.robots)
     obst = _obstacle_rows(model, obs)
     if cfg.architecture == "ta":
@@ -301,16 +306,25 @@ def local_encoding(model: HRMRNavi, obs: TorchObs) -> RobotState:
     return _with_targets(model, obs, h_hat)
 
 
-def _hierarchical(model: HRMRNavi, obs: TorchObs, ego: torch.Tensor, rob: torch.Tensor,
-                  obst: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _hierarchical(model: HRMRNavi, obs: TorchObs, ego: torch.Tensor,
+                  rob: torch.Tensor | None, obst: torch.Tensor | None
+                  ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-10: a relational GCN per group (robots, obstacles), then the groups weighted by
-    the ego's attention: (h_hat (..., D), gamma (..., 2), the robot and obstacle weights)."""
+    the ego's attention: (h_hat (..., D), gamma (..., 2), the robot and obstacle weights).
+    `rob` and `obst` None: the rows are encoded per count of observed rows
+    (`_packed_group`)."""
     ego_row = ego.unsqueeze(-2)
     ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
-    h_r = model.gcn_robots(torch.cat([ego_row, rob], dim=-2),
-                           torch.cat([ones, obs.robots_mask], dim=-1))
-    h_o = model.gcn_obstacles(torch.cat([ego_row, obst], dim=-2),
-                              torch.cat([ones, obs.obstacles_mask], dim=-1))
+    if rob is None or obst is None:
+        h_r = _packed_group(model.gcn_robots, ego, obs.robots_mask,
+                            lambda idx, c: model.f_r(obs.robots.flatten(0, -3)[idx, :c]))
+        h_o = _packed_group(model.gcn_obstacles, ego, obs.obstacles_mask,
+                            lambda idx, c: _obstacle_rows(model, _flat_rows(obs, idx, c)))
+    else:
+        h_r = model.gcn_robots(torch.cat([ego_row, rob], dim=-2),
+                               torch.cat([ones, obs.robots_mask], dim=-1))
+        h_o = model.gcn_obstacles(torch.cat([ego_row, obst], dim=-2),
+                                  torch.cat([ones, obs.obstacles_mask], dim=-1))
     groups = torch.stack([h_r, h_o], dim=-2)  # (..., 2, D)
     present = torch.stack([obs.robots_mask.any(-1), obs.obstacles_mask.any(-1)], dim=-1)
     present = present | ~present.any(-1, keepdim=True)  # nothing observed: both groups
@@ -318,6 +332,50 @@ def _hierarchical(model: HRMRNavi, obs: TorchObs, ego: torch.Tensor, rob: torch.
     logits = (model.group_key(groups) @ query.unsqueeze(-1)).squeeze(-1)
     gamma = masked_softmax(logits / math.sqrt(model.config.hidden), present)  # Eq. 10
     return (gamma.unsqueeze(-1) * groups).sum(-2), gamma  # Eq. 9
+
+
+def _rows_are_prefixes(obs: TorchObs) -> bool:
+    """Whether every robot's observed robot and obstacle rows come first (the simulator sorts
+    them nearest first and pads after them), as `_packed_group` needs."""
+    return all(not bool((mask[..., 1:] & ~mask[..., :-1]).any())
+               for mask in (obs.robots_mask, obs.obstacles_mask))
+
+
+def _flat_rows(obs: TorchObs, idx: torch.Tensor, count: int) -> TorchObs:
+    """The ego and first `count` obstacle rows of the flattened robot-steps `idx` (what
+    `_obstacle_rows` reads)."""
+    obstacles = obs.obstacles.flatten(0, -3)[idx, :count]
+    mask = obs.obstacles_mask.flatten(0, -2)[idx, :count]
+    return TorchObs(obs.ego.flatten(0, -2)[idx], obs.robots, obs.robots_mask, obstacles, mask,
+                    obs.targets, obs.targets_mask, obs.active)
+
+
+def _packed_group(gcn: RelationalGCN, ego: torch.Tensor, mask: torch.Tensor,
+                  encode_rows) -> torch.Tensor:
+    """`gcn` over [ego, observed rows] of every robot-step (leading dims `...`), the robot-
+    steps grouped by how many rows they observe and each group run on exactly that many:
+    padded rows are masked out of every softmax, so dropping them changes only the summation
+    order.  Why: the update encodes k = 8 row slots per group while a robot at 20/10 observes
+    3.7 robots and 2.1 obstacles on average, so most of its rows' matmuls were on padding.
+    `encode_rows(idx, c)` gives the row embeddings (len(idx), c, D) of flat robot-steps
+    `idx`, all of which observe c rows."""
+    lead = ego.shape[:-1]
+    flat_ego = ego.reshape(-1, ego.shape[-1])
+    counts = mask.reshape(flat_ego.shape[0], -1).sum(-1)
+    order = torch.argsort(counts, stable=True)
+    sizes = torch.bincount(counts, minlength=mask.shape[-1] + 1).tolist()
+    parts, start = [], 0
+    for c, size in enumerate(sizes):
+        if size == 0:
+            continue
+        idx = order[start:start + size]
+        start += size
+        a = flat_ego[idx].unsqueeze(-2)
+        if c:
+            a = torch.cat([a, encode_rows(idx, c)], dim=-2)
+        parts.append(gcn(a, torch.ones(a.shape[:-1], dtype=torch.bool)))
+    out = torch.cat(parts) if len(parts) > 1 else parts[0]
+    return out[torch.argsort(order)].reshape(*lead, -1)
 
 
 def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
@@ -565,9 +623,11 @@ def batched_forward(
     deterministic: bool = False,
     action: tuple[torch.Tensor, torch.Tensor] | None = None,
     generator: torch.Generator | None = None,
+    packed: bool = False,
 ) -> PolicyOutput:
-    """All robots of B envs at once (leading dims (B, N)): the decentralised functions batched."""
-    state = local_encoding(model, obs)
+    """All robots of B envs at once (leading dims (B, N)): the decentralised functions batched.
+    `packed`: see `local_encoding` (the update's large batches gain from it)."""
+    state = local_encoding(model, obs, packed=packed)
     for _ in range(model.config.hops):
         state = batched_hop(model, state, obs.comm_mask)
     return act(model, state, deterministic, action, generator)

@@ -14,7 +14,7 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     out = tmp_path / "train.json"
     done = subprocess.run(
         [sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes", "2/1", "6/3",
-         "--num-envs", "2", "--steps-per-update", "4", "--latency-repeats", "5",
+         "--num-envs", "2", "--steps-per-update", "4", "--latency-repeats", "5", "--repeats", "2",
          "--compare-steps", "8", "--update-chunk", "1", "--max-observed", "0",
          "--compare-allocator",
          "--json", str(out)], capture_output=True, text=True, timeout=300)
@@ -29,6 +29,13 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
         assert row["env_steps_per_s"] < min(row["rollout_env_steps_per_s"],
                                             row["update_env_steps_per_s"])
         assert row["update_flops"] > 0 and row["update_gflops_per_s"] > 0
+        # each size timed twice, sizes taking turns; the best is reported, the median beside it
+        assert len(row["update_s_each"]) == len(row["rollout_s_each"]) == 2
+        assert row["update_s"] == min(row["update_s_each"])
+        assert row["robot_steps_per_s"] >= row["robot_steps_per_s_median"] > 0
+    # a peak at the start, before each of the 2 x 2 timed iterations, and at the end
+    assert len(figures["matmul_peaks_gflops"]) == 6
+    assert figures["matmul_peak_gflops"] == max(figures["matmul_peaks_gflops"])
     # everything in range is encoded: a robot's decision costs more in a bigger team
     assert large["decision_flops"] > small["decision_flops"] > 0
     assert "matmul peak" in done.stdout and "MFLOP per" in done.stdout
@@ -47,6 +54,9 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     bad = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--sizes",
                           "5x5"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "--sizes: '5x5' is not ROBOTS/OBSTACLES" in bad.stderr
+    bad = subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "bench", "train", "--repeats",
+                          "0"], capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--repeats" in bad.stderr and "must be >= 1" in bad.stderr
 
 
 @pytest.mark.parametrize("flags, message", [

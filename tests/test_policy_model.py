@@ -432,3 +432,53 @@ def test_group_attention_is_the_weighting_of_eq_10():
     assert (gamma[..., 1][only_robots] == 0).all()  # no obstacle observed: no weight on them
     with pytest.raises(ValueError, match="hierarchical"):
         group_attention(HRMRNavi(ModelConfig(hidden=16, hierarchical=False)), obs)
+
+
+def _scored(model, obs, action, packed):
+    """Log-prob, value and entropy of stored actions, and the gradient of their sum."""
+    model.zero_grad()
+    out = batched_forward(model, obs, action=action, packed=packed)
+    (out.log_prob.sum() + out.value.sum() + out.entropy.sum()).backward()
+    return out, [p.grad.clone() for p in model.parameters()]
+
+
+@pytest.mark.parametrize("kw", [{}, {"intents": True, "obstacle_closing": True},
+                                {"max_observed": 0}, {"gcn_layers": 3}])
+def test_packed_groups_score_and_differentiate_as_the_padded_batch(kw):
+    """The update's packed encoding (each robot-step's group GCNs on its observed rows only)
+    gives the padded batch's log-probs, values, entropies and gradients, for robots that
+    observe nobody, some, and more than k."""
+    from sim_node import BatchedNavEnv, ScenarioConfig
+
+    model = _model(**kw)
+    env = BatchedNavEnv(ScenarioConfig.from_dict({"scenario": "scalability", "num_robots": 20}),
+                        6, seed=2)
+    obs = TorchObs.from_numpy(env.reset())
+    counts = obs.robots_mask.sum(-1)
+    assert bool((counts == 0).any()) and bool((counts > 8).any())
+    with torch.no_grad():
+        sampled = batched_forward(model, obs, generator=torch.Generator().manual_seed(0))
+    action = (sampled.raw, sampled.target)
+    padded, padded_grads = _scored(model, obs, action, packed=False)
+    packed, packed_grads = _scored(model, obs, action, packed=True)
+    for name in ("log_prob", "value", "entropy"):
+        torch.testing.assert_close(getattr(packed, name), getattr(padded, name),
+                                   rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(packed.log_prob, sampled.log_prob, rtol=1e-5, atol=1e-5)
+    for a, b in zip(packed_grads, padded_grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_packed_groups_fall_back_when_observed_rows_are_not_first():
+    """Packing drops the rows after each robot's count; with a gap in a mask (an observation
+    the simulator never builds) that would drop an observed row, so the padded path runs."""
+    from policies.model import _rows_are_prefixes
+
+    model = _model(hidden=32)
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(3), 2, 6, 4))
+    obs.robots_mask[0, 0] = torch.tensor([False, True, True, False, False])
+    assert not _rows_are_prefixes(obs)
+    with torch.no_grad():
+        a = batched_forward(model, obs, deterministic=True)
+        b = batched_forward(model, obs, deterministic=True, packed=True)
+    torch.testing.assert_close(a.raw, b.raw, rtol=0, atol=0)
