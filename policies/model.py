@@ -361,6 +361,8 @@ def _packed_group(gcn: RelationalGCN, ego: torch.Tensor, mask: torch.Tensor,
     `idx`, all of which observe c rows."""
     lead = ego.shape[:-1]
     flat_ego = ego.reshape(-1, ego.shape[-1])
+    if flat_ego.shape[0] == 0:  # nothing to encode: an empty (..., D), as the padded path gives
+        return ego
     counts = mask.reshape(flat_ego.shape[0], -1).sum(-1)
     order = torch.argsort(counts, stable=True)
     sizes = torch.bincount(counts, minlength=mask.shape[-1] + 1).tolist()
