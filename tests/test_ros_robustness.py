@@ -536,10 +536,10 @@ def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
     assert held >= record["steps"] - killed_at / 0.25 - 2  # robot 1 held still from then on
     robot0 = next(line for line in out.splitlines() if line.startswith("robot_0:"))
     # robot 0 went on deciding to the end: every step, or all but one.  Why one: on this 2-core
-    # machine, with seven processes of the run on it, a decision has twice in many CI runs come
-    # after the simulator's step deadline (79 of 80: once with a 0.3 s deadline, once, in the
-    # second session of 2026-12-18, with 0.5 s; not reproduced in 3 runs alone).  A robot that
-    # stopped with its peer would have made about 5.
+    # machine, with seven processes of the run on it, robot 0 has twice in many CI runs made 79
+    # decisions of 80 (once with a 0.3 s step deadline, once, in the second session of
+    # 2026-12-18, with 0.5 s; not reproduced in 3 runs alone).  Which step it missed, and why,
+    # is not known yet.  A robot that stopped with its peer would have made about 5.
     decided = int(robot0.split()[1])
     assert record["steps"] - 1 <= decided <= record["steps"], robot0
 
