@@ -288,39 +288,44 @@ def local_encoding(model: HRMRNavi, obs: TorchObs, packed: bool = False) -> Robo
         h_hat = model.lstm(obs.ego, rows, rows_mask)
         return _with_targets(model, obs, h_hat)
     ego = model.f_ego(obs.ego)  # W_theta x_i, (..., D)
-    ego_row = ego.unsqueeze(-2)
-    ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
-    if cfg.architecture == "hrmr" and cfg.hierarchical and packed and _rows_are_prefixes(obs):
-        h_hat, _ = _hierarchical(model, obs, ego, rob=None, obst=None)
+    if cfg.architecture == "hrmr" and cfg.hierarchical:
+        h_hat, _ = _hierarchical(model, obs, ego, packed=packed)
         return _with_targets(model, obs, h_hat)
     rob = model.f_r(obs.robots)
-    obst = _obstacle_rows(model, obs)
+    obst = _obstacle_rows(model, obs.ego, obs.obstacles, obs.obstacles_mask)
     if cfg.architecture == "ta":
         h_hat = model.pool(ego, rob, obs.robots_mask, obst, obs.obstacles_mask)
-    elif cfg.hierarchical:
-        h_hat, _ = _hierarchical(model, obs, ego, rob, obst)
     else:
-        a = torch.cat([ego_row, rob, obst], dim=-2)
+        ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
+        a = torch.cat([ego.unsqueeze(-2), rob, obst], dim=-2)
         mask = torch.cat([ones, obs.robots_mask, obs.obstacles_mask], dim=-1)
         h_hat = model.gcn_all(a, mask)
     return _with_targets(model, obs, h_hat)
 
 
-def _hierarchical(model: HRMRNavi, obs: TorchObs, ego: torch.Tensor,
-                  rob: torch.Tensor | None, obst: torch.Tensor | None
+def _hierarchical(model: HRMRNavi, obs: TorchObs, ego: torch.Tensor, packed: bool = False
                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """Eq. 6-10: a relational GCN per group (robots, obstacles), then the groups weighted by
     the ego's attention: (h_hat (..., D), gamma (..., 2), the robot and obstacle weights).
-    `rob` and `obst` None: the rows are encoded per count of observed rows
-    (`_packed_group`)."""
-    ego_row = ego.unsqueeze(-2)
-    ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
-    if rob is None or obst is None:
+    `packed` (and the observed rows first, as the simulator gives them): each robot-step's
+    groups on its observed rows only (`_packed_group`)."""
+    if packed and _rows_are_prefixes(obs):
+        flat_ego = obs.ego.flatten(0, -2)
+        flat_robots = obs.robots.flatten(0, -3)
+        flat_obstacles = obs.obstacles.flatten(0, -3)
+
+        def obstacle_rows(idx: torch.Tensor, c: int) -> torch.Tensor:
+            observed = torch.ones(len(idx), c, dtype=torch.bool)
+            return _obstacle_rows(model, flat_ego[idx], flat_obstacles[idx, :c], observed)
+
         h_r = _packed_group(model.gcn_robots, ego, obs.robots_mask,
-                            lambda idx, c: model.f_r(obs.robots.flatten(0, -3)[idx, :c]))
-        h_o = _packed_group(model.gcn_obstacles, ego, obs.obstacles_mask,
-                            lambda idx, c: _obstacle_rows(model, _flat_rows(obs, idx, c)))
+                            lambda idx, c: model.f_r(flat_robots[idx, :c]))
+        h_o = _packed_group(model.gcn_obstacles, ego, obs.obstacles_mask, obstacle_rows)
     else:
+        ego_row = ego.unsqueeze(-2)
+        ones = torch.ones(obs.ego.shape[:-1] + (1,), dtype=torch.bool)
+        rob = model.f_r(obs.robots)
+        obst = _obstacle_rows(model, obs.ego, obs.obstacles, obs.obstacles_mask)
         h_r = model.gcn_robots(torch.cat([ego_row, rob], dim=-2),
                                torch.cat([ones, obs.robots_mask], dim=-1))
         h_o = model.gcn_obstacles(torch.cat([ego_row, obst], dim=-2),
@@ -339,15 +344,6 @@ def _rows_are_prefixes(obs: TorchObs) -> bool:
     them nearest first and pads after them), as `_packed_group` needs."""
     return all(not bool((mask[..., 1:] & ~mask[..., :-1]).any())
                for mask in (obs.robots_mask, obs.obstacles_mask))
-
-
-def _flat_rows(obs: TorchObs, idx: torch.Tensor, count: int) -> TorchObs:
-    """The ego and first `count` obstacle rows of the flattened robot-steps `idx` (what
-    `_obstacle_rows` reads)."""
-    obstacles = obs.obstacles.flatten(0, -3)[idx, :count]
-    mask = obs.obstacles_mask.flatten(0, -2)[idx, :count]
-    return TorchObs(obs.ego.flatten(0, -2)[idx], obs.robots, obs.robots_mask, obstacles, mask,
-                    obs.targets, obs.targets_mask, obs.active)
 
 
 def _packed_group(gcn: RelationalGCN, ego: torch.Tensor, mask: torch.Tensor,
@@ -387,8 +383,7 @@ def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
     if model.config.architecture != "hrmr" or not model.config.hierarchical:
         raise ValueError("group attention exists only in the hierarchical hrmr model")
     obs = model_columns(model, obs)
-    _, gamma = _hierarchical(model, obs, model.f_ego(obs.ego), model.f_r(obs.robots),
-                             _obstacle_rows(model, obs))
+    _, gamma = _hierarchical(model, obs, model.f_ego(obs.ego))
     return gamma
 
 
@@ -422,13 +417,14 @@ def obstacle_closing_features(ego: torch.Tensor, obstacles: torch.Tensor,
     return feats * mask.unsqueeze(-1).to(feats.dtype)
 
 
-def _obstacle_rows(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
-    """f_o of the obstacle rows, with the closing features when the model reads them."""
-    rows = obs.obstacles
+def _obstacle_rows(model: HRMRNavi, ego: torch.Tensor, obstacles: torch.Tensor,
+                   mask: torch.Tensor) -> torch.Tensor:
+    """f_o of the obstacle rows (raw ego (..., 6), rows (..., O, 6), mask (..., O)), with the
+    closing features when the model reads them."""
     if model.config.obstacle_closing:
-        rows = torch.cat([rows, obstacle_closing_features(obs.ego, rows, obs.obstacles_mask)],
-                         dim=-1)
-    return model.f_o(rows)
+        obstacles = torch.cat([obstacles, obstacle_closing_features(ego, obstacles, mask)],
+                              dim=-1)
+    return model.f_o(obstacles)
 
 
 def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotState:
