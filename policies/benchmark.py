@@ -155,6 +155,7 @@ def _in_range(data, k: int) -> dict:
     cut = float(np.mean((robots > k) | (obstacles > k))) if k and robots.size else 0.0
     return {"robots_in_range_mean": float(robots.mean()) if robots.size else 0.0,
             "robots_in_range_p99": float(np.percentile(robots, 99)) if robots.size else 0.0,
+            "obstacles_in_range_mean": float(obstacles.mean()) if obstacles.size else 0.0,
             "obstacles_in_range_p99": (float(np.percentile(obstacles, 99))
                                        if obstacles.size else 0.0),
             "share_cut_at_k": cut}
@@ -510,8 +511,9 @@ def run(args: argparse.Namespace) -> dict:
               f"(robot-steps/s {row['robot_steps_per_s_median']:.0f}, update "
               f"{row['update_gflops_per_s_median']:.1f} GFLOP/s; update s "
               + "/".join(f"{t:.1f}" for t in row["update_s_each"])
-              + f") in range: robots mean {row['robots_in_range_mean']:.1f} p99 "
-              f"{row['robots_in_range_p99']:.0f}, obstacles p99 "
+              + f") in range: robots mean {row['robots_in_range_mean']:.2f} p99 "
+              f"{row['robots_in_range_p99']:.0f}, obstacles mean "
+              f"{row['obstacles_in_range_mean']:.2f} p99 "
               f"{row['obstacles_in_range_p99']:.0f}; decisions cut at k = "
               f"{args.max_observed or 'all'}: {100 * row['share_cut_at_k']:.1f}%", flush=True)
     shared = ("; the machine was shared: compare this run's sizes with each other only"

@@ -29,6 +29,7 @@ def test_bench_train_reports_each_size(tmp_path: Path) -> None:
         assert row["env_steps_per_s"] < min(row["rollout_env_steps_per_s"],
                                             row["update_env_steps_per_s"])
         assert row["update_flops"] > 0 and row["update_gflops_per_s"] > 0
+        assert 0.0 <= row["obstacles_in_range_mean"] <= row["obstacles"]
         # each size timed twice, sizes taking turns; the best is reported, the median beside it
         assert len(row["update_s_each"]) == len(row["rollout_s_each"]) == 2
         assert row["update_s"] == min(row["update_s_each"])
