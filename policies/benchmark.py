@@ -204,7 +204,6 @@ class _Size:
         """Best-of-repeats rates (whatever else runs on the machine only slows a run down), the
         medians beside them, and FLOPs counted on an untimed update of the last rollout."""
         import numpy as np
-        import torch
         from torch.utils.flop_counter import FlopCounterMode
 
         with FlopCounterMode(display=False) as counter:
@@ -214,7 +213,6 @@ class _Size:
         rollout_s, update_s = min(self.rollout_s), min(self.update_s)
         median_total = float(np.median(np.add(self.rollout_s, self.update_s)))
         obs = self.env.reset(seed=1)
-        torch.set_num_threads(args.threads)
         return {
             "robots": self.robots, "obstacles": self.obstacles, "scenario": self.scenario,
             "env_steps": steps, "repeats": len(self.update_s),
