@@ -138,10 +138,41 @@ class PolicyOutput:
     """the speed component's share of `entropy` (MEPPO can weight it on its own)"""
 
 
+THIN_INPUT = 32
+"""below this many input features a linear layer is a `ThinInputLinear`"""
+
+
+class ThinInputLinear(nn.Linear):
+    """nn.Linear whose weight gradient autograd takes as x^T @ grad, not grad^T @ x.
+
+    F.linear multiplies by the transposed view W^T, and for that layout autograd computes
+    the weight gradient as grad^T @ x, an (out x rows) @ (rows x in) product that MKL runs
+    3-5x slower than x^T @ grad when `in` is a handful of columns (measured, one thread,
+    153,600 rows, 4-11 inputs: 194-213 ms against 42-52 ms forward and backward; from 32
+    inputs up the two are alike).  Those are the first layers of f_ego, f_r, f_o and the
+    target encoder, run on every observation row: the target rows' alone were 5% of a 20/10
+    update.  A contiguous copy of W^T (in x out, a few hundred numbers) makes autograd take
+    the fast form; the numbers are the same.  Same parameters and state-dict keys as
+    nn.Linear, so checkpoints load either way.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() < 2:
+            return super().forward(x)
+        w_t = self.weight.t().contiguous()
+        flat = x.reshape(-1, x.shape[-1])
+        y = torch.addmm(self.bias, flat, w_t) if self.bias is not None else flat @ w_t
+        return y.view(*x.shape[:-1], self.out_features)
+
+
+def _linear(n_in: int, n_out: int, bias: bool = True) -> nn.Linear:
+    return (ThinInputLinear if n_in < THIN_INPUT else nn.Linear)(n_in, n_out, bias=bias)
+
+
 def _mlp(sizes: list[int], last_act: bool = True) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        layers.append(_linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2 or last_act:
             layers.append(nn.ReLU())
     return nn.Sequential(*layers)
@@ -437,8 +468,12 @@ def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotS
         targets = targets.gather(-2, rows.unsqueeze(-1).expand(*rows.shape, targets.shape[-1]))
         tmask = tmask.gather(-1, rows)
     target_emb = model.target_row(targets)  # (..., T, D)
-    w = tmask.to(target_emb.dtype).unsqueeze(-1)
-    target_enc = model.target_pool((target_emb * w).sum(-2) / w.sum(-2).clamp(min=1.0))
+    if bool(tmask.all()):  # every target is known (as the simulator gives them): no weights
+        pooled = target_emb.mean(-2)
+    else:
+        w = tmask.to(target_emb.dtype).unsqueeze(-1)
+        pooled = (target_emb * w).sum(-2) / w.sum(-2).clamp(min=1.0)
+    target_enc = model.target_pool(pooled)
     valid = tmask
     if cfg.mask_claimed_targets:
         unclaimed = tmask & (targets[..., 3] < 0.5)
@@ -560,7 +595,7 @@ def act(
     log_std = head[..., 2:].clamp(cfg.log_std_min, cfg.log_std_max)
     std = log_std.exp()
     query = model.target_query(h)
-    t_logits = (state.target_emb @ query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
+    t_logits = _TargetScores.apply(state.target_emb, query) / math.sqrt(cfg.hidden)
     t_logits = t_logits.masked_fill(~state.target_valid, _NEG)
     t_logp_all = torch.log_softmax(t_logits, dim=-1)
     rows = state.target_rows
@@ -585,6 +620,28 @@ def act(
     parts = squashed_entropy(mean, log_std, z.detach(), per_component=True)
     entropy = parts.sum(-1) + cat_entropy
     return PolicyOutput(raw, target, log_prob, entropy, value, speed_entropy=parts[..., 0])
+
+
+class _TargetScores(torch.autograd.Function):
+    """emb (..., T, D) @ query (..., D) -> (..., T), the target logits before scaling.
+
+    The same product as `(emb @ query.unsqueeze(-1)).squeeze(-1)`, with the gradient of emb
+    taken as a broadcast product g x query: autograd's own is a batched matmul of inner size
+    1, a memory-bound pass that ran at a fraction of the speed (6% of a 20/10 update,
+    measured by torch.profiler)."""
+
+    @staticmethod
+    def forward(ctx, emb: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(emb, query)
+        return (emb @ query.unsqueeze(-1)).squeeze(-1)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        emb, query = ctx.saved_tensors
+        grad_emb = grad.unsqueeze(-1) * query.unsqueeze(-2) if ctx.needs_input_grad[0] else None
+        grad_query = ((grad.unsqueeze(-2) @ emb).squeeze(-2)
+                      if ctx.needs_input_grad[1] else None)
+        return grad_emb, grad_query
 
 
 def _row_position(rows: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

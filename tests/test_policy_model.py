@@ -482,3 +482,59 @@ def test_packed_groups_fall_back_when_observed_rows_are_not_first():
         a = batched_forward(model, obs, deterministic=True)
         b = batched_forward(model, obs, deterministic=True, packed=True)
     torch.testing.assert_close(a.raw, b.raw, rtol=0, atol=0)
+
+
+def test_thin_input_linear_is_nn_linear():
+    """ThinInputLinear only changes how autograd multiplies: the same outputs, gradients,
+    initialisation and state-dict keys as nn.Linear, for any leading dims."""
+    from policies.model import ThinInputLinear
+
+    torch.manual_seed(3)
+    thin = ThinInputLinear(5, 16)
+    torch.manual_seed(3)
+    plain = torch.nn.Linear(5, 16)
+    assert list(thin.state_dict()) == list(plain.state_dict())
+    assert torch.equal(thin.weight, plain.weight) and torch.equal(thin.bias, plain.bias)
+    for shape in [(5,), (7, 5), (3, 4, 6, 5)]:
+        x = torch.randn(*shape)
+        g = torch.randn(*shape[:-1], 16)
+        outs = []
+        for layer in (thin, plain):
+            layer.zero_grad()
+            y = layer(x)
+            y.backward(g)
+            outs.append((y.detach(), layer.weight.grad.clone(), layer.bias.grad.clone()))
+        for a, b in zip(*outs, strict=True):
+            assert a.shape == b.shape
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    model = HRMRNavi(ModelConfig())
+    assert isinstance(model.target_row[0], ThinInputLinear)
+    assert not isinstance(model.target_row[2], ThinInputLinear)  # 128 inputs: plain
+
+
+def test_target_scores_gradient():
+    """The target logits' hand-written backward against finite differences (float64)."""
+    from policies.model import _TargetScores
+
+    emb = torch.randn(3, 2, 6, 5, dtype=torch.float64, requires_grad=True)
+    query = torch.randn(3, 2, 5, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(_TargetScores.apply, (emb, query))
+    torch.testing.assert_close(_TargetScores.apply(emb, query),
+                               (emb @ query.unsqueeze(-1)).squeeze(-1))
+
+
+def test_target_pooling_with_and_without_masked_rows():
+    """All targets known (the simulator's case) pools by a plain mean; with a row masked the
+    masked mean must equal the mean over the known rows alone."""
+    model = HRMRNavi(ModelConfig())
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(1), 4, 3, 2, 5))
+    full = local_encoding(model, obs)
+    cut = TorchObs(obs.ego, obs.robots, obs.robots_mask, obs.obstacles, obs.obstacles_mask,
+                   obs.targets[..., :4, :], obs.targets_mask[..., :4], obs.active, obs.comm_mask)
+    masked = obs.targets_mask.clone()
+    masked[..., 4] = False
+    hidden = TorchObs(obs.ego, obs.robots, obs.robots_mask, obs.obstacles, obs.obstacles_mask,
+                      obs.targets, masked, obs.active, obs.comm_mask)
+    torch.testing.assert_close(local_encoding(model, hidden).target_enc,
+                               local_encoding(model, cut).target_enc, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(full.target_enc, local_encoding(model, cut).target_enc)
