@@ -22,6 +22,8 @@ NUM_OBSTACLE_GOALS = 32
 STATIC_POLYGON_SIDES = 8
 """static circles enter RVO2 as circumscribed regular polygons with this many sides"""
 _MAX_TRIES = 2000
+_GOAL_SIDES = np.where(np.arange(NUM_OBSTACLE_GOALS) % 2 == 0, -1.0, 1.0)
+"""an obstacle's goals alternate between the halves: the other half first"""
 
 
 @dataclass
@@ -48,8 +50,35 @@ def _gauss(rng: np.random.Generator, g: Gaussian, n: int) -> np.ndarray:
     return np.clip(rng.normal(g.mean, g.std, size=n), g.low, g.high)
 
 
+class _Taken:
+    """Points placed so far with the distance each must be kept at, as arrays: the
+    rejection test is one vectorised comparison (the per-point Python loop was most of an
+    episode draw at 20 robots)."""
+
+    def __init__(self, capacity: int):
+        self.points = np.zeros((max(capacity, 1), 2))
+        self.dist = np.zeros(max(capacity, 1))
+        self.n = 0
+
+    def append(self, p: np.ndarray, d: float) -> None:
+        self.points[self.n] = p
+        self.dist[self.n] = d
+        self.n += 1
+
+    def clear_of(self, p: np.ndarray) -> bool:
+        n = self.n
+        if n == 0:
+            return True
+        q = self.points[:n]
+        return bool(np.all(np.hypot(p[0] - q[:, 0], p[1] - q[:, 1]) >= self.dist[:n]))
+
+
 class _Placer:
-    """Rejection sampling of points with a minimum distance to earlier points."""
+    """Rejection sampling of points with a minimum distance to earlier points.
+
+    Every draw takes the generator's numbers in the same order as it always has, so that
+    episode k of seed S stays the same episode (tests/test_sim_core.py holds a digest of
+    them)."""
 
     def __init__(self, config: ScenarioConfig, rng: np.random.Generator):
         self.config = config
@@ -68,24 +97,28 @@ class _Placer:
         L = self.config.arena_size
         return np.array([self.rng.random() * L / 2 * side, (self.rng.random() - 0.5) * L])
 
-    def pick(self, draw, taken: list[tuple[np.ndarray, float]], radius: float, what: str):
+    def square_sides(self, sides: np.ndarray) -> np.ndarray:
+        """`square_side` for each of `sides` (K,), in order: the same numbers, one draw."""
+        L = self.config.arena_size
+        u = self.rng.random(2 * len(sides)).reshape(-1, 2)
+        return np.stack([u[:, 0] * L / 2 * sides, (u[:, 1] - 0.5) * L], axis=-1)
+
+    def pick(self, draw, taken: _Taken, radius: float, what: str):
         for _ in range(_MAX_TRIES):
             p = self.clip(draw(), radius)
-            if all(np.hypot(*(p - q)) >= d for q, d in taken):
+            if taken.clear_of(p):
                 return p
         raise ConfigError(
             f"min_separation: could not place {what} {self.config.min_separation} m apart "
             f"after {_MAX_TRIES} tries (too many agents for the arena?)"
         )
 
-    def pick_pair(self, draw, starts, goals, radius: float, what: str):
+    def pick_pair(self, draw, starts: _Taken, goals: _Taken, radius: float, what: str):
         """A (start, goal) pair drawn together, each clear of the earlier starts / goals."""
         for _ in range(_MAX_TRIES):
             p, g = draw()
             p, g = self.clip(p, radius), self.clip(g, radius)
-            if all(np.hypot(*(p - q)) >= d for q, d in starts) and all(
-                np.hypot(*(g - q)) >= d for q, d in goals
-            ):
+            if starts.clear_of(p) and goals.clear_of(g):
                 return p, g
         raise ConfigError(
             f"min_separation: could not place {what} {self.config.min_separation} m apart "
@@ -106,8 +139,8 @@ def sample_episode(config: ScenarioConfig, seed: int, episode_id: int) -> Episod
     time_horizon = _gauss(rng, orca.time_horizon, M)
     time_horizon_obst = _gauss(rng, orca.time_horizon_obst, M)
 
-    starts: list[tuple[np.ndarray, float]] = []  # (point, required distance to it)
-    goals: list[tuple[np.ndarray, float]] = []
+    starts = _Taken(S + N + M)  # (point, required distance to it)
+    goals = _Taken(S + 2 * N)
     static_r = config.static_radius
     static_pos = np.zeros((S, 2))
     for k in range(S):
@@ -116,8 +149,8 @@ def sample_episode(config: ScenarioConfig, seed: int, episode_id: int) -> Episod
             starts, static_r, "static obstacles",
         )
         static_pos[k] = p
-        starts.append((p, static_r + sep))
-        goals.append((p, static_r + sep))
+        starts.append(p, static_r + sep)
+        goals.append(p, static_r + sep)
 
     circle = config.layout == "circle"
     R = config.circle_radius
@@ -143,9 +176,9 @@ def sample_episode(config: ScenarioConfig, seed: int, episode_id: int) -> Episod
 
         p, g = placer.pick_pair(draw, starts, goals, config.robot_radius, "robots and targets")
         robot_start[i], targets[i] = p, g
-        starts.append((p, sep))
-        goals.append((g, sep))
-        goals.append((p, sep))  # no target on a robot's start
+        starts.append(p, sep)
+        goals.append(g, sep)
+        goals.append(p, sep)  # no target on a robot's start
     robot_theta = np.arctan2(targets[:, 1] - robot_start[:, 1], targets[:, 0] - robot_start[:, 0])
 
     obstacle_start = np.zeros((M, 2))
@@ -155,18 +188,16 @@ def sample_episode(config: ScenarioConfig, seed: int, episode_id: int) -> Episod
         need = max(sep, config.robot_radius + r + 0.05)
         if circle:
             p = placer.pick(lambda: circle_point() + placer.noise(), starts, r, "obstacle starts")
-            for k in range(NUM_OBSTACLE_GOALS):
-                base = -p if k % 2 == 0 else p
-                obstacle_goals[j, k] = placer.clip(base + placer.noise(), r)
+            a = config.perturbation
+            noise = rng.uniform(-a, a, size=(NUM_OBSTACLE_GOALS, 2))  # as K noise() calls
+            obstacle_goals[j] = placer.clip(_GOAL_SIDES[:, None] * p + noise, r)
         else:
             side = 1.0 if rng.random() < 0.5 else -1.0
             p = placer.pick(lambda side=side: placer.square_side(side) + placer.noise(), starts,
                             r, "obstacle starts")
-            for k in range(NUM_OBSTACLE_GOALS):
-                s = -side if k % 2 == 0 else side
-                obstacle_goals[j, k] = placer.clip(placer.square_side(s), r)
+            obstacle_goals[j] = placer.clip(placer.square_sides(_GOAL_SIDES * side), r)
         obstacle_start[j] = p
-        starts.append((p, need))
+        starts.append(p, need)
 
     return EpisodeSpec(
         seed=int(seed),

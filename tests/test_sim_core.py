@@ -295,3 +295,29 @@ def test_random_rollout_invariants():
             assert (res.claimed_by[b] == res.claimed_by[b, t]).sum() == 1
         obs = res.obs
     assert finished > 0 and obs.ego.shape == (8, 4, 6)
+
+
+EPISODE_FIELDS = ("robot_start", "robot_theta", "targets", "obstacle_start", "obstacle_goals",
+                  "obstacle_radius", "obstacle_v_pref", "obstacle_neighbor_dist",
+                  "obstacle_time_horizon", "obstacle_time_horizon_obst", "static_pos",
+                  "static_radius")
+
+
+def test_episodes_are_the_ones_every_result_was_measured_on():
+    """Episode k of seed S must never change: every table in docs/results.md and every
+    policy card was measured on these draws.  The digest is of sample_episode's output as it
+    was before the draws were vectorised (2026-12-18, at e069d57), for every layout."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name, n, m in [("square_crossing", 5, 5), ("circle_crossing", 4, 4),
+                       ("scalability", 20, 10), ("hybrid", 5, 5), ("scalability", 12, 10)]:
+        cfg = ScenarioConfig.builtin(name).replace(num_robots=n, num_obstacles=m)
+        for seed in (0, 123, 777):
+            for k in range(40):
+                spec = sample_episode(cfg, seed, k)
+                for field in EPISODE_FIELDS:
+                    digest.update(np.ascontiguousarray(getattr(spec, field),
+                                                       dtype=np.float64).tobytes())
+    assert digest.hexdigest() == (
+        "d20b695c8ee9f0f509e5452263c6fe6c7c4d45f63e0e1f5689f777c38997790a")
