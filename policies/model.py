@@ -467,10 +467,11 @@ def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotS
     if rows is not None:
         targets = targets.gather(-2, rows.unsqueeze(-1).expand(*rows.shape, targets.shape[-1]))
         tmask = tmask.gather(-1, rows)
-    target_emb = model.target_row(targets)  # (..., T, D)
     if bool(tmask.all()):  # every target is known (as the simulator gives them): no weights
-        pooled = target_emb.mean(-2)
+        # the MLP up to its last ReLU, which _ReluMean applies
+        target_emb, pooled = _ReluMean.apply(model.target_row[:-1](targets))  # (..., T, D)
     else:
+        target_emb = model.target_row(targets)  # (..., T, D)
         w = tmask.to(target_emb.dtype).unsqueeze(-1)
         pooled = (target_emb * w).sum(-2) / w.sum(-2).clamp(min=1.0)
     target_enc = model.target_pool(pooled)
@@ -620,6 +621,35 @@ def act(
     parts = squashed_entropy(mean, log_std, z.detach(), per_component=True)
     entropy = parts.sum(-1) + cat_entropy
     return PolicyOutput(raw, target, log_prob, entropy, value, speed_entropy=parts[..., 0])
+
+
+class _ReluMean(torch.autograd.Function):
+    """z (..., T, D) -> (relu(z), its mean over T): the target rows' last activation and
+    their pooled encoding in one node, so that the backward sums the two gradients that
+    reach the rows and applies the ReLU's mask in two passes over them.  Autograd's own took
+    seven: the mean's gradient spread to every row, added to the scores' gradient, then the
+    mask (these passes over chunk x N x N x D floats were a tenth of a 20/10 update)."""
+
+    @staticmethod
+    def forward(ctx, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        emb = torch.relu(z)
+        ctx.save_for_backward(emb)
+        ctx.set_materialize_grads(False)
+        return emb, emb.mean(-2)
+
+    @staticmethod
+    def backward(ctx, grad_emb: torch.Tensor | None, grad_pooled: torch.Tensor | None):
+        (emb,) = ctx.saved_tensors
+        if grad_emb is None and grad_pooled is None:
+            return None
+        rows = emb.shape[-2]
+        if grad_pooled is None:
+            grad = grad_emb
+        elif grad_emb is None:
+            grad = (grad_pooled / rows).unsqueeze(-2).expand_as(emb)
+        else:
+            grad = torch.add(grad_emb, grad_pooled.unsqueeze(-2), alpha=1.0 / rows)
+        return torch.ops.aten.threshold_backward(grad, emb, 0.0)
 
 
 class _TargetScores(torch.autograd.Function):

@@ -538,3 +538,21 @@ def test_target_pooling_with_and_without_masked_rows():
     torch.testing.assert_close(local_encoding(model, hidden).target_enc,
                                local_encoding(model, cut).target_enc, rtol=1e-5, atol=1e-6)
     assert not torch.allclose(full.target_enc, local_encoding(model, cut).target_enc)
+
+
+def test_relu_mean_gradient():
+    """The fused last ReLU + mean over the target rows against finite differences (float64),
+    with either output's gradient alone and both together."""
+    from policies.model import _ReluMean
+
+    z = torch.randn(3, 2, 6, 5, dtype=torch.float64, requires_grad=True)
+    emb, pooled = _ReluMean.apply(z)
+    torch.testing.assert_close(emb, torch.relu(z))
+    torch.testing.assert_close(pooled, torch.relu(z).mean(-2))
+    w_emb = torch.randn(3, 2, 6, 5, dtype=torch.float64)
+    w_pool = torch.randn(3, 2, 5, dtype=torch.float64)
+    for use in [(1.0, 1.0), (1.0, 0.0), (0.0, 1.0)]:
+        assert torch.autograd.gradcheck(
+            lambda z, use=use: use[0] * (_ReluMean.apply(z)[0] * w_emb).sum()
+            + use[1] * (_ReluMean.apply(z)[1] * w_pool).sum(), (z,))
+    assert torch.autograd.gradcheck(lambda z: _ReluMean.apply(z)[1], (z,))
