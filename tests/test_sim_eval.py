@@ -265,6 +265,15 @@ def test_extra_time_tool_agrees_with_the_evaluation(monkeypatch):
     assert split["extra"][ok].mean() == pytest.approx(reference["extra_time_mean"], abs=1e-9)
     np.testing.assert_allclose(split["slow"] + split["detour"], split["extra"], atol=1e-9)
     assert (split["path"][ok] > 0).all() and (split["switches"][ok] == 0).all()
+    # the team lines: the last arrival is each episode's latest, and no claim is nearer
+    # than the nearest target
+    from extra_time import team_lines
+
+    arrivals = split["arrival"][ok]
+    lines = team_lines(split)
+    assert f"last arrival {arrivals.max(axis=1).mean():.2f} s mean" in lines[0]
+    assert lines[0].endswith(f"{np.sort(arrivals, axis=1).mean(axis=0)[-1]:.1f} s")
+    assert (split["straight"] >= split["nearest"] - 1e-9).all()
 
 
 def test_oracle_ceiling_bounds_what_a_real_controller_achieves(monkeypatch):

@@ -9,6 +9,11 @@ target it claimed over v_pref, is split exactly into
 - a longer path than the straight line: (L - S) / v_pref, of which the part driven while it
   was heading for another target than the one it claimed ("switches") is shown apart.
 `orca` as POLICY runs the ORCA baseline instead, for the same split of its rows.
+
+Then the team's side: when its last robot arrives (the episode's end, and so how long the
+obstacles have to hit someone), the mean arrival of each rank (first to last), and for the
+last quarter of the arrivals how far the target each claimed was against the nearest target
+at its start: a far claim there is the target choice, not the driving, making the team late.
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.
         moved_log.append(moved)
     claim = env.robot_claim
     straight = np.linalg.norm(env.targets[np.arange(B)[:, None], claim] - start, axis=-1)
+    nearest = np.linalg.norm(env.targets[:, None, :, :] - start[:, :, None, :], axis=-1).min(-1)
     arrival = env.arrival_step * cfg.dt
     sel, mov = np.stack(selected_log), np.stack(moved_log)  # (steps, B, N)
     return {
@@ -54,6 +60,7 @@ def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.
         "elsewhere": (mov * ((sel >= 0) & (sel != claim[None]))).sum(0),
         "switches": ((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)).sum(0),
         "straight": straight, "path": path, "arrival": arrival, "slow_steps": slow_steps,
+        "nearest": nearest,
     }
 
 
@@ -79,7 +86,28 @@ def main() -> int:
     per_episode = split["extra"][ok].mean(axis=1)
     print(f"  episode extra time percentiles 50/90/99: "
           f"{np.percentile(per_episode, (50, 90, 99)).round(2)}")
+    for line in team_lines(split):
+        print(line)
     return 0
+
+
+def team_lines(split: dict[str, np.ndarray]) -> list[str]:
+    """The team's makespan over the successful episodes (see the module docstring)."""
+    ok = split["ok"]
+    arrival = split["arrival"][ok]
+    last = arrival.max(axis=1)
+    order = np.argsort(arrival, axis=1, kind="stable")
+    by_rank = np.take_along_axis(arrival, order, axis=1).mean(axis=0)
+    late = order[:, -max(1, arrival.shape[1] // 4):]
+    straight = np.take_along_axis(split["straight"][ok], late, axis=1)
+    nearest = np.take_along_axis(split["nearest"][ok], late, axis=1)
+    return [
+        f"  team: last arrival {last.mean():.2f} s mean (percentiles 50/90: "
+        f"{np.percentile(last, (50, 90)).round(2)}); mean arrival by rank, first to last: "
+        f"{' '.join(f'{a:.1f}' for a in by_rank)} s",
+        f"  the last {late.shape[1]} of each episode: target claimed {straight.mean():.2f} m "
+        f"from the start, nearest target at the start {nearest.mean():.2f} m",
+    ]
 
 
 if __name__ == "__main__":
