@@ -150,10 +150,11 @@ class ThinInputLinear(nn.Linear):
     3-5x slower than x^T @ grad when `in` is a handful of columns (measured, one thread,
     153,600 rows, 4-11 inputs: 194-213 ms against 42-52 ms forward and backward; from 32
     inputs up the two are alike).  Those are the first layers of f_ego, f_r, f_o and the
-    target encoder, run on every observation row: the target rows' alone were 5% of a 20/10
-    update.  A contiguous copy of W^T (in x out, a few hundred numbers) makes autograd take
-    the fast form; the numbers are the same.  Same parameters and state-dict keys as
-    nn.Linear, so checkpoints load either way.
+    target encoder, run on every observation row (torch.profiler put the target rows' at 5%
+    of a 20/10 update).  A contiguous copy of W^T (in x out, a few hundred numbers) makes
+    autograd take the fast form.  The forward is the same product: a seed-777 evaluation of
+    hrmr-navi-scal-v6 gives bit-for-bit the same records.  Same parameters and state-dict
+    keys as nn.Linear, so checkpoints load either way.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -627,8 +628,9 @@ class _ReluMean(torch.autograd.Function):
     """z (..., T, D) -> (relu(z), its mean over T): the target rows' last activation and
     their pooled encoding in one node, so that the backward sums the two gradients that
     reach the rows and applies the ReLU's mask in two passes over them.  Autograd's own took
-    seven: the mean's gradient spread to every row, added to the scores' gradient, then the
-    mask (these passes over chunk x N x N x D floats were a tenth of a 20/10 update)."""
+    seven passes over those chunk x N x T x D floats: the mean's gradient spread to every
+    row, added to the scores' gradient, then the mask.  Measured: a 20/10 update 15.55 ->
+    15.17 s (best of 4, in one process, the two taking turns)."""
 
     @staticmethod
     def forward(ctx, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -657,8 +659,8 @@ class _TargetScores(torch.autograd.Function):
 
     The same product as `(emb @ query.unsqueeze(-1)).squeeze(-1)`, with the gradient of emb
     taken as a broadcast product g x query: autograd's own is a batched matmul of inner size
-    1, a memory-bound pass that ran at a fraction of the speed (6% of a 20/10 update,
-    measured by torch.profiler)."""
+    1, a memory-bound pass that ran at a fraction of the speed (torch.profiler put it at 6%
+    of a 20/10 update)."""
 
     @staticmethod
     def forward(ctx, emb: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
