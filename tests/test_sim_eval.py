@@ -271,9 +271,30 @@ def test_extra_time_tool_agrees_with_the_evaluation(monkeypatch):
 
     arrivals = split["arrival"][ok]
     lines = team_lines(split)
-    assert f"last arrival {arrivals.max(axis=1).mean():.2f} s mean" in lines[0]
-    assert lines[0].endswith(f"{np.sort(arrivals, axis=1).mean(axis=0)[-1]:.1f} s")
+    assert f"last arrival {arrivals.max(axis=1).mean():.2f} s mean" in lines[1]
+    assert lines[1].endswith(f"{np.sort(arrivals, axis=1).mean(axis=0)[-1]:.1f} s")
+    assert lines[0].startswith("  target switches: 0, of them 0")  # ORCA's never switch here
+    assert (split["left_lost_nearer"] <= split["left_lost"]).all()
+    assert (split["left_lost"] <= split["switches"]).all()
     assert (split["straight"] >= split["nearest"] - 1e-9).all()
+
+
+def test_lost_races_on_a_hand_made_episode(monkeypatch):
+    """Robot 0 heads for target 0, then switches to target 1 while robot 1, nearer, takes
+    target 0; robot 1 switches once too, but away from a target nobody claimed."""
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools"))
+    from extra_time import lost_races
+
+    targets = np.array([[[0.0, 0.0], [2.0, 0.0], [5.0, 5.0]]])
+    sel = np.array([[[0, 2]], [[1, 0]], [[1, 0]]])  # (steps, B = 1, N = 2)
+    pos = np.array([[[[1.0, 0.0], [0.5, 0.0]]]] * 3)  # robot 1 nearer target 0 throughout
+    races = lost_races(sel, pos, targets, claimed_by=np.array([[1, 0, -1]]))
+    assert races["left_lost"].tolist() == [[1, 0]]
+    assert races["left_lost_nearer"].tolist() == [[1, 0]]
+    far = lost_races(sel, pos[:, :, ::-1], targets, claimed_by=np.array([[1, 0, -1]]))
+    assert far["left_lost_nearer"].tolist() == [[0, 0]]  # now robot 0 was the nearer one
 
 
 def test_oracle_ceiling_bounds_what_a_real_controller_achieves(monkeypatch):

@@ -14,6 +14,8 @@ Then the team's side: when its last robot arrives (the episode's end, and so how
 obstacles have to hit someone), the mean arrival of each rank (first to last), and for the
 last quarter of the arrivals how far the target each claimed was against the nearest target
 at its start: a far claim there is the target choice, not the driving, making the team late.
+And the races: how many target switches left a target that another robot then claimed, and in
+how many of those that robot was the nearer one when the switch came.
 """
 
 from __future__ import annotations
@@ -36,11 +38,12 @@ def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.
     start = env.pos.copy()
     path = np.zeros((B, N))
     slow_steps = np.zeros((B, N))
-    selected_log, moved_log = [], []
+    selected_log, moved_log, pos_log = [], [], []
     while env.running.any():
         speed, turn, target = controller.act(env, obs)
         active = env.active.copy()
         before = env.pos.copy()
+        pos_log.append(before)
         obs = env.step(speed, turn, target).obs
         moved = np.linalg.norm(env.pos - before, axis=-1) * active
         path += moved
@@ -61,7 +64,29 @@ def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.
         "switches": ((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)).sum(0),
         "straight": straight, "path": path, "arrival": arrival, "slow_steps": slow_steps,
         "nearest": nearest,
+        **lost_races(sel, np.stack(pos_log), env.targets, env.claimed_by),
     }
+
+
+def lost_races(sel: np.ndarray, pos: np.ndarray, targets: np.ndarray,
+               claimed_by: np.ndarray) -> dict[str, np.ndarray]:
+    """Per robot (B, N): `left_lost`, its switches away from a target that another robot
+    then claimed, and `left_lost_nearer`, those where that robot was nearer the target than
+    it at the switch (sel, pos: (steps, B, N) selections and positions at each decision;
+    claimed_by (B, T) the episode's claims)."""
+    steps, B, N = sel.shape
+    left_lost = np.zeros((B, N), dtype=np.int64)
+    left_lost_nearer = np.zeros((B, N), dtype=np.int64)
+    for t, b, i in zip(*np.nonzero((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)),
+                       strict=True):
+        left = sel[t, b, i]
+        winner = claimed_by[b, left]
+        if winner < 0 or winner == i:
+            continue
+        left_lost[b, i] += 1
+        d = np.linalg.norm(pos[t + 1, b, [i, winner]] - targets[b, left], axis=-1)
+        left_lost_nearer[b, i] += int(d[1] < d[0])
+    return {"left_lost": left_lost, "left_lost_nearer": left_lost_nearer}
 
 
 def main() -> int:
@@ -101,7 +126,13 @@ def team_lines(split: dict[str, np.ndarray]) -> list[str]:
     late = order[:, -max(1, arrival.shape[1] // 4):]
     straight = np.take_along_axis(split["straight"][ok], late, axis=1)
     nearest = np.take_along_axis(split["nearest"][ok], late, axis=1)
+    switches = split["switches"][ok].sum()
+    lost = split["left_lost"][ok].sum()
+    nearer = split["left_lost_nearer"][ok].sum()
     return [
+        f"  target switches: {switches}, of them {lost} away from a target another robot then "
+        f"claimed ({lost / max(switches, 1):.0%}); in {nearer} of those "
+        f"({nearer / max(lost, 1):.0%}) that robot was nearer the target at the switch",
         f"  team: last arrival {last.mean():.2f} s mean (percentiles 50/90: "
         f"{np.percentile(last, (50, 90)).round(2)}); mean arrival by rank, first to last: "
         f"{' '.join(f'{a:.1f}' for a in by_rank)} s",
