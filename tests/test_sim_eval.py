@@ -290,10 +290,12 @@ def test_lost_races_on_a_hand_made_episode(monkeypatch):
     targets = np.array([[[0.0, 0.0], [2.0, 0.0], [5.0, 5.0]]])
     sel = np.array([[[0, 2]], [[1, 0]], [[1, 0]]])  # (steps, B = 1, N = 2)
     pos = np.array([[[[1.0, 0.0], [0.5, 0.0]]]] * 3)  # robot 1 nearer target 0 throughout
-    races = lost_races(sel, pos, targets, claimed_by=np.array([[1, 0, -1]]))
+    switched = (sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)
+    races = lost_races(sel, switched, pos, targets, claimed_by=np.array([[1, 0, -1]]))
     assert races["left_lost"].tolist() == [[1, 0]]
     assert races["left_lost_nearer"].tolist() == [[1, 0]]
-    far = lost_races(sel, pos[:, :, ::-1], targets, claimed_by=np.array([[1, 0, -1]]))
+    far = lost_races(sel, switched, pos[:, :, ::-1], targets,
+                     claimed_by=np.array([[1, 0, -1]]))
     assert far["left_lost_nearer"].tolist() == [[0, 0]]  # now robot 0 was the nearer one
 
 

@@ -55,37 +55,39 @@ def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.
     nearest = np.linalg.norm(env.targets[:, None, :, :] - start[:, :, None, :], axis=-1).min(-1)
     arrival = env.arrival_step * cfg.dt
     sel, mov = np.stack(selected_log), np.stack(moved_log)  # (steps, B, N)
+    switched = (sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)  # (steps - 1, B, N)
     return {
         "ok": env.outcome == 1,
         "extra": arrival - straight / v,
         "slow": arrival - path / v,
         "detour": (path - straight) / v,
         "elsewhere": (mov * ((sel >= 0) & (sel != claim[None]))).sum(0),
-        "switches": ((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)).sum(0),
+        "switches": switched.sum(0),
         "straight": straight, "path": path, "arrival": arrival, "slow_steps": slow_steps,
         "nearest": nearest,
-        **lost_races(sel, np.stack(pos_log), env.targets, env.claimed_by),
+        **lost_races(sel, switched, np.stack(pos_log), env.targets, env.claimed_by),
     }
 
 
-def lost_races(sel: np.ndarray, pos: np.ndarray, targets: np.ndarray,
+def lost_races(sel: np.ndarray, switched: np.ndarray, pos: np.ndarray, targets: np.ndarray,
                claimed_by: np.ndarray) -> dict[str, np.ndarray]:
     """Per robot (B, N): `left_lost`, its switches away from a target that another robot
     then claimed, and `left_lost_nearer`, those where that robot was nearer the target than
     it at the switch (sel, pos: (steps, B, N) selections and positions at each decision;
-    claimed_by (B, T) the episode's claims)."""
-    steps, B, N = sel.shape
-    left_lost = np.zeros((B, N), dtype=np.int64)
-    left_lost_nearer = np.zeros((B, N), dtype=np.int64)
-    for t, b, i in zip(*np.nonzero((sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)),
-                       strict=True):
-        left = sel[t, b, i]
-        winner = claimed_by[b, left]
-        if winner < 0 or winner == i:
-            continue
-        left_lost[b, i] += 1
-        d = np.linalg.norm(pos[t + 1, b, [i, winner]] - targets[b, left], axis=-1)
-        left_lost_nearer[b, i] += int(d[1] < d[0])
+    switched (steps - 1, B, N): a switch between decision t and t + 1; claimed_by (B, T) the
+    episode's claims)."""
+    t, b, i = np.nonzero(switched)
+    left = sel[t, b, i]
+    winner = claimed_by[b, left]
+    lost = (winner >= 0) & (winner != i)
+    t, b, i, left, winner = t[lost], b[lost], i[lost], left[lost], winner[lost]
+    goal = targets[b, left]
+    nearer = (np.linalg.norm(pos[t + 1, b, winner] - goal, axis=-1)
+              < np.linalg.norm(pos[t + 1, b, i] - goal, axis=-1))
+    left_lost = np.zeros(sel.shape[1:], dtype=np.int64)
+    left_lost_nearer = np.zeros(sel.shape[1:], dtype=np.int64)
+    np.add.at(left_lost, (b, i), 1)
+    np.add.at(left_lost_nearer, (b[nearer], i[nearer]), 1)
     return {"left_lost": left_lost, "left_lost_nearer": left_lost_nearer}
 
 
