@@ -147,9 +147,9 @@ class ThinInputLinear(nn.Linear):
 
     F.linear multiplies by the transposed view W^T, and for that layout autograd computes
     the weight gradient as grad^T @ x, an (out x rows) @ (rows x in) product that MKL runs
-    3-5x slower than x^T @ grad when `in` is a handful of columns (measured, one thread,
-    153,600 rows, 4-11 inputs: 194-213 ms against 42-52 ms forward and backward; from 32
-    inputs up the two are alike).  Those are the first layers of f_ego, f_r, f_o and the
+    several times slower than x^T @ grad when `in` is a handful of columns
+    (`tools/linear_grad_bench.py`: forward + backward 2.5-4.8x faster with 4-11 inputs,
+    alike from 16 up).  Those are the first layers of f_ego, f_r, f_o and the
     target encoder, run on every observation row (torch.profiler put the target rows' at 5%
     of a 20/10 update).  A contiguous copy of W^T (in x out, a few hundred numbers) makes
     autograd take the fast form.  The forward is the same product: a seed-777 evaluation of
@@ -629,8 +629,9 @@ class _ReluMean(torch.autograd.Function):
     their pooled encoding in one node, so that the backward sums the two gradients that
     reach the rows and applies the ReLU's mask in two passes over them.  Autograd's own took
     seven passes over those chunk x N x T x D floats: the mean's gradient spread to every
-    row, added to the scores' gradient, then the mask.  Measured: a 20/10 update 15.55 ->
-    15.17 s (best of 4, in one process, the two taking turns)."""
+    row, added to the scores' gradient, then the mask.  (What it and the other target-row
+    changes gained together: `hrmr bench train` before and after, docs/results.md,
+    "Benchmarks".)"""
 
     @staticmethod
     def forward(ctx, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
