@@ -271,8 +271,11 @@ def test_extra_time_tool_agrees_with_the_evaluation(monkeypatch):
 
     arrivals = split["arrival"][ok]
     lines = team_lines(split)
-    assert f"last arrival {arrivals.max(axis=1).mean():.2f} s mean" in lines[1]
-    assert lines[1].endswith(f"{np.sort(arrivals, axis=1).mean(axis=0)[-1]:.1f} s")
+    assert f"last arrival {arrivals.max(axis=1).mean():.2f} s mean" in lines[2]
+    assert lines[2].endswith(f"{np.sort(arrivals, axis=1).mean(axis=0)[-1]:.1f} s")
+    last_extra = np.mean([split["extra"][e, np.flatnonzero(a == a.max())[-1]]
+                          for e, a in zip(np.flatnonzero(ok), arrivals, strict=True)])
+    assert lines[4].startswith(f"  the last robot of each episode: extra time {last_extra:.2f} s")
     assert lines[0].startswith("  target switches: 0, of them 0")  # ORCA's never switch here
     assert (split["left_lost_nearer"] <= split["left_lost"]).all()
     assert (split["left_lost"] <= split["switches"]).all()
@@ -297,6 +300,19 @@ def test_lost_races_on_a_hand_made_episode(monkeypatch):
     far = lost_races(sel, switched, pos[:, :, ::-1], targets,
                      claimed_by=np.array([[1, 0, -1]]))
     assert far["left_lost_nearer"].tolist() == [[0, 0]]  # now robot 0 was the nearer one
+    assert races["lost_seen"].tolist() == [[0, 0]]  # robot 1 announced nothing at step 0
+
+    # robot 0 sets out for target 0 at decision 1, after robot 1, 0.5 m away and nearer,
+    # had announced it at decision 0
+    sel = np.array([[[2, 0]], [[0, 0]], [[0, 0]], [[1, 0]]])
+    pos = np.array([[[[1.0, 0.0], [0.5, 0.0]]]] * 4)
+    switched = (sel[1:] != sel[:-1]) & (sel[1:] >= 0) & (sel[:-1] >= 0)
+    claims = np.array([[1, 0, -1]])
+    for ranges, seen, heard in (((1.0, 1.5), 1, 0), ((0.3, 1.0), 0, 1), ((0.2, 0.4), 0, 0)):
+        races = lost_races(sel, switched, pos, targets, claims, ranges)
+        assert races["left_lost"].tolist() == [[1, 0]]
+        assert (races["lost_seen"][0, 0], races["lost_heard"][0, 0]) == (seen, heard)
+    assert lost_races(sel, switched, pos[:, :, ::-1], targets, claims)["lost_seen"][0, 0] == 0
 
 
 def test_oracle_ceiling_bounds_what_a_real_controller_achieves(monkeypatch):
@@ -331,3 +347,46 @@ def test_oracle_ceiling_bounds_what_a_real_controller_achieves(monkeypatch):
     straight = (np.linalg.norm(spec.targets[0] - spec.robot_start[0]) - one.d_min) / (
         one.v_pref * one.dt)
     assert winnable(free_run) and straight / 2 <= free_run[0, 0] <= straight + 1
+
+
+def test_policy_whatif_rivals_and_contested_mask(monkeypatch):
+    """tools/policy_whatif.py: rivals from within the detection range are the observation's
+    own; a wider range only adds rivals; with contested targets masked no robot sets out for
+    a target a nearer seen robot had announced (scal-v6 does, unmasked)."""
+    from pathlib import Path
+
+    import torch
+
+    torch.set_num_threads(1)  # as the tool; two threads beside a busy core run 20x slower
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "tools"))
+    import policy_whatif
+    from extra_time import split_extra_time
+
+    import policies.model as model_module
+    from policies.controller import load_controller
+    from sim_node.observation import build_local_observation
+
+    rng = np.random.default_rng(5)
+    B, N, T = 3, 6, 6
+    states = np.concatenate([rng.uniform(0, 2, (B, N, 2)), rng.normal(0, 0.1, (B, N, 2)),
+                             rng.uniform(-3, 3, (B, N, 1)), np.full((B, N, 1), 0.05)], -1)
+    args = (states, np.zeros((B, N), bool), np.ones((B, N), bool), rng.uniform(0, 2, (B, 2, 5)),
+            np.ones((B, 2), bool), rng.uniform(0, 2, (B, T, 2)), np.zeros((B, T), bool), 0.2,
+            np.zeros(B), 1.0, 1.5, rng.integers(-1, T, (B, N)))
+    plain = build_local_observation(*args)
+    same = policy_whatif.widen_rivals(1.0)(*args)
+    np.testing.assert_array_equal(same.targets, plain.targets)
+    wide = policy_whatif.widen_rivals(3.0)(*args)
+    assert (wide.targets[..., 4] >= plain.targets[..., 4]).all()
+    assert wide.targets[..., 4].sum() > plain.targets[..., 4].sum()
+    np.testing.assert_array_equal(wide.robots, plain.robots)
+
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=8)
+    controller = load_controller(
+        Path(__file__).resolve().parents[1] / "policies/checkpoints/hrmr-navi-scal-v6.pt")
+    free = split_extra_time(controller, cfg, 6, 777)
+    monkeypatch.setattr(model_module, "_with_targets",
+                        policy_whatif.mask_contested(model_module._with_targets))
+    masked = split_extra_time(controller, cfg, 6, 777)
+    assert free["lost_seen"].sum() > 0
+    assert masked["lost_seen"].sum() == 0

@@ -65,17 +65,30 @@ def split_extra_time(controller, cfg, episodes: int, seed: int) -> dict[str, np.
         "switches": switched.sum(0),
         "straight": straight, "path": path, "arrival": arrival, "slow_steps": slow_steps,
         "nearest": nearest,
-        **lost_races(sel, switched, np.stack(pos_log), env.targets, env.claimed_by),
+        **lost_races(sel, switched, np.stack(pos_log), env.targets, env.claimed_by,
+                     (cfg.detection_range, cfg.comm_range)),
     }
 
 
 def lost_races(sel: np.ndarray, switched: np.ndarray, pos: np.ndarray, targets: np.ndarray,
-               claimed_by: np.ndarray) -> dict[str, np.ndarray]:
+               claimed_by: np.ndarray, ranges: tuple[float, float] = (1.0, 1.5),
+               ) -> dict[str, np.ndarray]:
     """Per robot (B, N): `left_lost`, its switches away from a target that another robot
     then claimed, and `left_lost_nearer`, those where that robot was nearer the target than
     it at the switch (sel, pos: (steps, B, N) selections and positions at each decision;
     switched (steps - 1, B, N): a switch between decision t and t + 1; claimed_by (B, T) the
-    episode's claims)."""
+    episode's claims).
+
+    And what the robot could have known when it set out for that target (the first decision
+    of the run of equal selections that the switch ended): `lost_seen`, the winner had
+    announced it (its previous command) from within the detection range (ranges[0]) and was
+    nearer it: the choice was made against what the robot saw; `lost_heard`, the same from
+    beyond the detection range but within the radio range (ranges[1]): what intents heard
+    over the radio would have told it."""
+    steps = np.arange(sel.shape[0])[:, None, None]
+    change = np.ones(sel.shape, dtype=bool)
+    change[1:] = sel[1:] != sel[:-1]
+    run_start = np.maximum.accumulate(np.where(change, steps, 0), axis=0)
     t, b, i = np.nonzero(switched)
     left = sel[t, b, i]
     winner = claimed_by[b, left]
@@ -84,11 +97,19 @@ def lost_races(sel: np.ndarray, switched: np.ndarray, pos: np.ndarray, targets: 
     goal = targets[b, left]
     nearer = (np.linalg.norm(pos[t + 1, b, winner] - goal, axis=-1)
               < np.linalg.norm(pos[t + 1, b, i] - goal, axis=-1))
-    left_lost = np.zeros(sel.shape[1:], dtype=np.int64)
-    left_lost_nearer = np.zeros(sel.shape[1:], dtype=np.int64)
-    np.add.at(left_lost, (b, i), 1)
-    np.add.at(left_lost_nearer, (b[nearer], i[nearer]), 1)
-    return {"left_lost": left_lost, "left_lost_nearer": left_lost_nearer}
+    s0 = run_start[t, b, i]
+    announced = (s0 > 0) & (sel[np.maximum(s0 - 1, 0), b, winner] == left)
+    apart = np.linalg.norm(pos[s0, b, winner] - pos[s0, b, i], axis=-1)
+    known = announced & (np.linalg.norm(pos[s0, b, winner] - goal, axis=-1)
+                         < np.linalg.norm(pos[s0, b, i] - goal, axis=-1))
+    seen = known & (apart <= ranges[0])
+    heard = known & (apart > ranges[0]) & (apart <= ranges[1])
+    counts = {}
+    for name, where in (("left_lost", slice(None)), ("left_lost_nearer", nearer),
+                        ("lost_seen", seen), ("lost_heard", heard)):
+        counts[name] = np.zeros(sel.shape[1:], dtype=np.int64)
+        np.add.at(counts[name], (b[where], i[where]), 1)
+    return counts
 
 
 def main() -> int:
@@ -128,18 +149,31 @@ def team_lines(split: dict[str, np.ndarray]) -> list[str]:
     late = order[:, -max(1, arrival.shape[1] // 4):]
     straight = np.take_along_axis(split["straight"][ok], late, axis=1)
     nearest = np.take_along_axis(split["nearest"][ok], late, axis=1)
+    last_robot = order[:, -1:]
+
+    def of_last(key: str) -> float:
+        return float(np.take_along_axis(split[key][ok], last_robot, axis=1).mean())
+
     switches = split["switches"][ok].sum()
     lost = split["left_lost"][ok].sum()
     nearer = split["left_lost_nearer"][ok].sum()
+    seen, heard = split["lost_seen"][ok].sum(), split["lost_heard"][ok].sum()
     return [
         f"  target switches: {switches}, of them {lost} away from a target another robot then "
         f"claimed ({lost / max(switches, 1):.0%}); in {nearer} of those "
         f"({nearer / max(lost, 1):.0%}) that robot was nearer the target at the switch",
+        f"  when it set out for the target it lost, the winner, nearer, had announced it from "
+        f"within the detection range in {seen} ({seen / max(lost, 1):.0%}), from within the "
+        f"radio range only in {heard} ({heard / max(lost, 1):.0%})",
         f"  team: last arrival {last.mean():.2f} s mean (percentiles 50/90: "
         f"{np.percentile(last, (50, 90)).round(2)}); mean arrival by rank, first to last: "
         f"{' '.join(f'{a:.1f}' for a in by_rank)} s",
         f"  the last {late.shape[1]} of each episode: target claimed {straight.mean():.2f} m "
         f"from the start, nearest target at the start {nearest.mean():.2f} m",
+        f"  the last robot of each episode: extra time {of_last('extra'):.2f} s = below v_pref "
+        f"{of_last('slow'):.2f} s + longer path {of_last('detour'):.2f} s; driven heading "
+        f"elsewhere {of_last('elsewhere'):.2f} m; {of_last('switches'):.2f} target switches; "
+        f"{of_last('slow_steps'):.1f} steps below 0.5 v_pref",
     ]
 
 
