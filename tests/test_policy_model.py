@@ -134,7 +134,9 @@ def test_decentralised_equals_batched(kw):
             singles = _decentralised(model, tobs, b, n, batched.raw, batched.target)
             for i, s in enumerate(singles):
                 torch.testing.assert_close(s.value, batched.value[b, i], atol=1e-5, rtol=1e-5)
-                torch.testing.assert_close(s.log_prob, batched.log_prob[b, i], atol=1e-4, rtol=1e-5)
+                # rtol 1e-4: a random model's log-probs reach ~840 (tanh's correction at a
+                # large pre-squash action), where float32 rounding differs by CPU
+                torch.testing.assert_close(s.log_prob, batched.log_prob[b, i], atol=1e-4, rtol=1e-4)
                 torch.testing.assert_close(s.entropy, batched.entropy[b, i], atol=1e-5, rtol=1e-5)
             mean = batched_forward(model, tobs, deterministic=True)
             for i in range(n):

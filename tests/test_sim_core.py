@@ -306,7 +306,10 @@ EPISODE_FIELDS = ("robot_start", "robot_theta", "targets", "obstacle_start", "ob
 def test_episodes_are_the_ones_every_result_was_measured_on():
     """Episode k of seed S must never change: every table in docs/results.md and every
     policy card was measured on these draws.  The digest is of sample_episode's output as it
-    was before the draws were vectorised (2026-12-18, at e069d57), for every layout."""
+    was before the draws were vectorised (2026-12-18, at e069d57), for every layout, rounded
+    to 1e-6 (+ 0.0: no -0.0).  Not the raw float bytes: those differ between CPUs in the last
+    bits (e069d57 itself hashed to d20b695c... on an AMD EPYC, 64feb847... on an Intel Xeon,
+    whose draws agree to 0 difference with today's code on the same machine)."""
     import hashlib
 
     digest = hashlib.sha256()
@@ -317,7 +320,7 @@ def test_episodes_are_the_ones_every_result_was_measured_on():
             for k in range(40):
                 spec = sample_episode(cfg, seed, k)
                 for field in EPISODE_FIELDS:
-                    digest.update(np.ascontiguousarray(getattr(spec, field),
-                                                       dtype=np.float64).tobytes())
+                    values = np.asarray(getattr(spec, field), dtype=np.float64)
+                    digest.update(np.ascontiguousarray(np.round(values, 6) + 0.0).tobytes())
     assert digest.hexdigest() == (
-        "d20b695c8ee9f0f509e5452263c6fe6c7c4d45f63e0e1f5689f777c38997790a")
+        "90694f07330cd83cd91de696a934e60d7ab3fc7cde230592209c2767e42ef94e")
