@@ -96,6 +96,7 @@ def build_local_observation(
     detection_range: float,
     comm_range: float,
     robot_intent: np.ndarray | None = None,
+    rival_range: float | None = None,
 ) -> LocalObservation:
     """Build every robot's LocalObservation from world-frame arrays (pure numpy, batched).
 
@@ -112,6 +113,8 @@ def build_local_observation(
       comm_range: robots at centre distance <= this are communication neighbours [m].
       robot_intent (B, N) int: the target index each robot heads for, -1 if none (None: no
         robot has an intent).  Only active robots' intents are used.
+      rival_range: the rival columns come from robots within this range [m] (None: those
+        observed, within detection_range; a wider one is tools/policy_whatif.py's what-if).
 
     Only what a robot can see enters its row, so the robot node can call this on one robot's
     `hrmr_msgs/Observation` (B = 1, N = the robot plus the robots it detected).
@@ -214,7 +217,10 @@ def build_local_observation(
     # rivals: observed robots j (seen by i) heading for target t, and their distance to it
     heads_for = has_intent[:, :, None] & (intent[:, :, None] == np.arange(T)[None, None, :])
     d_jt = np.linalg.norm(pos[:, :, None, :] - targets[:, None, :, :], axis=-1)  # (B, j, T)
-    rival_d = np.where(seen[..., None] & heads_for[:, None, :, :], d_jt[:, None, :, :], np.inf)
+    announcers = seen if rival_range is None else (
+        not_self & visible[:, None, :] & (dist <= rival_range))
+    rival_d = np.where(announcers[..., None] & heads_for[:, None, :, :], d_jt[:, None, :, :],
+                       np.inf)
     rival_dist = rival_d.min(axis=2, initial=np.inf)  # (B, i, T)
     rival = np.isfinite(rival_dist)
     tfeats = np.stack(

@@ -7,9 +7,10 @@ drove faster?
 The policy runs unchanged apart from what the options change, and the tool prints the
 episodes' outcome and `tools/extra_time.py`'s team figures (makespan, target switches, lost
 races):
-- `--rival-range R`: the target rows' rival columns (`sim_node.observation`) come from every
-  robot within R announcing its target, not only from those within the detection range (e.g.
-  R = the 1.5 m radio range: intents heard over the radio).  The robot rows stay as seen.
+- `--rival-range R`: the target rows' rival columns come from every robot within R
+  announcing its target (`build_local_observation`'s `rival_range`), not only from those
+  within the detection range (e.g. R = the 1.5 m radio range: intents heard over the
+  radio).  The robot rows stay as seen.
 - `--mask-contested`: a target for which a known rival is nearer than the robot is left out
   of the robot's choice, as claimed targets are (unless every target is).
 - `--speed-headroom H`: the speed command scaled by H, capped at v_pref (the model option of
@@ -17,7 +18,7 @@ races):
 
 Only in the batched core (no ROS run), on the policy as trained: a gain here is what training
 with the change could start from; no gain says the policy is not held back by it.  The first
-two monkeypatch the observation builder and the target mask of this process only.
+two swap the observation builder and the target mask of this process only.
 """
 
 from __future__ import annotations
@@ -37,34 +38,10 @@ RIVAL, RIVAL_DISTANCE, DISTANCE = 4, 5, 2  # target columns (sim_node/observatio
 
 
 def widen_rivals(rival_range: float):
-    """build_local_observation with the rival columns recomputed from robots within range."""
+    """build_local_observation with the rival columns from robots within rival_range."""
 
-    def build(robot_states, robot_arrived, robot_active, obstacle_states, obstacle_present,
-              targets, target_claimed, v_pref, t_fraction, detection_range, comm_range,
-              robot_intent=None):
-        obs = build_local_observation(
-            robot_states, robot_arrived, robot_active, obstacle_states, obstacle_present,
-            targets, target_claimed, v_pref, t_fraction, detection_range, comm_range,
-            robot_intent)
-        if robot_intent is None:
-            return obs
-        pos = np.asarray(robot_states, dtype=np.float64)[..., 0:2]
-        n = pos.shape[1]
-        active = np.asarray(robot_active, dtype=bool)
-        visible = active | np.asarray(robot_arrived, dtype=bool)
-        apart = np.linalg.norm(pos[:, None] - pos[:, :, None], axis=-1)  # (B, i, j)
-        known = ~np.eye(n, dtype=bool)[None] & visible[:, None, :] & (apart <= rival_range)
-        targets = np.asarray(targets, dtype=np.float64)
-        intent = np.asarray(robot_intent, dtype=np.int64)
-        heads_for = ((active & (intent >= 0))[:, :, None]
-                     & (intent[:, :, None] == np.arange(targets.shape[1])[None, None]))
-        to_target = np.linalg.norm(pos[:, :, None] - targets[:, None], axis=-1)  # (B, j, T)
-        rival_d = np.where(known[..., None] & heads_for[:, None], to_target[:, None], np.inf)
-        rival_d = rival_d.min(axis=2, initial=np.inf)  # (B, i, T)
-        rival = np.isfinite(rival_d)
-        obs.targets[..., RIVAL] = rival
-        obs.targets[..., RIVAL_DISTANCE] = np.where(rival, rival_d, 0.0)
-        return obs
+    def build(*args, **kwargs):
+        return build_local_observation(*args, **kwargs, rival_range=rival_range)
 
     return build
 
