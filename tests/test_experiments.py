@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from hrmr_nodes.experiments import report, runner, specs
 
@@ -184,3 +185,32 @@ def test_each_hrmr_row_is_compared_with_orca_and_the_paper():
                for line in lines)
     assert (f"- {r5} vs our {orca} (success): ahead at no column; behind at 12, 15, 18, "
             "20.") in lines
+
+
+def test_cells_spread_over_processes_give_the_in_process_metrics(tmp_path, monkeypatch):
+    """`hrmr experiments --workers`: which process evaluates a cell changes nothing but its
+    wall time, and a missing checkpoint is reported without starting a process for it."""
+    monkeypatch.setitem(runner.METHODS, "gone", specs.Method("gone", "Gone", "gone.pt", "-"))
+    small = {"scenario": "square_crossing", "max_steps": 40}
+    cells = [("orca", dict(small, num_robots=2, num_obstacles=1)),
+             ("hrmr", dict(small, num_robots=2, num_obstacles=1)),
+             ("gone", dict(small, num_robots=2, num_obstacles=1)),
+             ("hrmr", dict(small, num_robots=3, num_obstacles=2))]
+
+    def metrics(workers: int) -> dict:
+        out = {}
+        for index, cell in runner.evaluate_cells(cells, 2, 777, fresh=True, workers=workers):
+            out[index] = str(cell) if isinstance(cell, runner.MissingCheckpointError) else {
+                k: v for k, v in cell.items() if k != "wall_s"}
+        return out
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the workers run: a thread count changes the last bits
+    try:
+        alone, spread = metrics(1), metrics(2)
+    finally:
+        torch.set_num_threads(threads)
+    assert sorted(spread) == [0, 1, 2, 3]
+    assert spread == alone
+    assert "gone.pt is not there" in spread[2]
+    assert spread[1] != spread[3]  # the cells are not one result copied

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -47,7 +48,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "as it is",
     )
     parser.add_argument("--fresh", action="store_true", help="ignore cached evaluations")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    parser.add_argument(
+        "--workers", type=int, default=None,
+        help="processes that evaluate a table's cells side by side (default: one per core "
+        f"this process may use, here {_cores()}); the results do not depend on it",
+    )
     parser.set_defaults(handler=run)
 
 
@@ -68,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes is not None and args.episodes < 1:
         raise CommandError("--episodes must be >= 1")
     args.methods = _methods(args.methods, names, METHODS)
+    if args.workers is None:
+        args.workers = _cores()
+    if args.workers < 1:
+        raise CommandError("--workers must be >= 1")
     import torch
 
     torch.set_num_threads(max(1, args.threads))
@@ -81,6 +91,11 @@ def run(args: argparse.Namespace) -> int:
             _trajectories(name, to_docs=args.episodes is None)
         print(f"{name}: done in {time.perf_counter() - start:.0f} s", flush=True)
     return 0
+
+
+def _cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
 
 
 def _methods(text: str | None, names: list[str], known: dict) -> list[str] | None:
@@ -106,7 +121,7 @@ def _table(name: str, args: argparse.Namespace) -> None:
     from hrmr_nodes.experiments import report
     from hrmr_nodes.experiments.runner import (
         MissingCheckpointError,
-        evaluate_cell,
+        evaluate_cells,
         file_sha256,
         resolved_scenario,
         seed_cache_from_committed,
@@ -129,23 +144,28 @@ def _table(name: str, args: argparse.Namespace) -> None:
             print(f"{name}: {seeded} cells still as committed in {committed.name}, not re-run")
     results, missing, checkpoints = {}, {}, {}
     cells = [(k, i) for k in table.methods for i in range(len(table.columns))]
-    bar = tqdm(cells, desc=name, unit="cell")
-    for key, i in bar:
+    done: dict[tuple[str, int], dict] = {}
+    bar = tqdm(total=len(cells), desc=name, unit="cell")
+    for index, metrics in evaluate_cells(
+            [(k, table.columns[i].scenario) for k, i in cells], episodes, EVAL_SEED,
+            fresh=args.fresh, workers=args.workers, threads=args.threads):
+        key, i = cells[index]
+        bar.update()
+        bar.set_postfix_str(f"{key} {table.columns[i].header}")
+        if isinstance(metrics, MissingCheckpointError):
+            if key not in missing:
+                bar.write(f"{name}: skipping {METHODS[key].label}: {metrics}")
+            missing[key] = str(metrics)
+        else:
+            done[key, i] = metrics
+    bar.close()
+    for key, i in cells:  # the table's order, whatever order the cells finished in
         if key in missing:
             continue
+        results.setdefault(key, []).append(done[key, i])
         method = METHODS[key]
-        bar.set_postfix_str(f"{key} {table.columns[i].header}")
-        try:
-            metrics = evaluate_cell(key, table.columns[i].scenario, episodes, EVAL_SEED,
-                                    fresh=args.fresh)
-        except MissingCheckpointError as exc:
-            missing[key] = str(exc)
-            bar.write(f"{name}: skipping {method.label}: {exc}")
-            continue
-        results.setdefault(key, []).append(metrics)
         if method.path is not None:
             checkpoints[method.policy] = file_sha256(method.path)
-    bar.close()
     command, out = f"hrmr experiments {name}", None
     if not to_docs:
         command += f" --episodes {episodes}"

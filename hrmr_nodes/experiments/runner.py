@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from hrmr_nodes.experiments.specs import METHODS, REPO, Method
@@ -97,6 +98,61 @@ def seed_cache_from_committed(raw: dict) -> int:
                 write_json_atomic(cache, metrics)
                 seeded += 1
     return seeded
+
+
+def _worker_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(max(1, threads))
+
+
+def evaluate_cells(
+    cells: list[tuple[str, dict]], episodes: int, seed: int, *, fresh: bool = False,
+    workers: int = 1, threads: int = 1,
+) -> Iterator[tuple[int, dict | MissingCheckpointError]]:
+    """(index into `cells`, metrics or the missing checkpoint) for every (method key,
+    scenario) cell, in the order they finish.
+
+    Cells are independent and each one is seeded on its own, so a cell's metrics do not
+    depend on which process evaluated it: with `workers` > 1 the cells not yet cached are
+    spread over that many processes (spawned, `threads` torch threads each), which is what
+    keeps every core busy on a table of many small cells."""
+    todo: list[int] = []
+    for index, (key, scenario) in enumerate(cells):
+        try:  # a missing checkpoint is found here, before any process is started
+            cache = _cache_path(METHODS[key], scenario, episodes, seed)
+        except MissingCheckpointError as exc:
+            yield index, exc
+            continue
+        if cache.is_file() and not fresh:
+            yield index, json.loads(cache.read_text())
+        else:
+            todo.append(index)
+    if workers <= 1 or len(todo) <= 1:
+        for index in todo:
+            key, scenario = cells[index]
+            try:
+                yield index, evaluate_cell(key, scenario, episodes, seed, fresh=True)
+            except MissingCheckpointError as exc:
+                yield index, exc
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=min(workers, len(todo)),
+                             mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_worker_threads, initargs=(threads,)) as pool:
+        futures = {pool.submit(evaluate_cell, cells[i][0], cells[i][1], episodes, seed,
+                               fresh=True): i for i in todo}
+        try:
+            for future in as_completed(futures):
+                try:
+                    yield futures[future], future.result()
+                except MissingCheckpointError as exc:
+                    yield futures[future], exc
+        finally:
+            for future in futures:
+                future.cancel()
 
 
 def evaluate_cell(
