@@ -8,6 +8,7 @@ always ends an evaluation episode.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -68,15 +69,25 @@ def evaluate(
     batch_size: int = 64,
     record_trajectories: int = 0,
     progress: bool = False,
+    workers: int = 1,
+    make_controller: Callable[[], Controller] | None = None,
 ) -> EvalResult:
     """Run episodes 0..episodes-1 of `seed` in batches and score them.
 
     record_trajectories: the first this many episodes also keep their trajectories
     (`trajectory` key: what `sim_node.plotting` draws).
+    workers: with more than 1, the batches are stepped in that many spawned processes, each
+    driving its own controller from `make_controller` (a picklable callable). The batches
+    are the ones one process would step, so the records are the same; only the wall time
+    changes.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if workers > 1 and make_controller is None:
+        raise ValueError("workers > 1 needs make_controller, to build each process's controller")
     config = config.replace(collision_ends_episode=True)
+    batches = [np.arange(first, min(first + batch_size, episodes), dtype=np.int64)
+               for first in range(0, episodes, batch_size)]
     records: list[dict] = []
     near_steps = slow_steps = 0
     bar = None
@@ -84,32 +95,19 @@ def evaluate(
         from tqdm import tqdm
 
         bar = tqdm(total=episodes, unit="ep", leave=False)
-    for first in range(0, episodes, batch_size):
-        ids = np.arange(first, min(first + batch_size, episodes), dtype=np.int64)
-        env = BatchedNavEnv(config, len(ids), seed, auto_reset=False)
-        obs = env.reset(seed, episode_ids=ids)
-        controller.reset(env)
-        keep = ids < record_trajectories
-        frames = [env.world_state()] if keep.any() else []
-        batch_records: list[dict] = []
-        while env.running.any():
-            speed, turn, target = controller.act(env, obs)
-            near, slow = _slow_near_obstacle(env, speed)
-            near_steps += near
-            slow_steps += slow
-            result = env.step(speed, turn, target)
-            obs = result.obs
-            batch_records.extend(result.records())
-            if frames:
-                frames.append(env.world_state())
-            if bar is not None:
-                bar.update(int(result.episode_done.sum()))
-        for rec in batch_records:
-            rec["seed"] = int(seed)
-            b = int(np.flatnonzero(ids == rec["episode_id"])[0])
-            if keep[b]:
-                rec["trajectory"] = trajectory_record(env, frames, b, rec["steps"])
+    in_processes = workers > 1 and len(batches) > 1
+    if in_processes:
+        done = _batches_in_processes(make_controller, config, seed, batches,
+                                     record_trajectories, min(workers, len(batches)))
+    else:
+        done = (_run_batch(controller, config, seed, ids, record_trajectories, bar)
+                for ids in batches)
+    for batch_records, near, slow in done:
         records.extend(batch_records)
+        near_steps += near
+        slow_steps += slow
+        if bar is not None and in_processes:
+            bar.update(len(batch_records))
     if bar is not None:
         bar.close()
     records.sort(key=lambda r: r["episode_id"])
@@ -124,6 +122,73 @@ def evaluate(
         slow_near_obstacle_share=slow_steps / near_steps if near_steps else None,
     )
     return EvalResult(metrics=metrics, records=records)
+
+
+def _run_batch(
+    controller: Controller, config: ScenarioConfig, seed: int, ids: np.ndarray,
+    record_trajectories: int, bar=None,
+) -> tuple[list[dict], int, int]:
+    """(records, robot-steps near an obstacle, of those slow) of the episodes `ids`."""
+    env = BatchedNavEnv(config, len(ids), seed, auto_reset=False)
+    obs = env.reset(seed, episode_ids=ids)
+    controller.reset(env)
+    keep = ids < record_trajectories
+    frames = [env.world_state()] if keep.any() else []
+    batch_records: list[dict] = []
+    near_steps = slow_steps = 0
+    while env.running.any():
+        speed, turn, target = controller.act(env, obs)
+        near, slow = _slow_near_obstacle(env, speed)
+        near_steps += near
+        slow_steps += slow
+        result = env.step(speed, turn, target)
+        obs = result.obs
+        batch_records.extend(result.records())
+        if frames:
+            frames.append(env.world_state())
+        if bar is not None:
+            bar.update(int(result.episode_done.sum()))
+    for rec in batch_records:
+        rec["seed"] = int(seed)
+        b = int(np.flatnonzero(ids == rec["episode_id"])[0])
+        if keep[b]:
+            rec["trajectory"] = trajectory_record(env, frames, b, rec["steps"])
+    return batch_records, near_steps, slow_steps
+
+
+_WORKER_CONTROLLER: Controller | None = None
+
+
+def _start_worker(make_controller: Callable[[], Controller]) -> None:
+    global _WORKER_CONTROLLER
+    _WORKER_CONTROLLER = make_controller()
+
+
+def _worker_batch(config: ScenarioConfig, seed: int, ids: np.ndarray,
+                  record_trajectories: int) -> tuple[list[dict], int, int]:
+    assert _WORKER_CONTROLLER is not None, "worker started without its controller"
+    return _run_batch(_WORKER_CONTROLLER, config, seed, ids, record_trajectories)
+
+
+def _batches_in_processes(
+    make_controller: Callable[[], Controller], config: ScenarioConfig, seed: int,
+    batches: list[np.ndarray], record_trajectories: int, workers: int,
+) -> Iterator[tuple[list[dict], int, int]]:
+    """The batches' results in the order they finish (`evaluate` sorts the records)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers,
+                             mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_start_worker, initargs=(make_controller,)) as pool:
+        futures = [pool.submit(_worker_batch, config, seed, ids, record_trajectories)
+                   for ids in batches]
+        try:
+            for future in as_completed(futures):
+                yield future.result()
+        finally:
+            for future in futures:
+                future.cancel()
 
 
 NEAR_OBSTACLE = 0.3

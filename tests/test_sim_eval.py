@@ -27,6 +27,36 @@ def test_orca_evaluation_is_sane_and_batch_independent():
         assert ra["episode_reward"] == pytest.approx(rb["episode_reward"])
 
 
+def test_batches_in_processes_give_the_records_of_one_process():
+    """`hrmr eval --workers`: the same batches, stepped by spawned processes each with its
+    own copy of the checkpoint, give the same records (trajectories included)."""
+    import functools
+
+    import torch
+
+    from hrmr_nodes.commands.eval import load_controller, worker_controller
+
+    policy = "policies/checkpoints/hrmr-navi-r3.pt"
+    cfg = ScenarioConfig.from_dict({"num_robots": 3, "num_obstacles": 3})
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        alone = evaluate(load_controller(policy, True), cfg, episodes=7, seed=3, batch_size=3,
+                         record_trajectories=4)
+        spread = evaluate(load_controller(policy, True), cfg, episodes=7, seed=3,
+                          batch_size=3, record_trajectories=4, workers=2,
+                          make_controller=functools.partial(worker_controller, policy, True,
+                                                            "optimal", 1))
+    finally:
+        torch.set_num_threads(threads)
+    assert spread.metrics == alone.metrics
+    assert [r["episode_id"] for r in spread.records] == list(range(7))
+    assert json.dumps(spread.records) == json.dumps(alone.records)
+    assert sum("trajectory" in r for r in spread.records) == 4
+    with pytest.raises(ValueError, match="make_controller"):
+        evaluate(OrcaController(), cfg, episodes=4, seed=0, batch_size=2, workers=2)
+
+
 def test_velocity_to_unicycle_respects_the_bounds():
     speed, turn = velocity_to_unicycle(np.array([[[0.0, 0.2], [-0.1, 0.0]]]),
                                        np.array([[0.0, 0.0]]), np.pi / 3, 0.2)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import time
 from pathlib import Path
@@ -48,6 +49,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="torch threads (1: the model's small batched ops gain nothing from more, and "
         "spinning threads cost ~100x when another process uses the cores)",
     )
+    parser.add_argument(
+        "--workers", type=int, default=1,
+        help="processes stepping the batches side by side (e.g. one per core, with --threads "
+        "1); the episodes and their records are those of one process (default: %(default)s)",
+    )
     add_scenario_arguments(parser)
     renamed_flag(parser, "--params", "--scenario-file")
     parser.set_defaults(handler=run)
@@ -71,6 +77,15 @@ def load_controller(policy: str, deterministic: bool, orca_assignment: str = "op
         raise CommandError(f"--policy {policy}: cannot load the checkpoint ({err})") from err
 
 
+def worker_controller(policy: str, deterministic: bool, orca_assignment: str, threads: int):
+    """The controller of one `--workers` process, with the parent's torch threads (a thread
+    count changes the last bits of a policy's actions)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    return load_controller(policy, deterministic, orca_assignment)
+
+
 def run(args: argparse.Namespace) -> int:
     from sim_node.config import ConfigError, scenario_from_args
     from sim_node.evaluate import evaluate, format_table
@@ -85,6 +100,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(err)) from err
     if args.threads < 1:
         raise CommandError("--threads must be >= 1")
+    if args.workers < 1:
+        raise CommandError("--workers must be >= 1")
     import torch
 
     torch.set_num_threads(args.threads)
@@ -95,7 +112,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         result = evaluate(
             controller, config, args.episodes, args.seed, batch_size=args.batch_size,
-            record_trajectories=n_plot, progress=not args.no_progress,
+            record_trajectories=n_plot, progress=not args.no_progress, workers=args.workers,
+            make_controller=functools.partial(
+                worker_controller, args.policy, not args.stochastic, args.orca_assignment,
+                args.threads),
         )
     except ConfigError as err:
         raise CommandError(str(err)) from err
