@@ -175,12 +175,11 @@ def _batches_in_processes(
     batches: list[np.ndarray], record_trajectories: int, workers: int,
 ) -> Iterator[tuple[list[dict], int, int]]:
     """The batches' results in the order they finish (`evaluate` sorts the records)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
-    with ProcessPoolExecutor(max_workers=workers,
-                             mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_start_worker, initargs=(make_controller,)) as pool:
+    from sim_node.worker_pool import spawn_pool
+
+    with spawn_pool(workers, _start_worker, (make_controller,)) as pool:
         futures = [pool.submit(_worker_batch, config, seed, ids, record_trajectories)
                    for ids in batches]
         try:

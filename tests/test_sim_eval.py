@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -420,3 +425,46 @@ def test_policy_whatif_rivals_and_contested_mask(monkeypatch):
     masked = split_extra_time(controller, cfg, 6, 777)
     assert free["lost_seen"].sum() > 0
     assert masked["lost_seen"].sum() == 0
+
+
+def _children(pid: int) -> list[int]:
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = Path(f"/proc/{entry}/stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                found.append(int(entry))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_eval_workers_end_with_a_killed_parent():
+    """A killed `hrmr eval --workers 2` leaves no process stepping episodes on its own."""
+    parent = subprocess.Popen(
+        [sys.executable, "-m", "hrmr_nodes.cli", "eval", "--policy", "orca", "--robots", "12",
+         "--scenario", "scalability", "--episodes", "4000", "--batch-size", "200",
+         "--workers", "2", "--no-progress"], stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers := _children(parent.pid)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert len(workers) >= 2, "the workers never started"
+        time.sleep(2)  # the workers are stepping their first batches
+    finally:
+        parent.kill()
+        parent.wait(timeout=30)
+    deadline = time.monotonic() + 20
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(_alive(w) for w in workers), "a worker outlived its parent"

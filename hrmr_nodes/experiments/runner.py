@@ -136,12 +136,11 @@ def evaluate_cells(
             except MissingCheckpointError as exc:
                 yield index, exc
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
 
-    with ProcessPoolExecutor(max_workers=min(workers, len(todo)),
-                             mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_worker_threads, initargs=(threads,)) as pool:
+    from sim_node.worker_pool import spawn_pool
+
+    with spawn_pool(min(workers, len(todo)), _worker_threads, (threads,)) as pool:
         futures = {pool.submit(evaluate_cell, cells[i][0], cells[i][1], episodes, seed,
                                fresh=True): i for i in todo}
         try:
