@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 import time
@@ -17,6 +16,7 @@ from hrmr_nodes.cli import main
 from sim_node import ScenarioConfig, make_parallel_env
 from sim_node.evaluate import evaluate
 from sim_node.orca_baseline import OrcaController, velocity_to_unicycle
+from tests.test_ros_robustness import _descendants
 
 
 def test_orca_evaluation_is_sane_and_batch_independent():
@@ -427,19 +427,6 @@ def test_policy_whatif_rivals_and_contested_mask(monkeypatch):
     assert masked["lost_seen"].sum() == 0
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                stat = Path(f"/proc/{entry}/stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                found.append(int(entry))
-    return found
-
-
 def _alive(pid: int) -> bool:
     try:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
@@ -457,7 +444,7 @@ def test_eval_workers_end_with_a_killed_parent():
         stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60
-        while len(workers := _children(parent.pid)) < 2 and time.monotonic() < deadline:
+        while len(workers := _descendants(parent.pid)) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
         assert len(workers) >= 2, "the workers never started"
         time.sleep(2)  # the workers are stepping their first batches
