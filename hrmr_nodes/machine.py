@@ -35,6 +35,14 @@ def machine_info() -> dict:
     }
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (a `taskset` or cgroup CPU list counts, not the
+    machine's total): how many single-threaded workers keep it busy without oversubscribing."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def machine_line() -> str:
     info = machine_info()
     return (

@@ -187,7 +187,7 @@ def test_each_hrmr_row_is_compared_with_orca_and_the_paper():
             "20.") in lines
 
 
-def test_cells_spread_over_processes_give_the_in_process_metrics(tmp_path, monkeypatch):
+def test_cells_spread_over_processes_give_the_in_process_metrics(monkeypatch):
     """`hrmr experiments --workers`: which process evaluates a cell changes nothing but its
     wall time, and a missing checkpoint is reported without starting a process for it."""
     monkeypatch.setitem(runner.METHODS, "gone", specs.Method("gone", "Gone", "gone.pt", "-"))

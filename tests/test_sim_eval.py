@@ -434,7 +434,6 @@ def _alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
 def test_eval_workers_end_with_a_killed_parent():
     """A killed `hrmr eval --workers 2` leaves no process stepping episodes on its own."""
     parent = subprocess.Popen(

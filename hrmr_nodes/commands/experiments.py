@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
 from hrmr_nodes.commands import CommandError
+from hrmr_nodes.machine import usable_cores
 
 _HELP = """experiments (each names its checkpoints, seeds and command in its section):
   table2  Table II + Figs. 5-6: success/extra time, 1..5 robots, every method (500 episodes)
@@ -52,7 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--workers", type=int, default=None,
         help="processes that evaluate a table's cells side by side (default: one per core "
-        f"this process may use, here {_cores()}); the results do not depend on it",
+        f"this process may use, here {usable_cores()}); the results do not depend on it",
     )
     parser.set_defaults(handler=run)
 
@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--episodes must be >= 1")
     args.methods = _methods(args.methods, names, METHODS)
     if args.workers is None:
-        args.workers = _cores()
+        args.workers = usable_cores()
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
     import torch
@@ -91,11 +91,6 @@ def run(args: argparse.Namespace) -> int:
             _trajectories(name, to_docs=args.episodes is None)
         print(f"{name}: done in {time.perf_counter() - start:.0f} s", flush=True)
     return 0
-
-
-def _cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
 
 
 def _methods(text: str | None, names: list[str], known: dict) -> list[str] | None:
@@ -164,7 +159,7 @@ def _table(name: str, args: argparse.Namespace) -> None:
             continue
         results.setdefault(key, []).append(done[key, i])
         method = METHODS[key]
-        if method.path is not None:
+        if method.path is not None and method.policy not in checkpoints:
             checkpoints[method.policy] = file_sha256(method.path)
     command, out = f"hrmr experiments {name}", None
     if not to_docs:
