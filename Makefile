@@ -44,12 +44,14 @@ run: setup
 lint: setup
 	$(VENV)/bin/ruff check .
 
-# Every test, the slow end-to-end ones included.
+# Every test, the slow end-to-end ones included, spread over every core (pytest-xdist; the
+# slow ones start first, tests/conftest.py). PYTEST_WORKERS=0 runs them in this process.
+PYTEST_WORKERS ?= auto
 test: setup lint
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal
 
 test-fast: setup
-	$(VENV)/bin/python -m pytest -q -m "not slow"
+	$(VENV)/bin/python -m pytest -q -m "not slow" -n $(PYTEST_WORKERS) --dist worksteal
 
 bench: setup
 	$(VENV)/bin/hrmr bench msgs --json runs/bench_msgs.json

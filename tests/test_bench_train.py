@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 
+@pytest.mark.slow(minutes=2)
 def test_bench_train_reports_each_size(tmp_path: Path) -> None:
     out = tmp_path / "train.json"
     done = subprocess.run(

@@ -80,6 +80,7 @@ def _worker(rank: int, world: int, port: int, out: str) -> None:
                out)
 
 
+@pytest.mark.slow
 def test_two_workers_make_the_single_process_update(tmp_path: Path) -> None:
     """Each worker holds half the envs; summed gradients, advantage statistics, centred
     entropy and loss parts make the update of one process over all envs."""

@@ -129,6 +129,7 @@ def _hrmr(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow(minutes=1)
 def test_cli_quick_look_leaves_docs_alone():
     before = report.RESULTS_MD.read_text()
     out = _hrmr("table4", "--episodes", "2")
@@ -140,6 +141,7 @@ def test_cli_quick_look_leaves_docs_alone():
     assert all(m["episodes"] == 2 for m in raw["results"]["hrmr-r5"])
 
 
+@pytest.mark.slow
 def test_cli_some_methods_of_a_table_leave_docs_alone():
     before = report.RESULTS_MD.read_text()
     out = _hrmr("table6", "--methods", "orca,hrmr-scal-v4", "--episodes", "2")

@@ -2,9 +2,11 @@
 
 Each command is taken from the README (`tests.test_sim_eval._readme_commands`), shrunk by the
 rules below (fewer episodes, steps and repeats, shorter episodes; the flags and paths are the
-README's), and run in a scratch folder whose `policies/` is the repository's, in README
-order, so that what one example writes (a bag, a trained policy) is there for the next.
-A rule that no longer matches an example fails the test: a new README example needs one."""
+README's). The examples fall into chains (`CHAINS`): the commands of a chain run in README
+order in one scratch folder whose `policies/` is the repository's, so that what one example
+writes (a bag, a trained policy) is there for the next. Chains share nothing, so each is a
+test of its own and pytest-xdist runs them side by side. A size or chain rule that no longer
+matches an example fails: a new README example needs both."""
 
 from __future__ import annotations
 
@@ -41,14 +43,49 @@ SMALL: list[tuple[str, dict[str, str], list[str]]] = [
     ("hrmr bench env", {"--envs": "8"}, ["--steps", "2", "--no-vmas"]),
     ("hrmr bench train-ros", {}, ["--groups", "1", "--lags", "1", "--episodes", "1",
                                   "--robots", "2", "--obstacles", "0"]),
-    ("hrmr bench train", {}, ["--sizes", "2/1", "--num-envs", "2", "--steps-per-update", "8",
-                              "--latency-repeats", "5", "--compare-steps", "16"]),
     # one process mode: tests/test_bench_ros.py runs the other (processes, both auth modes)
     ("hrmr bench ros", {"--repeat": "1"}, ["--steps", "3", "--single-process"]),
     ("hrmr bench auth", {}, ["--repeats", "10"]),
     ("hrmr plot", {}, []),
     ("hrmr bag", {}, []),
 ]
+
+# (command prefix, chain); first matching prefix wins. What a chain's examples write and read:
+# training: the trained policy (evaluated, resumed, plotted); recording: the bags of
+# `make run` and of the first launch example (plotted, verified, recovered); multihost: the
+# keyring and the trainer the two groups feed.
+CHAINS: list[tuple[str, str]] = [
+    ("hrmr train", "training"),
+    ("hrmr plot --curves", "training"),
+    ("hrmr eval --policy runs/r3o3", "training"),
+    ("hrmr plot", "recording"),
+    ("hrmr bag", "recording"),
+    ("hrmr launch --robots 3 --policy", "recording"),
+    ("hrmr keyring", "multihost"),
+    ("hrmr launch --train --trainer-only", "multihost"),
+    ("hrmr launch --train --group", "multihost"),
+    # a "chain" that names a test: that test runs the example with its flags at small sizes,
+    # and running it here too would only repeat its minutes
+    ("hrmr launch --robots 3 --episodes 20 --foxglove",
+     "tests/test_foxglove.py::test_launch_serves_markers_and_odometry_in_sim_time"),
+    ("hrmr launch", "launch"),
+    ("hrmr eval", "evaluation"),
+    ("hrmr experiments", "evaluation"),
+    ("hrmr bench train-ros", "bench"),
+    ("hrmr bench train", "tests/test_bench_train.py::test_bench_train_reports_each_size"),
+    ("hrmr bench", "bench"),
+]
+# longest first (they start first under pytest-xdist)
+CHAIN_NAMES = ["launch", "bench", "evaluation", "multihost", "recording", "training"]
+
+WRITTEN = {
+    "recording": ["runs/five.mcap", "runs/episode0.png", "runs/latest_episode2.png",
+                  "runs/fixed.mcap"],
+    "training": ["runs/r3o3/policy.pt", "runs/r3o3/curve.png"],
+    "evaluation": ["runs/orca3.json"],
+    "bench": ["runs/bench_msgs.json"],
+}
+WRITTEN_FOLDERS = {"training": ["runs/tb", "runs/plots"]}
 
 
 def shrink(command: str) -> list[str]:
@@ -78,16 +115,33 @@ def shrink(command: str) -> list[str]:
     return out + extra
 
 
+def chain_of(command: str) -> str:
+    chain = next((name for prefix, name in CHAINS if command.startswith(prefix)), None)
+    if chain is None:
+        pytest.fail(f"no chain rule for the README example: {command}")
+    return chain
+
+
+def chain_commands(chain: str) -> list[str]:
+    """The chain's README examples in README order, the training example first: the
+    evaluation and plotting examples read what it writes."""
+    commands = [c for c in _readme_commands() if chain_of(c) == chain]
+    return sorted(commands, key=lambda c: not c.startswith("hrmr train --robots"))
+
+
 def _prepare(folder: Path) -> None:
-    """What the README assumes is there: the repository's policies, a ROS parameters file,
-    a recording `make run` would have made, and a bag whose recorder died."""
+    """What the README assumes is there: the repository's policies and a ROS parameters
+    file."""
     (folder / "policies").symlink_to(REPO / "policies")
     (folder / "my_params.yaml").write_text(
         "/**:\n  ros__parameters:\n    future_steps_kept: 3\n")
 
 
-@pytest.mark.slow
-def test_every_readme_example_runs_at_small_sizes(tmp_path, ros_domain):
+@pytest.mark.slow(minutes=4)
+@pytest.mark.parametrize("chain", CHAIN_NAMES)
+def test_every_readme_example_runs_at_small_sizes(chain, tmp_path, ros_domain):
+    commands = chain_commands(chain)
+    assert commands, f"no README example is in the chain {chain!r} any more"
     _prepare(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     hrmr = [sys.executable, "-m", "hrmr_nodes.cli"]
@@ -105,15 +159,11 @@ def test_every_readme_example_runs_at_small_sizes(tmp_path, ros_domain):
                  "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     trainer: list[subprocess.Popen] = []
 
-    # what `make run` leaves (the plot and bag examples read it)
-    run(["launch", "--robots", "2", "--episodes", "3", "--record", "runs/latest",
-         *SHORT_EPISODES, "--no-progress"])
-    commands = _readme_commands()
-    # the training example first: the evaluation and plotting examples read what it writes
-    order = sorted(commands, key=lambda c: not c.startswith("hrmr train --robots"))
-    ran = []
+    if chain == "recording":  # what `make run` leaves (the plot and bag examples read it)
+        run(["launch", "--robots", "2", "--episodes", "3", "--record", "runs/latest",
+             *SHORT_EPISODES, "--no-progress"])
     durations: list[tuple[float, str]] = []
-    for command in order:
+    for command in commands:
         began = time.monotonic()
         argv = shrink(command)[1:]
         if argv[:2] == ["bag", "recover"]:  # a recording cut short, as a killed recorder leaves
@@ -138,19 +188,28 @@ def test_every_readme_example_runs_at_small_sizes(tmp_path, ros_domain):
             out, _ = trainer[0].communicate(timeout=120)
             assert trainer[0].returncode == 0, out[-3000:]
             assert "(adds up)" in out, out[-3000:]
-        ran.append(command)
         durations.append((time.monotonic() - began, command))
-    for seconds, command in sorted(durations, reverse=True)[:8]:
+    for seconds, command in sorted(durations, reverse=True)[:5]:
         print(f"{seconds:6.1f} s  {command}")  # the slowest, shown with -s (or on failure)
-    assert sorted(ran) == sorted(commands)
-    for written in ("runs/five.mcap", "runs/episode0.png", "runs/latest_episode2.png",
-                    "runs/fixed.mcap", "runs/orca3.json", "runs/r3o3/policy.pt",
-                    "runs/r3o3/curve.png", "runs/bench_msgs.json"):
+    for written in WRITTEN.get(chain, []):
         assert (tmp_path / written).is_file(), written
-    assert any((tmp_path / "runs" / "tb").iterdir())  # TensorBoard event files
-    assert any((tmp_path / "runs" / "plots").iterdir())
+    for folder in WRITTEN_FOLDERS.get(chain, []):
+        assert any((tmp_path / folder).iterdir()), folder
 
 
-def test_every_readme_example_has_a_size_rule():
+def test_every_readme_example_has_a_size_rule_and_a_chain():
     for command in _readme_commands():
-        assert shrink(command)[0] == "hrmr"
+        chain = chain_of(command)
+        if "::" in chain:  # run by that test: it must exist and run the example's flags
+            path, name = chain.split("::")
+            source = (REPO / path).read_text()
+            words = shlex.split(command)[1:]
+            flags = [i for i, w in enumerate(words) if w.startswith("--")]
+            subcommand = words[:flags[0]] if flags else words
+            assert f"def {name}(" in source, (command, chain)
+            assert ", ".join(f'"{w}"' for w in subcommand) in source, (command, chain)
+            assert all(f'"{flag}"' in source for flag in words if flag.startswith("--")), (
+                command, chain)
+        else:
+            assert chain in CHAIN_NAMES, command
+            assert shrink(command)[0] == "hrmr"
