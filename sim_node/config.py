@@ -93,6 +93,11 @@ class RewardConfig:
     """d_disc: surface gap to the nearest robot/obstacle below which discomfort applies [m]"""
     discomfort_coef: float = 0.5
     """eta in eta * (gap - d_disc) [1/m]"""
+    discomfort_horizon: float = 0.0
+    """[s]; above 0 the gap of the discomfort term is the smallest one within this horizon,
+    every robot and obstacle moving on at this step's velocity (0: the gap now). The gap now
+    says "too close" a step or two before a head-on hit, too late to turn away; the gap
+    ahead says it while there is still room."""
     progress: str = "team"
     """`team`: beta times the decrease of the team-mean goal distance (Eq. 11 as printed, a
     robot's own progress is worth beta / N); `own`: of the robot's own goal distance"""
@@ -326,6 +331,10 @@ class ScenarioConfig:
             raise ConfigError(
                 f"reward.discomfort_dist must be >= 0, got {self.reward.discomfort_dist}"
             )
+        if not (self.reward.discomfort_horizon >= 0
+                and math.isfinite(self.reward.discomfort_horizon)):
+            raise ConfigError(f"reward.discomfort_horizon must be a number >= 0 [s], got "
+                              f"{self.reward.discomfort_horizon!r}")
         # Random sequential placement saturates near 55 % coverage of discs of diameter
         # min_separation; ask for at most 35 % so that rejection sampling stays quick.
         agents = self.num_robots + self.n_obstacles + self.num_static_obstacles

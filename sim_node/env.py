@@ -18,6 +18,14 @@ from sim_node.observation import LocalObservation, build_local_observation
 OUTCOMES = ("running", "success", "collision", "timeout")
 
 
+def closest_approach(rel_pos: np.ndarray, rel_vel: np.ndarray, horizon: float) -> np.ndarray:
+    """Distance (...) at the closest approach within [0, horizon] s of two points at relative
+    position rel_pos (..., 2) moving apart at rel_vel (..., 2)."""
+    speed2 = (rel_vel * rel_vel).sum(axis=-1)
+    t = np.clip(-(rel_pos * rel_vel).sum(axis=-1) / np.maximum(speed2, 1e-12), 0.0, horizon)
+    return np.linalg.norm(rel_pos + rel_vel * t[..., None], axis=-1)
+
+
 @dataclass
 class StepResult:
     """What one batched step returns.  Per-step events are valid for every env; the episode
@@ -322,7 +330,7 @@ class BatchedNavEnv:
         self.vel = speed[..., None] * heading
         self.pos = self.pos + self.vel * cfg.dt
         self.t = self.t + run
-        opos, _, orad = self.obstacle_state()
+        opos, ovel, orad = self.obstacle_state()
 
         # claims: a robot closer than d_min to a free target claims it; per target the nearest
         # candidate wins, per robot the nearest won target counts
@@ -351,6 +359,13 @@ class BatchedNavEnv:
         d_ro = np.linalg.norm(self.pos[:, :, None, :] - opos[:, None, :, :], axis=-1)
         hit_ro = act[:, :, None] & (d_ro < r + orad[:, None, :])
         coll = hit_rr.any(axis=2) | hit_ro.any(axis=2)
+        if rw.discomfort_horizon > 0:  # the gap at the closest approach ahead
+            d_rr = closest_approach(self.pos[:, None, :, :] - self.pos[:, :, None, :],
+                                    self.vel[:, None, :, :] - self.vel[:, :, None, :],
+                                    rw.discomfort_horizon)
+            d_ro = closest_approach(opos[:, None, :, :] - self.pos[:, :, None, :],
+                                    ovel[:, None, :, :] - self.vel[:, :, None, :],
+                                    rw.discomfort_horizon)
         gap = np.minimum(
             np.where(other, d_rr - 2 * r, np.inf).min(axis=2, initial=np.inf),
             (d_ro - r - orad[:, None, :]).min(axis=2, initial=np.inf),

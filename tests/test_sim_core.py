@@ -10,6 +10,7 @@ import pyrvo
 import pytest
 
 from sim_node import BatchedNavEnv, ScenarioConfig
+from sim_node.config import ConfigError
 from sim_node.env import OBSTACLE_ROWS_AHEAD
 from sim_node.episodes import (
     NUM_OBSTACLE_GOALS,
@@ -127,6 +128,31 @@ def test_rewards_match_eq_11_12_by_hand():
     expected = shaping + rw.discomfort_coef * (gap - rw.discomfort_dist)
     assert res.reward[0, 0] == pytest.approx(expected, abs=1e-6)
     assert env.config.dt == dt
+
+
+@pytest.mark.parametrize("obstacle_vx, expected", [
+    (-0.2, 0.5 * ((0.15 - 0.2) - 0.1)),  # head-on: 0.15 m apart after the 1 s horizon
+    (0.3, 0.0),  # moving away faster than the robot: the gap only grows
+])
+def test_discomfort_horizon_charges_the_gap_ahead(obstacle_vx, expected):
+    """A robot driving at an obstacle 0.35 m away (surface to surface), which closes in on
+    it: the gap now is outside d_disc, the gap at the closest approach within 1 s is not."""
+    rewards = []
+    for horizon in (0.0, 1.0):
+        env = hand_env(1, num_obstacles=1, reward={"discomfort_horizon": horizon})
+        place(env, [[0.0, 0.0]], theta=[0.0], targets=[[-1.0, 1.0]])
+        env.obstacle_radius[0] = 0.1
+        env.obstacle_traj[0, :, 0] = [0.6, 0.0]
+        env.obstacle_traj_vel[0, :, 0] = [obstacle_vx, 0.0]
+        res = env.step(np.array([[0.2]]), np.zeros((1, 1)), np.array([[0]]))
+        assert not res.collision.any()
+        rewards.append(float(res.reward[0, 0]))
+    assert rewards[1] - rewards[0] == pytest.approx(expected, abs=1e-6)
+
+
+def test_discomfort_horizon_is_checked():
+    with pytest.raises(ConfigError, match="reward.discomfort_horizon must be a number >= 0"):
+        ScenarioConfig.from_dict({"reward": {"discomfort_horizon": -1.0}})
 
 
 def test_extra_time_on_a_hand_made_episode():
