@@ -146,7 +146,7 @@ def test_every_readme_example_runs_at_small_sizes(chain, tmp_path, ros_domain):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     hrmr = [sys.executable, "-m", "hrmr_nodes.cli"]
 
-    def run(argv: list[str], timeout: float = 300) -> str:
+    def run(argv: list[str], timeout: float = 900) -> str:  # `experiments all`: minutes
         done = subprocess.run(hrmr + argv, cwd=tmp_path, env=env, capture_output=True,
                               text=True, timeout=timeout)
         assert done.returncode == 0, (" ".join(["hrmr", *argv]), done.stdout[-3000:],
