@@ -81,19 +81,26 @@ def _parse_size(text: str) -> tuple[int, int]:
     return robots, obstacles
 
 
-def matmul_peak_gflops(threads: int, size: int = 1024, repeats: int = 20) -> float:
-    """Best-of GFLOP/s of an fp32 size x size matmul with `threads` torch threads."""
+def matmul_gflops(m: int, k: int, n: int, repeats: int = 20) -> float:
+    """Best-of GFLOP/s of an fp32 (m x k)(k x n) product with the current torch threads."""
     import torch
 
-    torch.set_num_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
+    a, b = torch.randn(m, k), torch.randn(k, n)
     torch.mm(a, b)
     best = float("inf")
     for _ in range(repeats):
         start = time.perf_counter()
         torch.mm(a, b)
         best = min(best, time.perf_counter() - start)
-    return 2 * size**3 / best / 1e9
+    return 2 * m * k * n / best / 1e9
+
+
+def matmul_peak_gflops(threads: int, size: int = 1024, repeats: int = 20) -> float:
+    """Best-of GFLOP/s of an fp32 size x size matmul with `threads` torch threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    return matmul_gflops(size, size, size, repeats)
 
 
 def _decision(model, tobs, n: int):

@@ -28,20 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from hrmr_nodes.machine import machine_info  # noqa: E402
 from policies.allocator import reuse_freed_blocks  # noqa: E402
+from policies.benchmark import matmul_gflops  # noqa: E402
 
 SHAPES = [(128, 128), (256, 128), (10, 128), (128, 2)]
 """(k, n) of the update's products: hidden width, concatenated pairs, thin inputs, heads"""
-
-
-def mm_gflops(m: int, k: int, n: int, repeats: int = 30) -> float:
-    a, b = torch.randn(m, k), torch.randn(k, n)
-    torch.mm(a, b)
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        torch.mm(a, b)
-        best = min(best, time.perf_counter() - start)
-    return 2 * m * k * n / best / 1e9
 
 
 def main() -> int:
@@ -67,13 +57,13 @@ def main() -> int:
     info = machine_info()
     print(f"machine: {info['cpu']}, {info['cores']} cores; torch {torch.__version__}, 1 thread;"
           f" code: {Path(__file__).resolve().parents[1]}")
-    print(f"matmul 1024^3: {mm_gflops(1024, 1024, 1024):.1f} GFLOP/s")
+    print(f"matmul 1024^3: {matmul_gflops(1024, 1024, 1024, repeats=30):.1f} GFLOP/s")
     for m in args.rows:
         print(f"  M = {m:>6}: " + ", ".join(
-            f"(M x {k})(x {n}) {mm_gflops(m, k, n):.1f}" for k, n in SHAPES))
+            f"(M x {k})(x {n}) {matmul_gflops(m, k, n, repeats=30):.1f}" for k, n in SHAPES))
     # again: on a shared machine the peak moves within a run, and the shapes are read against
     # the peak on either side of them
-    print(f"matmul 1024^3 again: {mm_gflops(1024, 1024, 1024):.1f} GFLOP/s")
+    print(f"matmul 1024^3 again: {matmul_gflops(1024, 1024, 1024, repeats=30):.1f} GFLOP/s")
 
     name = "scalability" if args.robots > 5 else "square_crossing"
     scenario = ScenarioConfig.builtin(name).replace(num_robots=args.robots,
