@@ -43,6 +43,14 @@ def usable_cores() -> int:
     return os.cpu_count() or 1
 
 
+def torch_threads(requested: int) -> int:
+    """The torch thread count of a `--threads` value, one meaning in every subcommand: 0 is
+    every core this process may use (`usable_cores`)."""
+    if requested < 0:
+        raise ValueError(f"--threads must be >= 0 (0: every core), got {requested}")
+    return requested or usable_cores()
+
+
 def machine_line() -> str:
     info = machine_info()
     return (

@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "each is reported, the median beside it (3: with one timing per "
                              "size, two runs gave 20/10 : 5/5 ratios 0.08 apart)")
     parser.add_argument("--latency-repeats", type=int, default=2000)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (1, as training)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (1, as training; 0: every core)")
     parser.add_argument("--update-chunk", type=int, default=480, metavar="ENV_STEPS",
                         help="env-steps per forward/backward pass of the update, >= 1 (as "
                              "`hrmr train --update-chunk`; the old path is a whole minibatch)")
@@ -476,10 +477,9 @@ def _print_chunk_comparison(c: dict) -> None:
 def run(args: argparse.Namespace) -> dict:
     import torch
 
-    from hrmr_nodes.machine import machine_info, machine_line
+    from hrmr_nodes.machine import machine_info, machine_line, torch_threads
 
-    if args.threads < 1:
-        raise ValueError("--threads must be >= 1")
+    args.threads = torch_threads(args.threads)
     if args.num_envs < 1 or args.steps_per_update < 1 or args.repeats < 1:
         raise ValueError("--num-envs, --steps-per-update and --repeats must be >= 1")
     if args.update_chunk < 1 or args.compare_steps < 0:

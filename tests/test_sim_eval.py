@@ -167,6 +167,23 @@ def test_hrmr_plot_from_an_episode_record(tmp_path):
     assert out.stat().st_size > 10_000
 
 
+def test_threads_zero_is_every_core_in_every_subcommand(monkeypatch):
+    """`--threads 0` once meant every core for train, was refused by eval and was one thread
+    for experiments: now one meaning, `hrmr_nodes.machine.torch_threads`."""
+    import torch
+
+    from hrmr_nodes.machine import torch_threads, usable_cores
+
+    assert torch_threads(0) == usable_cores() and torch_threads(3) == 3
+    before = torch.get_num_threads()
+    try:
+        assert main(["eval", "--policy", "orca", "--robots", "1", "--episodes", "1",
+                     "--threads", "0", "--no-progress"]) == 0
+        assert torch.get_num_threads() == usable_cores()
+    finally:
+        torch.set_num_threads(before)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["eval", "--policy", "orca", "--scenario-file", "missing.yaml"],
      "--scenario-file missing.yaml: cannot"),
@@ -177,6 +194,9 @@ def test_hrmr_plot_from_an_episode_record(tmp_path):
     (["launch", "--obstacles", "-2"], "--obstacles must be >= 0"),
     (["launch", "--set", "max_steps"], "--set 'max_steps': expected KEY=VALUE"),
     (["train", "--threads", "-1"], "--threads must be >= 0"),
+    (["eval", "--policy", "orca", "--threads", "-1"], "--threads must be >= 0"),
+    (["experiments", "table3", "--threads", "-2"], "--threads must be >= 0"),
+    (["bench", "train", "--threads", "-1"], "--threads must be >= 0"),
     (["train", "--total-steps", "10", "--update-chunk", "-5"], "--update-chunk must be >= 0"),
 ])
 def test_bad_flags_are_one_line_naming_the_flag(argv, message, capsys):

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from hrmr_nodes.commands import CommandError, renamed_flag
+from hrmr_nodes.machine import torch_threads
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--threads", type=int, default=1,
         help="torch threads (1: the model's small batched ops gain nothing from more, and "
-        "spinning threads cost ~100x when another process uses the cores)",
+        "spinning threads cost ~100x when another process uses the cores; 0: every core)",
     )
     parser.add_argument(
         "--workers", type=int, default=1,
@@ -98,8 +99,10 @@ def run(args: argparse.Namespace) -> int:
         config = scenario_from_args(args)
     except ConfigError as err:
         raise CommandError(str(err)) from err
-    if args.threads < 1:
-        raise CommandError("--threads must be >= 1")
+    try:
+        args.threads = torch_threads(args.threads)
+    except ValueError as err:
+        raise CommandError(str(err)) from err
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
     import torch

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from hrmr_nodes.commands import CommandError
-from hrmr_nodes.machine import usable_cores
+from hrmr_nodes.machine import torch_threads, usable_cores
 
 _HELP = """experiments (each names its checkpoints, seeds and command in its section):
   table2  Table II + Figs. 5-6: success/extra time, 1..5 robots, every method (500 episodes)
@@ -48,7 +48,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "as it is",
     )
     parser.add_argument("--fresh", action="store_true", help="ignore cached evaluations")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads per process (0: every core)")
     parser.add_argument(
         "--workers", type=int, default=None,
         help="processes that evaluate a table's cells side by side (default: one per core "
@@ -78,9 +79,13 @@ def run(args: argparse.Namespace) -> int:
         args.workers = usable_cores()
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
+    try:
+        args.threads = torch_threads(args.threads)
+    except ValueError as err:
+        raise CommandError(str(err)) from err
     import torch
 
-    torch.set_num_threads(max(1, args.threads))
+    torch.set_num_threads(args.threads)
     for name in names:
         start = time.perf_counter()
         if name.startswith("table"):

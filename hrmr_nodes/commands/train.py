@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import signal
 from pathlib import Path
 
 from hrmr_nodes.commands import CommandError, renamed_flag
+from hrmr_nodes.machine import torch_threads
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -126,7 +126,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     g.add_argument("--threads", type=int, default=1,
                    help="torch threads, as in every subcommand (1: the model's small batched "
-                   "ops gain little from more; 0 = the machine's cores)")
+                   "ops gain little from more; 0: every core)")
     g.add_argument(
         "--workers", type=int, default=1,
         help="data-parallel training processes on this machine, each stepping num-envs / W "
@@ -223,9 +223,10 @@ def _handler(args: argparse.Namespace) -> int:
     from policies.trainer import Trainer
     from sim_node.config import ConfigError, scenario_from_args
 
-    if args.threads < 0:
-        raise CommandError(f"--threads must be >= 0, got {args.threads}")
-    threads = args.threads or os.cpu_count() or 1
+    try:
+        threads = torch_threads(args.threads)
+    except ValueError as err:
+        raise CommandError(str(err)) from err
     torch.set_num_threads(threads)
     if args.total_steps < 1:
         raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
