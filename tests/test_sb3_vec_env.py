@@ -44,15 +44,17 @@ def test_wrong_env_is_a_clear_error():
 
 
 @pytest.mark.parametrize("n,m", [(1, 0), (3, 2)])
-def test_sb3_ppo_trains_a_few_updates_through_pettingzoo(n, m):
+def test_sb3_ppo_trains_a_few_updates_through_pettingzoo(n, m, tmp_path):
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
     from stable_baselines3.common.vec_env import VecCheckNan
 
     torch.set_num_threads(1)
     venv = VecCheckNan(_team(n, m), raise_exception=True)
     model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0,
                 policy_kwargs={"net_arch": [32, 32]}, device="cpu")
+    model.set_logger(configure(str(tmp_path), []))  # not a fresh /tmp/SB3-<date> per run
     before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(total_timesteps=3 * 64 * n)
     assert model.num_timesteps >= 3 * 64 * n
