@@ -98,6 +98,18 @@ def test_an_option_added_at_its_old_behaviour_keeps_the_recorded_cells():
     assert "target_switch" not in runner.resolved_scenario({"num_robots": 2})["reward"]
 
 
+def test_every_committed_table_still_holds_for_todays_scenarios():
+    """A scenario option added without its old value in `ADDED_AT_OLD_BEHAVIOUR` changes every
+    cell's key: every recorded cell is then recomputed, and the committed tables no longer
+    seed the cache (reward.discomfort_horizon did that for a session)."""
+    tables = sorted((specs.REPO / "docs" / "results").glob("table*.json"))
+    assert tables
+    for path in tables:
+        for column in json.loads(path.read_text())["columns"]:
+            assert column["resolved"] == runner.resolved_scenario(column["scenario"]), (
+                path.name, column["header"])
+
+
 def test_committed_results_seed_the_cache_only_where_they_still_hold(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "CACHE_DIR", tmp_path / "cache")
     monkeypatch.setattr(specs, "CHECKPOINTS", tmp_path)
