@@ -98,6 +98,18 @@ def test_an_option_added_at_its_old_behaviour_keeps_the_recorded_cells():
     assert "target_switch" not in runner.resolved_scenario({"num_robots": 2})["reward"]
 
 
+def test_every_scalability_policy_is_compared_with_the_papers_table6_row():
+    """The paper's one HRMR-Navi row of Table VI stands beside each of our scalability
+    policies (`paper.py` lists them): scal-v5 to v7 were shipped without being added, and
+    their rows had no paper value and no "vs the paper" line."""
+    table = specs.TABLES["table6"]
+    ours = [key for key in table.methods if key.startswith("hrmr-scal")]
+    assert ours
+    for key in ours:
+        assert table.paper_success.get(key) == table.paper_success["hrmr-r5"], key
+        assert table.paper_extra.get(key) == table.paper_extra["hrmr-r5"], key
+
+
 def test_every_committed_table_still_holds_for_todays_scenarios():
     """A scenario option added without its old value in `ADDED_AT_OLD_BEHAVIOUR` changes every
     cell's key: every recorded cell is then recomputed, and the committed tables no longer

@@ -29,6 +29,17 @@ class _Renamed(argparse.Action):
         parser.error(f"{option_string} is now {self.new}")
 
 
+def threads_flag(requested: int) -> int:
+    """`--threads` as torch threads (`hrmr_nodes.machine.torch_threads`: 0 is every core), a bad
+    value a one-line CommandError."""
+    from hrmr_nodes.machine import torch_threads
+
+    try:
+        return torch_threads(requested)
+    except ValueError as err:
+        raise CommandError(str(err)) from err
+
+
 def renamed_flag(parser: argparse.ArgumentParser, old: str, new: str) -> None:
     """Refuse `old` with "OLD is now NEW" (hidden from --help)."""
     parser.add_argument(old, action=_Renamed, new=new, dest=f"_renamed_{old.strip('-')}",

@@ -8,8 +8,7 @@ import json
 import time
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError, renamed_flag
-from hrmr_nodes.machine import torch_threads
+from hrmr_nodes.commands import CommandError, renamed_flag, threads_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -99,10 +98,7 @@ def run(args: argparse.Namespace) -> int:
         config = scenario_from_args(args)
     except ConfigError as err:
         raise CommandError(str(err)) from err
-    try:
-        args.threads = torch_threads(args.threads)
-    except ValueError as err:
-        raise CommandError(str(err)) from err
+    args.threads = threads_flag(args.threads)
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
     import torch

@@ -8,8 +8,8 @@ import json
 import time
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError
-from hrmr_nodes.machine import torch_threads, usable_cores
+from hrmr_nodes.commands import CommandError, threads_flag
+from hrmr_nodes.machine import usable_cores
 
 _HELP = """experiments (each names its checkpoints, seeds and command in its section):
   table2  Table II + Figs. 5-6: success/extra time, 1..5 robots, every method (500 episodes)
@@ -79,10 +79,7 @@ def run(args: argparse.Namespace) -> int:
         args.workers = usable_cores()
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
-    try:
-        args.threads = torch_threads(args.threads)
-    except ValueError as err:
-        raise CommandError(str(err)) from err
+    args.threads = threads_flag(args.threads)
     import torch
 
     torch.set_num_threads(args.threads)

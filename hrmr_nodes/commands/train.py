@@ -8,8 +8,7 @@ import json
 import signal
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError, renamed_flag
-from hrmr_nodes.machine import torch_threads
+from hrmr_nodes.commands import CommandError, renamed_flag, threads_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -223,10 +222,7 @@ def _handler(args: argparse.Namespace) -> int:
     from policies.trainer import Trainer
     from sim_node.config import ConfigError, scenario_from_args
 
-    try:
-        threads = torch_threads(args.threads)
-    except ValueError as err:
-        raise CommandError(str(err)) from err
+    threads = threads_flag(args.threads)
     torch.set_num_threads(threads)
     if args.total_steps < 1:
         raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
