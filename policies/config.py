@@ -8,6 +8,7 @@ that a checkpoint can hold the configuration and still load with `weights_only=T
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 ARCHITECTURES = ("hrmr", "lstm", "ta")
@@ -160,6 +161,17 @@ class MEPPOConfig:
     plain mean)."""
     near_obstacle_gap: float = 0.2
     """surface gap [m] below which a step counts as near an obstacle."""
+    teacher_weight: float = 0.0
+    """weight of the safety teacher's term: at every rollout step whose deterministic command
+    (the Gaussian's mean) `policies.safety_filter` finds heading into an obstacle it sees, the
+    squared distance of the mean from the filter's safer command (pre-squash) is added to the
+    loss, per valid robot-step.  Why: a hand-written filter that knows only the observation
+    (obstacles in range, their current velocities) removes nearly every obstacle hit of
+    scal-v7 (`tools/reactive_shield.py`), while PPO sees one such hit per ~150 robot-episodes;
+    the teacher labels every dangerous state the policy visits, not only those that end in a
+    hit (DAgger-style: the policy's own states, the filter's labels).  0 = MEPPO alone."""
+    teacher_horizon: int = 8
+    """steps the safety teacher looks ahead (`policies.safety_filter`)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
@@ -175,6 +187,10 @@ class MEPPOConfig:
                 f"near_obstacle_weight must be >= 0, got {self.near_obstacle_weight}")
         if not self.near_obstacle_gap > 0.0:
             raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
+        if not (self.teacher_weight >= 0.0 and math.isfinite(self.teacher_weight)):
+            raise ValueError(f"teacher_weight must be a number >= 0, got {self.teacher_weight}")
+        if not 1 <= self.teacher_horizon <= 32:
+            raise ValueError(f"teacher_horizon must be 1 to 32 steps, got {self.teacher_horizon}")
 
 
 @dataclass

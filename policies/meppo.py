@@ -119,6 +119,15 @@ def ppo_loss(
     }
 
 
+def teacher_loss(mean: torch.Tensor, teacher_raw: torch.Tensor, taught: torch.Tensor,
+                 valid: torch.Tensor) -> torch.Tensor:
+    """Sum over the taught robot-steps of |mean - teacher|^2 (pre-squash), over the valid
+    ones: its size is the taught share times the distance, so rare dangerous states do not
+    outweigh the surrogate however few they are."""
+    err = ((mean - teacher_raw) ** 2).sum(-1) * (taught & valid.bool()).to(mean.dtype)
+    return err.sum() / valid.to(mean.dtype).sum().clamp(min=1.0)
+
+
 def objective_entropy(out, speed_weight: float) -> torch.Tensor:
     """The entropy MEPPO maximises for a PolicyOutput: its whole entropy with the speed
     component weighted by `speed_weight` (MEPPOConfig.speed_entropy_weight)."""
@@ -165,6 +174,10 @@ class Rollout:
     last_value: torch.Tensor
     bootstrap: torch.Tensor | None = None
     """(T, B, N) gamma * V(s_final) of robots cut off by the step limit (added to the reward)."""
+    teacher_raw: torch.Tensor | None = None
+    """(T, B, N, 2) the safety teacher's command, pre-squash (`MEPPOConfig.teacher_weight`)"""
+    teacher_mask: torch.Tensor | None = None
+    """(T, B, N) bool: the robot-steps the teacher labelled (its filter replaced the mean)"""
 
 
 def sample_weights(obs: TorchObs, valid: torch.Tensor, cfg: MEPPOConfig) -> torch.Tensor:
@@ -226,6 +239,9 @@ def update(
     b_raw, b_target, b_logp = flat(rollout.raw), flat(rollout.target), flat(rollout.log_prob)
     b_adv, b_ret, b_valid = flat(adv), flat(ret), flat(rollout.valid)
     b_weight = sample_weights(b_obs, b_valid, cfg)
+    teach = cfg.teacher_weight > 0.0 and rollout.teacher_mask is not None
+    if teach:
+        b_teacher, b_taught = flat(rollout.teacher_raw), flat(rollout.teacher_mask)
     total = t_len * b
     mb_size = max(1, total // cfg.minibatches)
     step = chunk if chunk > 0 else mb_size
@@ -264,6 +280,10 @@ def update(
                     cfg.value_coef,
                     alpha,
                 )
+                if teach:
+                    parts["teacher"] = teacher_loss(out.mean, b_teacher[cidx], b_taught[cidx],
+                                                    b_valid[cidx])
+                    parts["loss"] = parts["loss"] + cfg.teacher_weight * parts["teacher"]
                 (parts["loss"] * weight).backward()
                 for k, v in parts.items():
                     mb_parts[k] = mb_parts.get(k, 0.0) + weight * float(v.detach())
@@ -280,7 +300,10 @@ def update(
     valid_count = max(workers.total(w.sum()), 1.0)
     stats["reward_ex"] = workers.total((rollout.reward * w).sum()) / valid_count
     stats["rollout_entropy"] = workers.total((rollout.entropy * w).sum()) / valid_count
+    if teach:  # the share of valid robot-steps the safety teacher labelled
+        stats["taught"] = workers.total((rollout.teacher_mask & rollout.valid.bool()).double()
+                                        .sum()) / valid_count
     return stats
 
 
-_PARTS = ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl")
+_PARTS = ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl", "teacher")

@@ -136,6 +136,9 @@ class PolicyOutput:
     value: torch.Tensor
     speed_entropy: torch.Tensor
     """the speed component's share of `entropy` (MEPPO can weight it on its own)"""
+    mean: torch.Tensor | None = None
+    """(..., 2) the Gaussian's mean, pre-squash: the deterministic action (the safety
+    teacher's term pulls it)"""
 
 
 THIN_INPUT = 32
@@ -621,7 +624,8 @@ def act(
     cat_entropy = -(p * t_logp_all).sum(-1)
     parts = squashed_entropy(mean, log_std, z.detach(), per_component=True)
     entropy = parts.sum(-1) + cat_entropy
-    return PolicyOutput(raw, target, log_prob, entropy, value, speed_entropy=parts[..., 0])
+    return PolicyOutput(raw, target, log_prob, entropy, value, speed_entropy=parts[..., 0],
+                        mean=mean)
 
 
 class _ReluMean(torch.autograd.Function):
@@ -737,3 +741,19 @@ def to_env_action(
     if speed_headroom != 1.0:
         share = (share * speed_headroom).clamp(max=1.0)
     return share * v_pref, a[..., 1] * max_turn
+
+
+RAW_LIMIT = 0.99
+"""|tanh u| that `from_env_action` aims at for a command on the range's edge (u about 2.65):
+the exact edge is at u = infinity"""
+
+
+def from_env_action(
+    speed: torch.Tensor, turn: torch.Tensor, v_pref: torch.Tensor, max_turn: float,
+    speed_headroom: float = 1.0,
+) -> torch.Tensor:
+    """The pre-squash u (..., 2) that `to_env_action` maps to (speed, turn); v_pref itself
+    maps to the smallest u that reaches it (with headroom > 1 every u above gives it too)."""
+    share = (speed / v_pref).clamp(0.0, 1.0) / speed_headroom
+    a = torch.stack([2.0 * share - 1.0, turn / max_turn], dim=-1)
+    return torch.atanh(a.clamp(-RAW_LIMIT, RAW_LIMIT))

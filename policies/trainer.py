@@ -32,7 +32,8 @@ from policies.meppo import (
     update,
     update_log_alpha,
 )
-from policies.model import HRMRNavi, TorchObs, batched_forward, to_env_action
+from policies.model import HRMRNavi, TorchObs, batched_forward, from_env_action, to_env_action
+from policies.safety_filter import filter_env_commands
 
 CSV_FIELDS = (
     "update",
@@ -54,6 +55,8 @@ CSV_FIELDS = (
     "approx_kl",
     "clip_frac",
     "alpha",
+    "teacher",
+    "taught",
 )
 
 
@@ -133,16 +136,19 @@ class _SummedStats:
 
 def collect_rollout(
     env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9,
-    speed_entropy_weight: float = 1.0,
+    speed_entropy_weight: float = 1.0, teacher_horizon: int = 0,
 ):
     """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
 
     A robot cut off by the step limit is bootstrapped: gamma * V(final obs) enters
     `rollout.bootstrap` at that step (its return ends there, `done`).
+    teacher_horizon > 0: each step's deterministic commands also go through
+    `policies.safety_filter` (that many steps ahead), and the rollout carries its labels
+    (`teacher_raw`, `teacher_mask`); the executed actions are the sampled ones all the same.
     """
     stored: list[TorchObs] = []
     keys = ("raw", "target", "log_prob", "value", "entropy", "reward", "done", "valid")
-    keys = keys + ("bootstrap",)
+    keys = keys + ("bootstrap",) + (("teacher_raw", "teacher_mask") if teacher_horizon else ())
     buf: dict[str, list] = {k: [] for k in keys}
     stats = EpisodeStats()
     with torch.no_grad():
@@ -151,6 +157,9 @@ def collect_rollout(
             out = batched_forward(model, tobs, generator=generator)
             speed, turn = to_env_action(out.raw, tobs.ego[..., 3], max_turn,
                                         model.config.speed_headroom)
+            if teacher_horizon:
+                _label_with_teacher(env, out, tobs, max_turn, model.config.speed_headroom,
+                                    teacher_horizon, buf)
             result = env.step(speed.numpy(), turn.numpy(), out.target.numpy())
             reward = np.asarray(result.reward, dtype=np.float32)
             active = np.asarray(obs.active, dtype=bool)
@@ -179,6 +188,21 @@ def collect_rollout(
         last_value = batched_forward(model, TorchObs.from_numpy(obs), generator=generator).value
     data = {k: torch.stack(v) for k, v in buf.items()}
     return Rollout(obs=stack_obs(stored), last_value=last_value, **data), stats, obs
+
+
+def _label_with_teacher(env, out, tobs, max_turn: float, speed_headroom: float, horizon: int,
+                        buf: dict[str, list]) -> None:
+    """The safety teacher's label of this step (before the env moves): the filter's command
+    where it replaced the deterministic one."""
+    v_pref = tobs.ego[..., 3]
+    mean_speed, mean_turn = to_env_action(out.mean, v_pref, max_turn, speed_headroom)
+    speed, turn, replaced = filter_env_commands(env, mean_speed.numpy(), mean_turn.numpy(),
+                                                horizon)
+    raw = from_env_action(torch.from_numpy(speed).to(out.mean.dtype),
+                          torch.from_numpy(turn).to(out.mean.dtype), v_pref, max_turn,
+                          speed_headroom)
+    buf["teacher_raw"].append(raw)
+    buf["teacher_mask"].append(torch.from_numpy(replaced) & tobs.active)
 
 
 class Trainer:
@@ -344,7 +368,7 @@ class Trainer:
                         + _RANK_SEED * 1_000_003 * self.workers.rank)
         rollout, stats, _ = collect_rollout(
             env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma,
-            cfg.speed_entropy_weight,
+            cfg.speed_entropy_weight, cfg.teacher_horizon if cfg.teacher_weight > 0 else 0,
         )
         stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)

@@ -198,6 +198,9 @@ def test_threads_zero_is_every_core_in_every_subcommand(monkeypatch):
     (["experiments", "table3", "--threads", "-2"], "--threads must be >= 0"),
     (["bench", "train", "--threads", "-1"], "--threads must be >= 0"),
     (["train", "--total-steps", "10", "--update-chunk", "-5"], "--update-chunk must be >= 0"),
+    (["train", "--total-steps", "10", "--teacher-weight", "nan"], "--teacher-weight must be"),
+    (["train", "--total-steps", "10", "--teacher-horizon", "0"], "--teacher-horizon must be"),
+    (["eval", "--policy", "orca", "--safety-filter", "33"], "--safety-filter must be 0 (off)"),
 ])
 def test_bad_flags_are_one_line_naming_the_flag(argv, message, capsys):
     assert main(argv) == 2

@@ -37,6 +37,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--stochastic", action="store_true", help="sample the policy's actions (default: mean)"
     )
+    parser.add_argument(
+        "--safety-filter", type=int, default=0, metavar="STEPS",
+        help="pass the policy's speeds and heading changes through policies.safety_filter, "
+        "looking STEPS (1-32) ahead: a command whose straight line meets an obstacle the "
+        "robot sees (moving on at its current velocity) is replaced by the grid command that "
+        "stays clear longest; targets are the policy's (default 0: no filter)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="write metrics and records here")
     parser.add_argument(
         "--plot", type=Path, default=None, metavar="DIR",
@@ -77,13 +84,23 @@ def load_controller(policy: str, deterministic: bool, orca_assignment: str = "op
         raise CommandError(f"--policy {policy}: cannot load the checkpoint ({err})") from err
 
 
-def worker_controller(policy: str, deterministic: bool, orca_assignment: str, threads: int):
+def filtered(controller, safety_filter: int):
+    """`controller` behind the safety filter of `--safety-filter` (0: as it is)."""
+    if safety_filter == 0:
+        return controller
+    from policies.safety_filter import SafetyFilteredController
+
+    return SafetyFilteredController(controller, safety_filter)
+
+
+def worker_controller(policy: str, deterministic: bool, orca_assignment: str, threads: int,
+                      safety_filter: int = 0):
     """The controller of one `--workers` process, with the parent's torch threads (a thread
     count changes the last bits of a policy's actions)."""
     import torch
 
     torch.set_num_threads(threads)
-    return load_controller(policy, deterministic, orca_assignment)
+    return filtered(load_controller(policy, deterministic, orca_assignment), safety_filter)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -101,11 +118,15 @@ def run(args: argparse.Namespace) -> int:
     args.threads = threads_flag(args.threads)
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
+    if not (args.safety_filter == 0 or 1 <= args.safety_filter <= 32):
+        raise CommandError(f"--safety-filter must be 0 (off) or 1 to 32 steps, got "
+                           f"{args.safety_filter}")
     import torch
 
     torch.set_num_threads(args.threads)
-    controller = load_controller(args.policy, deterministic=not args.stochastic,
-                                 orca_assignment=args.orca_assignment)
+    controller = filtered(load_controller(args.policy, deterministic=not args.stochastic,
+                                          orca_assignment=args.orca_assignment),
+                          args.safety_filter)
     n_plot = args.plot_episodes if args.plot is not None else 0
     start = time.perf_counter()
     try:
@@ -114,13 +135,13 @@ def run(args: argparse.Namespace) -> int:
             record_trajectories=n_plot, progress=not args.no_progress, workers=args.workers,
             make_controller=functools.partial(
                 worker_controller, args.policy, not args.stochastic, args.orca_assignment,
-                args.threads),
+                args.threads, args.safety_filter),
         )
     except ConfigError as err:
         raise CommandError(str(err)) from err
     wall = time.perf_counter() - start
     metrics = dict(result.metrics, policy=args.policy, deterministic=not args.stochastic,
-                   wall_s=round(wall, 3))
+                   safety_filter=args.safety_filter, wall_s=round(wall, 3))
     print(format_table(metrics, title=f"policy {args.policy}"))
     print(f"({wall:.1f} s)")
     if args.plot is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import signal
 from pathlib import Path
 
@@ -97,6 +98,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "more (default 0: every step once)")
     g.add_argument("--near-obstacle-gap", type=float, default=0.2, metavar="M",
                    help="surface gap [m] below which a step is near an obstacle")
+    g.add_argument("--teacher-weight", type=float, default=0.0, metavar="W",
+                   help="safety teacher: where the deterministic command heads into an "
+                   "obstacle the robot sees (straight lines at current velocities), pull the "
+                   "policy's mean towards policies.safety_filter's safer command with this "
+                   "weight (default 0: MEPPO alone)")
+    g.add_argument("--teacher-horizon", type=int, default=8, metavar="STEPS",
+                   help="steps the safety teacher looks ahead (1-32)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -228,6 +236,10 @@ def _handler(args: argparse.Namespace) -> int:
         raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
     if args.update_chunk < 0:
         raise CommandError(f"--update-chunk must be >= 0, got {args.update_chunk}")
+    if not (args.teacher_weight >= 0 and math.isfinite(args.teacher_weight)):
+        raise CommandError(f"--teacher-weight must be a number >= 0, got {args.teacher_weight}")
+    if not 1 <= args.teacher_horizon <= 32:
+        raise CommandError(f"--teacher-horizon must be 1 to 32 steps, got {args.teacher_horizon}")
     if args.workers < 1:
         raise CommandError(f"--workers must be >= 1, got {args.workers}")
     from policies.distributed import Workers
@@ -258,6 +270,8 @@ def _handler(args: argparse.Namespace) -> int:
                     speed_entropy_weight=args.speed_entropy_weight,
                     near_obstacle_weight=args.near_obstacle_weight,
                     near_obstacle_gap=args.near_obstacle_gap,
+                    teacher_weight=args.teacher_weight,
+                    teacher_horizon=args.teacher_horizon,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,

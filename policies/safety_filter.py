@@ -1,0 +1,160 @@
+"""A reactive check of each robot's command against the moving obstacles it sees.
+
+Why it exists (issue 11): scal-v7's Table VI failures are almost all robot-obstacle hits, and
+no change of reward, data or optimiser moved them.  This check asks whether they could have
+been avoided by a robot knowing only what the policy observes: the obstacles within detection
+range and their current velocities.  A command is unsafe when the straight line it starts
+(new heading and speed held for `horizon` steps) comes within `margin` of an obstacle that
+moves straight on at its current velocity; an unsafe command is replaced by the command of a
+fixed grid of speeds and heading changes that stays clear the longest, nearest the original
+velocity among those.  `tools/reactive_shield.py` measures it in front of a policy; the trainer
+uses it as a teacher (`MEPPOConfig.teacher_weight`).
+
+Pure numpy on the batched simulator's arrays: (B, N) robots, (B, M) obstacles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SPEED_FRACTIONS = np.linspace(0.0, 1.0, 5)
+"""the grid's speeds, as shares of v_pref"""
+TURN_STEPS = 9
+"""the grid's heading changes, evenly from -max_turn to +max_turn"""
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """What the check needs of the scenario."""
+
+    robot_radius: float
+    v_pref: float
+    max_turn: float
+    dt: float
+    detection_range: float
+
+    @classmethod
+    def of(cls, config) -> Kinematics:
+        return cls(config.robot_radius, config.v_pref, config.max_turn, config.dt,
+                   config.detection_range)
+
+
+def constant_velocity_paths(opos: np.ndarray, ovel: np.ndarray, dt: float,
+                            horizon: int) -> np.ndarray:
+    """(B, H, M, 2): each obstacle 1..H steps ahead if it keeps its current velocity."""
+    steps = np.arange(1, horizon + 1) * dt
+    return opos[:, None] + ovel[:, None] * steps[None, :, None, None]
+
+
+def candidate_grid(kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) speeds [m/s] and heading changes [rad]: standing still, and every grid speed
+    above 0 with every grid heading change."""
+    turns = np.linspace(-kin.max_turn, kin.max_turn, TURN_STEPS)
+    moving = SPEED_FRACTIONS[1:] * kin.v_pref
+    speed = np.concatenate([[0.0], np.repeat(moving, TURN_STEPS)])
+    turn = np.concatenate([[0.0], np.tile(turns, len(moving))])
+    return speed, turn
+
+
+def first_touch(pos: np.ndarray, vel: np.ndarray, paths: np.ndarray, orad: np.ndarray,
+                seen: np.ndarray, robot_radius: float, dt: float, margin: float) -> np.ndarray:
+    """(B, N, C): the first step 1..H at which a robot at pos (B, N, 2) moving at vel
+    (B, N, C, 2) comes within `margin` of a seen (B, N, M) obstacle on `paths` (B, H, M, 2);
+    H + 1 where it never does."""
+    horizon = paths.shape[1]
+    steps = np.arange(1, horizon + 1) * dt
+    robot = pos[:, :, None, None] + vel[:, :, :, None] * steps[None, None, None, :, None]
+    gap = (np.linalg.norm(robot[:, :, :, :, None] - paths[:, None, None], axis=-1)
+           - robot_radius - orad[:, None, None, None])  # (B, N, C, H, M)
+    touch = ((gap < margin) & seen[:, :, None, None, :]).any(axis=-1)  # (B, N, C, H)
+    return np.where(touch.any(axis=-1), touch.argmax(axis=-1) + 1, horizon + 1)
+
+
+def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed: np.ndarray,
+                   turn: np.ndarray, opos: np.ndarray, paths: np.ndarray, orad: np.ndarray,
+                   kin: Kinematics, margin: float = 0.0,
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The commands (speed, turn: (B, N)) with each active robot's unsafe one replaced.
+
+    opos (B, M, 2): the obstacles now (what is within detection range is what a robot sees);
+    paths (B, H, M, 2): where they are taken to be 1..H steps ahead.  Returns the new speed,
+    the new turn and the (B, N) mask of replaced commands.  A command is only replaced by one
+    that stays clear for longer, so a robot that cannot do better keeps its own.
+    """
+    speed = np.clip(np.asarray(speed, dtype=np.float64), 0.0, kin.v_pref)
+    turn = np.clip(np.asarray(turn, dtype=np.float64), -kin.max_turn, kin.max_turn)
+    horizon = paths.shape[1]
+    replaced = np.zeros(speed.shape, dtype=bool)
+    if not active.any() or opos.shape[1] == 0:
+        return speed, turn, replaced
+    seen = np.linalg.norm(pos[:, :, None] - opos[:, None], axis=-1) < kin.detection_range
+    grid_speed, grid_turn = candidate_grid(kin)
+    all_speed = np.concatenate(
+        [speed[..., None], np.broadcast_to(grid_speed, speed.shape + grid_speed.shape)], -1)
+    all_turn = np.concatenate(
+        [turn[..., None], np.broadcast_to(grid_turn, turn.shape + grid_turn.shape)], -1)
+    heading = theta[..., None] + all_turn
+    vel = all_speed[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    first = first_touch(pos, vel, paths, orad, seen, kin.robot_radius, kin.dt, margin)
+    unsafe = active & (first[..., 0] <= horizon)
+    if not unsafe.any():
+        return speed, turn, replaced
+    grid_first = first[..., 1:]
+    longest = grid_first.max(axis=-1, keepdims=True)
+    deviation = np.linalg.norm(vel[..., 1:, :] - vel[..., :1, :], axis=-1)
+    choice = np.argmin(np.where(grid_first == longest, deviation, np.inf), axis=-1)
+    replaced = unsafe & (longest[..., 0] > first[..., 0])
+    return (np.where(replaced, grid_speed[choice], speed),
+            np.where(replaced, grid_turn[choice], turn), replaced)
+
+
+def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
+                        margin: float = 0.0, true_paths: bool = False,
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`safer_commands` on a `sim_node.env.BatchedNavEnv`'s current state.
+
+    true_paths: take the obstacles' true future (which the simulator knows in advance, since
+    obstacles never see the robots) instead of their current velocity: a bound on what better
+    prediction could add, not something a robot could do.
+    """
+    kin = Kinematics.of(env.config)
+    opos, ovel, orad = env.obstacle_state()
+    if true_paths:
+        last = env.obstacle_traj.shape[1] - 1
+        rows = np.minimum(env.t[:, None] + np.arange(1, horizon + 1)[None, :], last)
+        moving = env.obstacle_traj[np.arange(env.num_envs)[:, None], rows]
+        static = np.broadcast_to(opos[:, None, env.num_moving:],
+                                 (env.num_envs, horizon, env.num_static, 2))
+        paths = np.concatenate([moving, static], axis=2)
+    else:
+        paths = constant_velocity_paths(opos, ovel, kin.dt, horizon)
+    active = env.active & env.running[:, None]
+    return safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin, margin)
+
+
+class SafetyFilteredController:
+    """Any controller (`act(env, obs)` -> speed, turn, target) with its speeds and heading
+    changes passed through `filter_env_commands`; its target choices are kept.
+
+    Counts the active robot decisions it saw and replaced (`decisions`, `replaced`)."""
+
+    def __init__(self, inner, horizon: int, margin: float = 0.0, true_paths: bool = False):
+        if not 1 <= horizon <= 32:
+            raise ValueError(f"safety filter horizon must be 1 to 32 steps, got {horizon}")
+        self.inner, self.horizon, self.margin, self.true_paths = (
+            inner, horizon, margin, true_paths)
+        self.decisions = self.replaced = 0
+
+    def reset(self, env) -> None:
+        self.inner.reset(env)
+
+    def act(self, env, obs):
+        speed, turn, target = self.inner.act(env, obs)
+        new_speed, new_turn, replaced = filter_env_commands(
+            env, speed, turn, self.horizon, self.margin, self.true_paths)
+        self.decisions += int((env.active & env.running[:, None]).sum())
+        self.replaced += int(replaced.sum())
+        return (np.where(replaced, new_speed, speed).astype(np.asarray(speed).dtype),
+                np.where(replaced, new_turn, turn).astype(np.asarray(turn).dtype), target)

@@ -1,0 +1,170 @@
+"""The reactive safety filter (policies.safety_filter) and the trainer's safety teacher built on
+it: what it replaces, what it leaves alone, and that the teacher's term pulls the policy's mean
+towards its labels."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from policies.config import MEPPOConfig, ModelConfig
+from policies.meppo import update
+from policies.model import HRMRNavi, from_env_action, to_env_action
+from policies.safety_filter import (
+    Kinematics,
+    constant_velocity_paths,
+    filter_env_commands,
+    safer_commands,
+)
+from policies.trainer import collect_rollout
+from sim_node.config import ScenarioConfig
+from sim_node.env import BatchedNavEnv
+from tests.test_policy_meppo import _tiny_rollout
+
+torch.set_num_threads(1)
+
+KIN = Kinematics(robot_radius=0.05, v_pref=0.2, max_turn=math.pi / 3, dt=0.25,
+                 detection_range=1.0)
+
+
+def _filter(robot_xy, theta, obstacle_xy, obstacle_vel, speed=0.2, turn=0.0, horizon=8):
+    """One env, one robot per entry of robot_xy, obstacles as given (radius 0.05)."""
+    pos = np.asarray(robot_xy, float)[None]
+    opos = np.asarray(obstacle_xy, float)[None]
+    ovel = np.asarray(obstacle_vel, float)[None]
+    n = pos.shape[1]
+    paths = constant_velocity_paths(opos, ovel, KIN.dt, horizon)
+    return safer_commands(pos, np.full((1, n), theta), np.ones((1, n), bool),
+                          np.full((1, n), speed), np.full((1, n), turn), opos, paths,
+                          np.full((1, opos.shape[1]), 0.05), KIN)
+
+
+def test_a_robot_driving_into_an_oncoming_obstacle_gets_a_command_that_stays_clear():
+    # robot at the origin heading +x at v_pref, obstacle 0.5 m ahead coming at 0.2 m/s: they
+    # meet in about 1.25 s (5 steps) on the straight line
+    speed, turn, replaced = _filter([[0.0, 0.0]], 0.0, [[0.5, 0.0]], [[-0.2, 0.0]])
+    assert replaced.tolist() == [[True]]
+    heading = turn[0, 0]
+    vel = np.array([[np.cos(heading), np.sin(heading)]]) * speed[0, 0]
+    opos = np.array([[0.5, 0.0]])
+    for k in range(1, 9):  # the replacement's straight line stays clear over the horizon
+        gap = np.linalg.norm(vel[0] * k * KIN.dt - (opos[0] + np.array([-0.2, 0.0]) * k * KIN.dt))
+        assert gap >= 0.1
+
+
+def test_commands_with_nothing_in_the_way_are_kept():
+    # obstacle behind and moving away; obstacle ahead but beyond the detection range
+    for obstacle, vel in (([-0.5, 0.0], [-0.2, 0.0]), ([1.2, 0.0], [-0.3, 0.0])):
+        speed, turn, replaced = _filter([[0.0, 0.0]], 0.0, [obstacle], [vel], speed=0.15,
+                                        turn=0.2)
+        assert not replaced.any()
+        assert speed[0, 0] == pytest.approx(0.15) and turn[0, 0] == pytest.approx(0.2)
+
+
+def test_a_robot_that_cannot_do_better_keeps_its_command():
+    # boxed in by four obstacles closing from every side: every grid command touches one at
+    # the first step, so nothing stays clear longer than the policy's own command
+    ring = [[0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1]]
+    vel = [[-0.2, 0.0], [0.2, 0.0], [0.0, -0.2], [0.0, 0.2]]
+    speed, turn, replaced = _filter([[0.0, 0.0]], 0.0, ring, vel, speed=0.1, turn=0.3)
+    assert not replaced.any()
+    assert speed[0, 0] == pytest.approx(0.1) and turn[0, 0] == pytest.approx(0.3)
+
+
+def test_the_filter_reads_a_batched_env_and_only_replaces_active_robots():
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=10)
+    env = BatchedNavEnv(cfg, 4, seed=3, auto_reset=False)
+    env.reset(3)
+    env.active[0] = False
+    # everybody drives straight at full speed: some robot sees an obstacle ahead
+    full = np.full((4, 12), cfg.v_pref)
+    hits = 0
+    for _ in range(60):
+        speed, turn, replaced = filter_env_commands(env, full, np.zeros((4, 12)), horizon=8)
+        assert not replaced[0].any()
+        hits += int(replaced.sum())
+        assert np.all((speed >= 0) & (speed <= cfg.v_pref))
+        assert np.all(np.abs(turn) <= cfg.max_turn + 1e-12)
+        env.step(full, np.zeros((4, 12)), np.zeros((4, 12), np.int64))
+    assert hits > 0
+
+
+@pytest.mark.parametrize("headroom", [1.0, 1.3])
+def test_from_env_action_inverts_to_env_action(headroom):
+    raw = torch.tensor([[-1.2, 0.4], [0.3, -1.5], [0.0, 0.0]])
+    v_pref = torch.full((3,), 0.2)
+    speed, turn = to_env_action(raw, v_pref, math.pi / 3, headroom)
+    back = from_env_action(speed, turn, v_pref, math.pi / 3, headroom)
+    speed2, turn2 = to_env_action(back, v_pref, math.pi / 3, headroom)
+    torch.testing.assert_close(speed2, speed)
+    torch.testing.assert_close(turn2, turn)
+    # v_pref maps to a raw that gives v_pref (the smallest, with headroom)
+    top = from_env_action(torch.tensor([0.2]), torch.tensor([0.0]), v_pref[:1], math.pi / 3,
+                          headroom)
+    assert to_env_action(top, v_pref[:1], math.pi / 3, headroom)[0].item() == pytest.approx(
+        0.2, abs=0.002)
+
+
+def test_the_teacher_term_pulls_the_mean_towards_its_labels():
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+    rollout = _tiny_rollout(model)
+    shape = rollout.valid.shape
+    rollout.teacher_raw = torch.full((*shape, 2), 1.5)
+    rollout.teacher_mask = torch.zeros(shape, dtype=torch.bool)
+    rollout.teacher_mask[:, :, 0] = True
+
+    def distance() -> float:
+        from policies.model import batched_forward
+        flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
+        with torch.no_grad():
+            mean = batched_forward(model, flat).mean.reshape(*shape, 2)
+        return float(((mean - 1.5) ** 2)[rollout.teacher_mask].mean())
+
+    before = distance()
+    cfg = MEPPOConfig(epochs=4, minibatches=1, teacher_weight=20.0, learning_rate=3e-3)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    stats = {}
+    for _ in range(5):
+        stats = update(model, opt, rollout, cfg, alpha=0.01,
+                       generator=torch.Generator().manual_seed(0))
+    assert distance() < 0.5 * before
+    assert stats["taught"] == pytest.approx(1 / 3)
+    assert stats["teacher"] > 0.0
+
+
+def test_collect_rollout_labels_a_subset_of_the_valid_steps():
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
+    env = BatchedNavEnv(cfg, 2, seed=5)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+    rollout, _, _ = collect_rollout(env, model, env.reset(seed=5), 40, cfg.max_turn,
+                                    torch.Generator().manual_seed(0), teacher_horizon=8)
+    assert rollout.teacher_raw.shape == (*rollout.valid.shape, 2)
+    assert not (rollout.teacher_mask & ~rollout.valid.bool()).any()
+    assert rollout.teacher_mask.any()
+    assert torch.isfinite(rollout.teacher_raw).all()
+    plain, _, _ = collect_rollout(env, model, env.reset(seed=5), 4, cfg.max_turn,
+                                  torch.Generator().manual_seed(0))
+    assert plain.teacher_mask is None
+
+
+@pytest.mark.parametrize("kwargs", [{"teacher_weight": -1.0}, {"teacher_weight": math.nan},
+                                    {"teacher_horizon": 0}, {"teacher_horizon": 33}])
+def test_bad_teacher_settings_are_refused(kwargs):
+    with pytest.raises(ValueError, match="teacher_"):
+        MEPPOConfig(**kwargs)
+
+
+def test_eval_runs_a_policy_behind_the_filter(tmp_path):
+    from hrmr_nodes.cli import main
+
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--policy", "orca", "--scenario", "scalability", "--robots", "12",
+                 "--episodes", "2", "--seed", "777", "--safety-filter", "8", "--no-progress",
+                 "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["safety_filter"] == 8 and len(result["records"]) == 2

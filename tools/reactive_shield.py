@@ -1,0 +1,67 @@
+"""Can a robot that sees only the obstacles' current velocities avoid the hits that end Table VI's
+episodes? (issue 11: are the obstacle hits of scal-v7 avoidable at all?)
+
+    .venv/bin/python tools/reactive_shield.py POLICY.pt --robots N --scenario scalability
+        [--episodes 500] [--seed 777] [--horizon 8] [--margin 0.0] [--prediction constant]
+
+A reactive filter sits after the policy.  At every step each active robot's action is checked:
+the robot is moved straight on at the action's new heading and speed for `--horizon` steps,
+each obstacle it can see (within the detection range) straight on at its current velocity
+(`--prediction constant`, what the robot observes) or along its true future path
+(`--prediction true`, which no robot knows: obstacles never see the robots, so the simulator
+has it in advance).  If that line touches an obstacle (gap below `--margin`), the action is
+replaced by the one of a grid of speeds and heading changes that touches nothing for the
+longest, nearest the policy's velocity among those.  The policy still chooses the targets.
+
+The episodes are the same with and without the filter (seeded evaluation), so the printed
+rows compare outcome by outcome: if the filter removes most obstacle hits, they were avoidable
+by a robot with only what the policy observes (and a fixed, hand-written rule), so the
+policy, not the scenario, is what falls short.
+"""
+
+from __future__ import annotations
+
+from analysis_setup import policy_parser, scenario_and_controller
+
+from policies.safety_filter import SafetyFilteredController
+from sim_node.evaluate import evaluate
+
+
+def _summary(records: list[dict]) -> dict[str, float]:
+    n = len(records)
+    kinds = {k: sum(k in r["collision_with"] for r in records) / n
+             for k in ("obstacle", "robot", "parked robot")}
+    return {"success": sum(r["outcome"] == "success" for r in records) / n,
+            "timeout": sum(r["outcome"] == "timeout" for r in records) / n, **kinds}
+
+
+def main() -> int:
+    parser = policy_parser(__doc__, episodes=500)
+    parser.add_argument("--horizon", type=int, default=8, help="steps looked ahead (%(default)s)")
+    parser.add_argument("--margin", type=float, default=0.0,
+                        help="gap below which a predicted pass counts as a touch [m]")
+    parser.add_argument("--prediction", choices=("constant", "true"), default="constant",
+                        help="obstacles ahead: at their current velocity (what a robot sees) "
+                        "or along their true future path (%(default)s)")
+    args = parser.parse_args()
+    if not 1 <= args.horizon <= 32:
+        parser.error(f"--horizon must be 1 to 32 steps (the simulator's obstacle rows ahead), "
+                     f"got {args.horizon}")
+    cfg, controller = scenario_and_controller(args)
+    plain = evaluate(controller, cfg, args.episodes, args.seed).records
+    shield = SafetyFilteredController(controller, args.horizon, args.margin,
+                                      true_paths=args.prediction == "true")
+    shielded = evaluate(shield, cfg, args.episodes, args.seed).records
+    print(f"{args.policy} on {args.scenario}, N = {cfg.num_robots}, M = {cfg.n_obstacles}, "
+          f"seed {args.seed}, {args.episodes} episodes; filter: {args.prediction} velocity, "
+          f"{args.horizon} steps, margin {args.margin} m")
+    print(f"{'':<22}" + "".join(f"{k:>14}" for k in _summary(plain)))
+    for name, records in (("policy", plain), ("policy + filter", shielded)):
+        print(f"{name:<22}" + "".join(f"{v:>14.3f}" for v in _summary(records).values()))
+    print(f"the filter replaced {shield.replaced} of {shield.decisions} robot decisions "
+          f"({shield.replaced / max(shield.decisions, 1):.4f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
