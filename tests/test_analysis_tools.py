@@ -57,3 +57,22 @@ def test_average_weights_is_the_mean_and_refuses_another_run(tmp_path):
                             "policies/checkpoints/hrmr-navi-scal-v6.pt"], cwd=REPO,
                            capture_output=True, text=True, timeout=120)
     assert other.returncode != 0 and "another model config" in other.stderr
+
+
+def test_reactive_shield_compares_the_policy_with_and_without_the_filter():
+    done = subprocess.run(
+        [sys.executable, "tools/reactive_shield.py", "policies/checkpoints/hrmr-navi-scal-v7.pt",
+         "--robots", "12", "--scenario", "scalability", "--episodes", "2"],
+        cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rows = {line[:22].strip(): [float(x) for x in line[22:].split()]
+            for line in done.stdout.splitlines() if line.startswith("policy")}
+    assert set(rows) == {"policy", "policy + filter"}
+    for success, timeout, *_ in rows.values():
+        assert 0.0 <= success <= 1.0 and 0.0 <= timeout <= 1.0
+    replaced, decisions = (int(w) for w in done.stdout.split("replaced ")[1].split()[::2][:2])
+    assert 0 < replaced < decisions
+    bad = subprocess.run([sys.executable, "tools/reactive_shield.py", "orca", "--robots", "3",
+                          "--horizon", "40"], cwd=REPO, capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "--horizon must be 1 to 32" in bad.stderr
