@@ -149,6 +149,13 @@ class TrainerNode(Node):
                 f"step size {self.trainer.learning_rate_at(self.trainer.global_step):g} now, "
                 f"decaying to {self.trainer.meppo_config.lr_final:g} at step "
                 f"{self.trainer.run_config.total_steps} (the checkpoint's --lr-final schedule)")
+        if self.trainer.meppo_config.teacher_weight > 0:
+            # the teacher labels each step from the batched simulator's state (policies.
+            # safety_filter); the Transitions the robots send carry no such labels
+            self.get_logger().warning(
+                f"the checkpoint's recipe has the safety teacher (weight "
+                f"{self.trainer.meppo_config.teacher_weight:g}); over ROS it is not applied: "
+                "MEPPO alone")
         self.gamma = float(self.trainer.meppo_config.gamma)
         self.version = int(self.trainer.update_index)
         self.groups = [int(g) for g in p["groups"]]
