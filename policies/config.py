@@ -189,8 +189,11 @@ class MEPPOConfig:
             raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
         if not (self.teacher_weight >= 0.0 and math.isfinite(self.teacher_weight)):
             raise ValueError(f"teacher_weight must be a number >= 0, got {self.teacher_weight}")
-        if not 1 <= self.teacher_horizon <= 32:
-            raise ValueError(f"teacher_horizon must be 1 to 32 steps, got {self.teacher_horizon}")
+        from policies.safety_filter import MAX_HORIZON
+
+        if not 1 <= self.teacher_horizon <= MAX_HORIZON:
+            raise ValueError(f"teacher_horizon must be 1 to {MAX_HORIZON} steps, got "
+                             f"{self.teacher_horizon}")
 
 
 @dataclass

@@ -23,6 +23,9 @@ SPEED_FRACTIONS = np.linspace(0.0, 1.0, 5)
 """the grid's speeds, as shares of v_pref"""
 TURN_STEPS = 9
 """the grid's heading changes, evenly from -max_turn to +max_turn"""
+MAX_HORIZON = 32
+"""the longest look-ahead [steps]: the obstacle rows the simulator computes ahead of the
+current step (`sim_node.env.OBSTACLE_ROWS_AHEAD`, which the true-path variant reads)"""
 
 
 @dataclass(frozen=True)
@@ -141,8 +144,9 @@ class SafetyFilteredController:
     Counts the active robot decisions it saw and replaced (`decisions`, `replaced`)."""
 
     def __init__(self, inner, horizon: int, margin: float = 0.0, true_paths: bool = False):
-        if not 1 <= horizon <= 32:
-            raise ValueError(f"safety filter horizon must be 1 to 32 steps, got {horizon}")
+        if not 1 <= horizon <= MAX_HORIZON:
+            raise ValueError(f"safety filter horizon must be 1 to {MAX_HORIZON} steps, got "
+                             f"{horizon}")
         self.inner, self.horizon, self.margin, self.true_paths = (
             inner, horizon, margin, true_paths)
         self.decisions = self.replaced = 0

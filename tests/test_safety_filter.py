@@ -168,3 +168,10 @@ def test_eval_runs_a_policy_behind_the_filter(tmp_path):
                  "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["safety_filter"] == 8 and len(result["records"]) == 2
+
+
+def test_the_longest_look_ahead_is_the_simulators_obstacle_rows_ahead():
+    from policies.safety_filter import MAX_HORIZON
+    from sim_node.env import OBSTACLE_ROWS_AHEAD
+
+    assert MAX_HORIZON == OBSTACLE_ROWS_AHEAD

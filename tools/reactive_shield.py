@@ -23,16 +23,15 @@ from __future__ import annotations
 
 from analysis_setup import policy_parser, scenario_and_controller
 
-from policies.safety_filter import SafetyFilteredController
+from policies.safety_filter import MAX_HORIZON, SafetyFilteredController
 from sim_node.evaluate import evaluate
 
 
-def _summary(records: list[dict]) -> dict[str, float]:
-    n = len(records)
-    kinds = {k: sum(k in r["collision_with"] for r in records) / n
-             for k in ("obstacle", "robot", "parked robot")}
-    return {"success": sum(r["outcome"] == "success" for r in records) / n,
-            "timeout": sum(r["outcome"] == "timeout" for r in records) / n, **kinds}
+def _summary(metrics: dict) -> dict[str, float]:
+    """The evaluation's rates, with its collision shares by kind."""
+    kinds = metrics["collision_with"]
+    return {"success": metrics["success_rate"], "timeout": metrics["timeout_rate"],
+            **{k: kinds.get(k, 0.0) for k in ("obstacle", "robot", "parked robot")}}
 
 
 def main() -> int:
@@ -44,20 +43,20 @@ def main() -> int:
                         help="obstacles ahead: at their current velocity (what a robot sees) "
                         "or along their true future path (%(default)s)")
     args = parser.parse_args()
-    if not 1 <= args.horizon <= 32:
-        parser.error(f"--horizon must be 1 to 32 steps (the simulator's obstacle rows ahead), "
-                     f"got {args.horizon}")
+    if not 1 <= args.horizon <= MAX_HORIZON:
+        parser.error(f"--horizon must be 1 to {MAX_HORIZON} steps (the simulator's obstacle "
+                     f"rows ahead), got {args.horizon}")
     cfg, controller = scenario_and_controller(args)
-    plain = evaluate(controller, cfg, args.episodes, args.seed).records
+    plain = evaluate(controller, cfg, args.episodes, args.seed).metrics
     shield = SafetyFilteredController(controller, args.horizon, args.margin,
                                       true_paths=args.prediction == "true")
-    shielded = evaluate(shield, cfg, args.episodes, args.seed).records
+    shielded = evaluate(shield, cfg, args.episodes, args.seed).metrics
     print(f"{args.policy} on {args.scenario}, N = {cfg.num_robots}, M = {cfg.n_obstacles}, "
           f"seed {args.seed}, {args.episodes} episodes; filter: {args.prediction} velocity, "
           f"{args.horizon} steps, margin {args.margin} m")
     print(f"{'':<22}" + "".join(f"{k:>14}" for k in _summary(plain)))
-    for name, records in (("policy", plain), ("policy + filter", shielded)):
-        print(f"{name:<22}" + "".join(f"{v:>14.3f}" for v in _summary(records).values()))
+    for name, metrics in (("policy", plain), ("policy + filter", shielded)):
+        print(f"{name:<22}" + "".join(f"{v:>14.3f}" for v in _summary(metrics).values()))
     print(f"the filter replaced {shield.replaced} of {shield.decisions} robot decisions "
           f"({shield.replaced / max(shield.decisions, 1):.4f})")
     return 0

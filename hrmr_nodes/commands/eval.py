@@ -118,8 +118,10 @@ def run(args: argparse.Namespace) -> int:
     args.threads = threads_flag(args.threads)
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
-    if not (args.safety_filter == 0 or 1 <= args.safety_filter <= 32):
-        raise CommandError(f"--safety-filter must be 0 (off) or 1 to 32 steps, got "
+    from policies.safety_filter import MAX_HORIZON
+
+    if not (args.safety_filter == 0 or 1 <= args.safety_filter <= MAX_HORIZON):
+        raise CommandError(f"--safety-filter must be 0 (off) or 1 to {MAX_HORIZON} steps, got "
                            f"{args.safety_filter}")
     import torch
 

@@ -238,8 +238,11 @@ def _handler(args: argparse.Namespace) -> int:
         raise CommandError(f"--update-chunk must be >= 0, got {args.update_chunk}")
     if not (args.teacher_weight >= 0 and math.isfinite(args.teacher_weight)):
         raise CommandError(f"--teacher-weight must be a number >= 0, got {args.teacher_weight}")
-    if not 1 <= args.teacher_horizon <= 32:
-        raise CommandError(f"--teacher-horizon must be 1 to 32 steps, got {args.teacher_horizon}")
+    from policies.safety_filter import MAX_HORIZON
+
+    if not 1 <= args.teacher_horizon <= MAX_HORIZON:
+        raise CommandError(f"--teacher-horizon must be 1 to {MAX_HORIZON} steps, got "
+                           f"{args.teacher_horizon}")
     if args.workers < 1:
         raise CommandError(f"--workers must be >= 1, got {args.workers}")
     from policies.distributed import Workers
