@@ -172,6 +172,9 @@ class MEPPOConfig:
     hit (DAgger-style: the policy's own states, the filter's labels).  0 = MEPPO alone."""
     teacher_horizon: int = 8
     """steps the safety teacher looks ahead (`policies.safety_filter`)."""
+    teacher_robots: str = "none"
+    """which other robots the safety teacher's filter avoids besides the obstacles
+    (`policies.safety_filter.ROBOT_CHOICES`: none, parked, all)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
@@ -189,7 +192,11 @@ class MEPPOConfig:
             raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
         if not (self.teacher_weight >= 0.0 and math.isfinite(self.teacher_weight)):
             raise ValueError(f"teacher_weight must be a number >= 0, got {self.teacher_weight}")
-        from policies.safety_filter import MAX_HORIZON
+        from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES
+
+        if self.teacher_robots not in ROBOT_CHOICES:
+            raise ValueError(f"teacher_robots must be one of {ROBOT_CHOICES}, got "
+                             f"{self.teacher_robots!r}")
 
         if not 1 <= self.teacher_horizon <= MAX_HORIZON:
             raise ValueError(f"teacher_horizon must be 1 to {MAX_HORIZON} steps, got "

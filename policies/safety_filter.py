@@ -26,6 +26,11 @@ TURN_STEPS = 9
 MAX_HORIZON = 32
 """the longest look-ahead [steps]: the obstacle rows the simulator computes ahead of the
 current step (`sim_node.env.OBSTACLE_ROWS_AHEAD`, which the true-path variant reads)"""
+ROBOT_CHOICES = ("none", "parked", "all")
+"""which other robots the check avoids besides the obstacles: none; the robots parked on
+their targets (static discs); or also every moving robot, taken to keep its current velocity.
+Why "parked": a robot steered away from an obstacle by the obstacle-only check can drive into
+a robot parked on its target (run G20); the policy already avoids the moving robots."""
 
 
 @dataclass(frozen=True)
@@ -77,14 +82,16 @@ def first_touch(pos: np.ndarray, vel: np.ndarray, paths: np.ndarray, orad: np.nd
 
 def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed: np.ndarray,
                    turn: np.ndarray, opos: np.ndarray, paths: np.ndarray, orad: np.ndarray,
-                   kin: Kinematics, margin: float = 0.0,
+                   kin: Kinematics, margin: float = 0.0, considered: np.ndarray | None = None,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The commands (speed, turn: (B, N)) with each active robot's unsafe one replaced.
 
     opos (B, M, 2): the obstacles now (what is within detection range is what a robot sees);
-    paths (B, H, M, 2): where they are taken to be 1..H steps ahead.  Returns the new speed,
-    the new turn and the (B, N) mask of replaced commands.  A command is only replaced by one
-    that stays clear for longer, so a robot that cannot do better keeps its own.
+    paths (B, H, M, 2): where they are taken to be 1..H steps ahead; considered (B, N, M):
+    which of them each robot may avoid at all (default every one; other robots appended as
+    obstacles are not considered by themselves).  Returns the new speed, the new turn and the
+    (B, N) mask of replaced commands.  A command is only replaced by one that stays clear for
+    longer, so a robot that cannot do better keeps its own.
     """
     speed = np.clip(np.asarray(speed, dtype=np.float64), 0.0, kin.v_pref)
     turn = np.clip(np.asarray(turn, dtype=np.float64), -kin.max_turn, kin.max_turn)
@@ -93,6 +100,8 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     if not active.any() or opos.shape[1] == 0:
         return speed, turn, replaced
     seen = np.linalg.norm(pos[:, :, None] - opos[:, None], axis=-1) < kin.detection_range
+    if considered is not None:
+        seen &= considered
     grid_speed, grid_turn = candidate_grid(kin)
     all_speed = np.concatenate(
         [speed[..., None], np.broadcast_to(grid_speed, speed.shape + grid_speed.shape)], -1)
@@ -114,14 +123,18 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
 
 
 def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
-                        margin: float = 0.0, true_paths: bool = False,
+                        margin: float = 0.0, true_paths: bool = False, robots: str = "none",
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`safer_commands` on a `sim_node.env.BatchedNavEnv`'s current state.
 
     true_paths: take the obstacles' true future (which the simulator knows in advance, since
     obstacles never see the robots) instead of their current velocity: a bound on what better
-    prediction could add, not something a robot could do.
+    prediction could add, not something a robot could do.  robots: which other robots are
+    avoided too (`ROBOT_CHOICES`), only those a robot could observe: the parked ones where
+    the scenario keeps them as obstacles, the moving ones at their current velocity.
     """
+    if robots not in ROBOT_CHOICES:
+        raise ValueError(f"robots must be one of {ROBOT_CHOICES}, got {robots!r}")
     kin = Kinematics.of(env.config)
     opos, ovel, orad = env.obstacle_state()
     if true_paths:
@@ -134,7 +147,33 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
     else:
         paths = constant_velocity_paths(opos, ovel, kin.dt, horizon)
     active = env.active & env.running[:, None]
-    return safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin, margin)
+    considered = None
+    if robots != "none":
+        opos, paths, orad, considered = _with_robots(env, active, opos, paths, orad, kin.dt,
+                                                     robots == "all")
+    return safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin,
+                          margin, considered)
+
+
+def _with_robots(env, active: np.ndarray, opos: np.ndarray, paths: np.ndarray,
+                 orad: np.ndarray, dt: float, moving: bool,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The obstacles with the other robots appended as discs of the robot radius: parked
+    robots (where the scenario keeps them) standing still, and with `moving` the active
+    robots at their current velocity.  Returns opos, paths, orad and the (B, N, M + N) mask
+    of what each robot considers (never itself, never a robot that has left the arena)."""
+    B, N = env.pos.shape[:2]
+    horizon = paths.shape[1]
+    parked = env.arrived & env.parked_visible
+    present = parked | (active if moving else np.zeros_like(active))
+    rvel = np.where(active[..., None] & moving, env.vel, 0.0)
+    rpaths = constant_velocity_paths(env.pos, rvel, dt, horizon)
+    considered = np.concatenate([
+        np.ones((B, N, opos.shape[1]), dtype=bool),
+        present[:, None, :] & ~np.eye(N, dtype=bool)[None]], axis=-1)
+    return (np.concatenate([opos, env.pos], axis=1), np.concatenate([paths, rpaths], axis=2),
+            np.concatenate([orad, np.full((B, N), env.config.robot_radius)], axis=1),
+            considered)
 
 
 class SafetyFilteredController:
@@ -143,12 +182,16 @@ class SafetyFilteredController:
 
     Counts the active robot decisions it saw and replaced (`decisions`, `replaced`)."""
 
-    def __init__(self, inner, horizon: int, margin: float = 0.0, true_paths: bool = False):
+    def __init__(self, inner, horizon: int, margin: float = 0.0, true_paths: bool = False,
+                 robots: str = "none"):
         if not 1 <= horizon <= MAX_HORIZON:
             raise ValueError(f"safety filter horizon must be 1 to {MAX_HORIZON} steps, got "
                              f"{horizon}")
-        self.inner, self.horizon, self.margin, self.true_paths = (
-            inner, horizon, margin, true_paths)
+        if robots not in ROBOT_CHOICES:
+            raise ValueError(f"safety filter robots must be one of {ROBOT_CHOICES}, got "
+                             f"{robots!r}")
+        self.inner, self.horizon, self.margin, self.true_paths, self.robots = (
+            inner, horizon, margin, true_paths, robots)
         self.decisions = self.replaced = 0
 
     def reset(self, env) -> None:
@@ -157,7 +200,7 @@ class SafetyFilteredController:
     def act(self, env, obs):
         speed, turn, target = self.inner.act(env, obs)
         new_speed, new_turn, replaced = filter_env_commands(
-            env, speed, turn, self.horizon, self.margin, self.true_paths)
+            env, speed, turn, self.horizon, self.margin, self.true_paths, self.robots)
         self.decisions += int((env.active & env.running[:, None]).sum())
         self.replaced += int(replaced.sum())
         return (np.where(replaced, new_speed, speed).astype(np.asarray(speed).dtype),

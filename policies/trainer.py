@@ -136,7 +136,7 @@ class _SummedStats:
 
 def collect_rollout(
     env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9,
-    speed_entropy_weight: float = 1.0, teacher_horizon: int = 0,
+    speed_entropy_weight: float = 1.0, teacher_horizon: int = 0, teacher_robots: str = "none",
 ):
     """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
 
@@ -145,6 +145,7 @@ def collect_rollout(
     teacher_horizon > 0: each step's deterministic commands also go through
     `policies.safety_filter` (that many steps ahead), and the rollout carries its labels
     (`teacher_raw`, `teacher_mask`); the executed actions are the sampled ones all the same.
+    teacher_robots: which other robots the filter avoids too (`safety_filter.ROBOT_CHOICES`).
     """
     stored: list[TorchObs] = []
     keys = ("raw", "target", "log_prob", "value", "entropy", "reward", "done", "valid")
@@ -159,7 +160,7 @@ def collect_rollout(
                                         model.config.speed_headroom)
             if teacher_horizon:
                 _label_with_teacher(env, out, tobs, max_turn, model.config.speed_headroom,
-                                    teacher_horizon, buf)
+                                    teacher_horizon, teacher_robots, buf)
             result = env.step(speed.numpy(), turn.numpy(), out.target.numpy())
             reward = np.asarray(result.reward, dtype=np.float32)
             active = np.asarray(obs.active, dtype=bool)
@@ -191,13 +192,13 @@ def collect_rollout(
 
 
 def _label_with_teacher(env, out, tobs, max_turn: float, speed_headroom: float, horizon: int,
-                        buf: dict[str, list]) -> None:
+                        robots: str, buf: dict[str, list]) -> None:
     """The safety teacher's label of this step (before the env moves): the filter's command
     where it replaced the deterministic one."""
     v_pref = tobs.ego[..., 3]
     mean_speed, mean_turn = to_env_action(out.mean, v_pref, max_turn, speed_headroom)
     speed, turn, replaced = filter_env_commands(env, mean_speed.numpy(), mean_turn.numpy(),
-                                                horizon)
+                                                horizon, robots=robots)
     raw = from_env_action(torch.from_numpy(speed).to(out.mean.dtype),
                           torch.from_numpy(turn).to(out.mean.dtype), v_pref, max_turn,
                           speed_headroom)
@@ -369,6 +370,7 @@ class Trainer:
         rollout, stats, _ = collect_rollout(
             env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma,
             cfg.speed_entropy_weight, cfg.teacher_horizon if cfg.teacher_weight > 0 else 0,
+            cfg.teacher_robots,
         )
         stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)

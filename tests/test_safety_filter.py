@@ -147,13 +147,21 @@ def test_collect_rollout_labels_a_subset_of_the_valid_steps():
     assert not (rollout.teacher_mask & ~rollout.valid.bool()).any()
     assert rollout.teacher_mask.any()
     assert torch.isfinite(rollout.teacher_raw).all()
+    # the same states (the teacher never changes what is executed) with every robot avoided
+    # too: the robots reach the labels (76 labelled robot-steps without them, 103 with them)
+    with_robots, _, _ = collect_rollout(env, model, env.reset(seed=5), 40, cfg.max_turn,
+                                        torch.Generator().manual_seed(0), teacher_horizon=8,
+                                        teacher_robots="all")
+    assert torch.equal(with_robots.raw, rollout.raw)
+    assert with_robots.teacher_mask.sum() > rollout.teacher_mask.sum()
     plain, _, _ = collect_rollout(env, model, env.reset(seed=5), 4, cfg.max_turn,
                                   torch.Generator().manual_seed(0))
     assert plain.teacher_mask is None
 
 
 @pytest.mark.parametrize("kwargs", [{"teacher_weight": -1.0}, {"teacher_weight": math.nan},
-                                    {"teacher_horizon": 0}, {"teacher_horizon": 33}])
+                                    {"teacher_horizon": 0}, {"teacher_horizon": 33},
+                                    {"teacher_robots": "some"}])
 def test_bad_teacher_settings_are_refused(kwargs):
     with pytest.raises(ValueError, match="teacher_"):
         MEPPOConfig(**kwargs)
@@ -164,10 +172,11 @@ def test_eval_runs_a_policy_behind_the_filter(tmp_path):
 
     out = tmp_path / "eval.json"
     assert main(["eval", "--policy", "orca", "--scenario", "scalability", "--robots", "12",
-                 "--episodes", "2", "--seed", "777", "--safety-filter", "8", "--no-progress",
-                 "--json", str(out)]) == 0
+                 "--episodes", "2", "--seed", "777", "--safety-filter", "8", "--filter-robots",
+                 "parked", "--no-progress", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["safety_filter"] == 8 and len(result["records"]) == 2
+    assert result["filter_robots"] == "parked"
 
 
 def test_the_longest_look_ahead_is_the_simulators_obstacle_rows_ahead():
@@ -175,3 +184,53 @@ def test_the_longest_look_ahead_is_the_simulators_obstacle_rows_ahead():
     from sim_node.env import OBSTACLE_ROWS_AHEAD
 
     assert MAX_HORIZON == OBSTACLE_ROWS_AHEAD
+
+
+def _two_robots(parked_robots: str = "obstacle") -> BatchedNavEnv:
+    """One env, no obstacles, robot 0 at the origin heading +x, robot 1 0.4 m ahead of it."""
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=2, num_obstacles=0,
+                                                        parked_robots=parked_robots)
+    env = BatchedNavEnv(cfg, 1, seed=0, auto_reset=False)
+    env.reset(0)
+    env.pos[0] = [[0.0, 0.0], [0.4, 0.0]]
+    env.theta[0] = [0.0, np.pi]
+    env.vel[0] = 0.0
+    return env
+
+
+def _robot0_replaced(env, robots: str) -> bool:
+    full = np.full((1, 2), env.config.v_pref)
+    return bool(filter_env_commands(env, full, np.zeros((1, 2)), 8, robots=robots)[2][0, 0])
+
+
+def test_a_robot_parked_ahead_is_avoided_only_when_the_filter_is_given_the_parked_robots():
+    env = _two_robots()
+    env.active[0, 1], env.arrived[0, 1] = False, True
+    assert not _robot0_replaced(env, "none")
+    assert _robot0_replaced(env, "parked") and _robot0_replaced(env, "all")
+    speed, turn, _ = filter_env_commands(env, np.full((1, 2), env.config.v_pref),
+                                         np.zeros((1, 2)), 8, robots="parked")
+    heading = env.theta[0, 0] + turn[0, 0]
+    for k in range(1, 9):  # the replacement stays clear of the parked disc over the horizon
+        at = speed[0, 0] * k * env.config.dt * np.array([np.cos(heading), np.sin(heading)])
+        assert np.linalg.norm(at - env.pos[0, 1]) >= 2 * env.config.robot_radius
+    # where parked robots leave the arena they are not there to avoid
+    gone = _two_robots(parked_robots="removed")
+    gone.active[0, 1], gone.arrived[0, 1] = False, True
+    assert not _robot0_replaced(gone, "parked")
+
+
+def test_a_moving_robot_is_avoided_only_with_all_robots_and_a_robot_never_avoids_itself():
+    env = _two_robots()
+    env.vel[0, 1] = [-env.config.v_pref, 0.0]  # robot 1 drives at robot 0
+    assert not _robot0_replaced(env, "parked")
+    assert _robot0_replaced(env, "all")
+    env.vel[0, 1] = [0.0, 0.0]
+    env.pos[0, 1] = [0.0, 3.0]  # far away and standing: nothing but itself within range
+    assert not _robot0_replaced(env, "all")
+
+
+def test_bad_filter_robots_are_refused():
+    env = _two_robots()
+    with pytest.raises(ValueError, match="robots must be one of"):
+        filter_env_commands(env, np.zeros((1, 2)), np.zeros((1, 2)), 8, robots="moving")

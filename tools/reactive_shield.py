@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from analysis_setup import policy_parser, scenario_and_controller
 
-from policies.safety_filter import MAX_HORIZON, SafetyFilteredController
+from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES, SafetyFilteredController
 from sim_node.evaluate import evaluate
 
 
@@ -42,6 +42,9 @@ def main() -> int:
     parser.add_argument("--prediction", choices=("constant", "true"), default="constant",
                         help="obstacles ahead: at their current velocity (what a robot sees) "
                         "or along their true future path (%(default)s)")
+    parser.add_argument("--filter-robots", choices=ROBOT_CHOICES, default="none",
+                        help="other robots the filter avoids too: none, those parked on their "
+                        "targets, or all (moving ones at current velocity) (%(default)s)")
     args = parser.parse_args()
     if not 1 <= args.horizon <= MAX_HORIZON:
         parser.error(f"--horizon must be 1 to {MAX_HORIZON} steps (the simulator's obstacle "
@@ -49,11 +52,12 @@ def main() -> int:
     cfg, controller = scenario_and_controller(args)
     plain = evaluate(controller, cfg, args.episodes, args.seed).metrics
     shield = SafetyFilteredController(controller, args.horizon, args.margin,
-                                      true_paths=args.prediction == "true")
+                                      true_paths=args.prediction == "true",
+                                      robots=args.filter_robots)
     shielded = evaluate(shield, cfg, args.episodes, args.seed).metrics
     print(f"{args.policy} on {args.scenario}, N = {cfg.num_robots}, M = {cfg.n_obstacles}, "
           f"seed {args.seed}, {args.episodes} episodes; filter: {args.prediction} velocity, "
-          f"{args.horizon} steps, margin {args.margin} m")
+          f"{args.horizon} steps, margin {args.margin} m, other robots: {args.filter_robots}")
     print(f"{'':<22}" + "".join(f"{k:>14}" for k in _summary(plain)))
     for name, metrics in (("policy", plain), ("policy + filter", shielded)):
         print(f"{name:<22}" + "".join(f"{v:>14.3f}" for v in _summary(metrics).values()))

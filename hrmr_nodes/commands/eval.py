@@ -12,6 +12,7 @@ from hrmr_nodes.commands import CommandError, renamed_flag, threads_flag
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from policies.safety_filter import ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
     parser = subparsers.add_parser(
@@ -43,6 +44,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "looking STEPS (1-32) ahead: a command whose straight line meets an obstacle the "
         "robot sees (moving on at its current velocity) is replaced by the grid command that "
         "stays clear longest; targets are the policy's (default 0: no filter)",
+    )
+    parser.add_argument(
+        "--filter-robots", choices=ROBOT_CHOICES, default="none",
+        help="with --safety-filter: other robots the filter avoids besides the obstacles: "
+        "none, the robots parked on their targets, or all (moving ones at their current "
+        "velocity) (default: %(default)s)",
     )
     parser.add_argument("--json", type=Path, default=None, help="write metrics and records here")
     parser.add_argument(
@@ -84,23 +91,24 @@ def load_controller(policy: str, deterministic: bool, orca_assignment: str = "op
         raise CommandError(f"--policy {policy}: cannot load the checkpoint ({err})") from err
 
 
-def filtered(controller, safety_filter: int):
+def filtered(controller, safety_filter: int, filter_robots: str = "none"):
     """`controller` behind the safety filter of `--safety-filter` (0: as it is)."""
     if safety_filter == 0:
         return controller
     from policies.safety_filter import SafetyFilteredController
 
-    return SafetyFilteredController(controller, safety_filter)
+    return SafetyFilteredController(controller, safety_filter, robots=filter_robots)
 
 
 def worker_controller(policy: str, deterministic: bool, orca_assignment: str, threads: int,
-                      safety_filter: int = 0):
+                      safety_filter: int = 0, filter_robots: str = "none"):
     """The controller of one `--workers` process, with the parent's torch threads (a thread
     count changes the last bits of a policy's actions)."""
     import torch
 
     torch.set_num_threads(threads)
-    return filtered(load_controller(policy, deterministic, orca_assignment), safety_filter)
+    return filtered(load_controller(policy, deterministic, orca_assignment), safety_filter,
+                    filter_robots)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -128,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     controller = filtered(load_controller(args.policy, deterministic=not args.stochastic,
                                           orca_assignment=args.orca_assignment),
-                          args.safety_filter)
+                          args.safety_filter, args.filter_robots)
     n_plot = args.plot_episodes if args.plot is not None else 0
     start = time.perf_counter()
     try:
@@ -137,13 +145,15 @@ def run(args: argparse.Namespace) -> int:
             record_trajectories=n_plot, progress=not args.no_progress, workers=args.workers,
             make_controller=functools.partial(
                 worker_controller, args.policy, not args.stochastic, args.orca_assignment,
-                args.threads, args.safety_filter),
+                args.threads, args.safety_filter, args.filter_robots),
         )
     except ConfigError as err:
         raise CommandError(str(err)) from err
     wall = time.perf_counter() - start
     metrics = dict(result.metrics, policy=args.policy, deterministic=not args.stochastic,
-                   safety_filter=args.safety_filter, wall_s=round(wall, 3))
+                   safety_filter=args.safety_filter,
+                   filter_robots=args.filter_robots if args.safety_filter else None,
+                   wall_s=round(wall, 3))
     print(format_table(metrics, title=f"policy {args.policy}"))
     print(f"({wall:.1f} s)")
     if args.plot is not None:

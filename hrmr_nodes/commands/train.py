@@ -20,6 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
+    from policies.safety_filter import ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
     add_scenario_arguments(parser)
@@ -105,6 +106,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "weight (default 0: MEPPO alone)")
     g.add_argument("--teacher-horizon", type=int, default=8, metavar="STEPS",
                    help="steps the safety teacher looks ahead (1-32)")
+    g.add_argument("--teacher-robots", choices=ROBOT_CHOICES, default="none",
+                   help="other robots the safety teacher avoids besides the obstacles: none, "
+                   "the robots parked on their targets, or all (moving ones at their current "
+                   "velocity) (default: %(default)s)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -275,6 +280,7 @@ def _handler(args: argparse.Namespace) -> int:
                     near_obstacle_gap=args.near_obstacle_gap,
                     teacher_weight=args.teacher_weight,
                     teacher_horizon=args.teacher_horizon,
+                    teacher_robots=args.teacher_robots,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
