@@ -102,24 +102,32 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     seen = np.linalg.norm(pos[:, :, None] - opos[:, None], axis=-1) < kin.detection_range
     if considered is not None:
         seen &= considered
-    grid_speed, grid_turn = candidate_grid(kin)
-    all_speed = np.concatenate(
-        [speed[..., None], np.broadcast_to(grid_speed, speed.shape + grid_speed.shape)], -1)
-    all_turn = np.concatenate(
-        [turn[..., None], np.broadcast_to(grid_turn, turn.shape + grid_turn.shape)], -1)
-    heading = theta[..., None] + all_turn
-    vel = all_speed[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
-    first = first_touch(pos, vel, paths, orad, seen, kin.robot_radius, kin.dt, margin)
-    unsafe = active & (first[..., 0] <= horizon)
+    own_vel = _velocities(theta, speed, turn)[..., None, :]  # (B, N, 1, 2)
+    own_first = first_touch(pos, own_vel, paths, orad, seen, kin.robot_radius, kin.dt,
+                            margin)[..., 0]
+    unsafe = active & (own_first <= horizon)
     if not unsafe.any():
         return speed, turn, replaced
-    grid_first = first[..., 1:]
-    longest = grid_first.max(axis=-1, keepdims=True)
-    deviation = np.linalg.norm(vel[..., 1:, :] - vel[..., :1, :], axis=-1)
-    choice = np.argmin(np.where(grid_first == longest, deviation, np.inf), axis=-1)
-    replaced = unsafe & (longest[..., 0] > first[..., 0])
-    return (np.where(replaced, grid_speed[choice], speed),
-            np.where(replaced, grid_turn[choice], turn), replaced)
+    # the grid only for the unsafe robots (a few in a hundred): each one its own batch row
+    b, n = np.nonzero(unsafe)
+    grid_speed, grid_turn = candidate_grid(kin)
+    grid_vel = _velocities(theta[b, n, None], grid_speed, grid_turn)  # (K, C, 2)
+    grid_first = first_touch(pos[b, n, None], grid_vel[:, None], paths[b], orad[b],
+                             seen[b, n, None], kin.robot_radius, kin.dt, margin)[:, 0]
+    longest = grid_first.max(axis=-1)
+    deviation = np.linalg.norm(grid_vel - own_vel[b, n], axis=-1)
+    choice = np.argmin(np.where(grid_first == longest[:, None], deviation, np.inf), axis=-1)
+    better = longest > own_first[b, n]
+    b, n, choice = b[better], n[better], choice[better]
+    speed, turn = speed.copy(), turn.copy()
+    speed[b, n], turn[b, n], replaced[b, n] = grid_speed[choice], grid_turn[choice], True
+    return speed, turn, replaced
+
+
+def _velocities(theta: np.ndarray, speed: np.ndarray, turn: np.ndarray) -> np.ndarray:
+    """(..., 2) velocity after the heading change `turn` at `speed` (broadcast together)."""
+    heading = theta + turn
+    return np.asarray(speed)[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
 
 
 def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
