@@ -63,6 +63,10 @@ class LaunchConfig:
     step_deadline: float = 2.0
     hop_deadline: float = 0.5
     stochastic: bool = False
+    safety_filter: int = 0
+    """steps the robots' safety filter looks ahead (`policies.safety_filter`; 0: off)"""
+    filter_robots: str = "none"
+    """robots the safety filter avoids too (`policies.safety_filter.ROBOT_CHOICES`)"""
     timeout_s: float = 3600.0
     quiet: bool = False
     train: bool = False
@@ -206,6 +210,9 @@ class LaunchConfig:
             "update_dir": str(Path(self.train_output).resolve().parent) if self.train else "",
             "keyring": self.keyring_param(),
             "run_id": self.run_id,
+            "safety_filter": self.safety_filter,
+            "filter_robots": self.filter_robots,
+            "step_dt": float(self.resolved_scenario().dt) if self.safety_filter else 0.0,
         }
 
     def trainer_parameters(self, robots: int) -> dict:

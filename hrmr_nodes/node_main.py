@@ -190,10 +190,16 @@ def report_line(node) -> str | None:
         return (f"robot_{node.robot_id}: {stats.steps} decisions, {stats.messages_used} "
                 f"messages used, {stats.messages_missing} missing at deadline, "
                 f"{stats.messages_resent} resent, dropped "
-                f"{dict(stats.dropped)}{_training(node)}{_auth(node)}")
+                f"{dict(stats.dropped)}{_filtered(node)}{_training(node)}{_auth(node)}")
     return (f"simulator: {stats.steps} steps{_stepping(stats)}, {stats.robots_held} robot-steps "
             f"held, commands dropped {stats.commands_dropped}{_paced(stats)}{_auth(node)}"
             f"{_window(stats)}")
+
+
+def _filtered(node) -> str:
+    if not getattr(node, "safety_filter", 0):
+        return ""
+    return f", {node.stats.commands_filtered} commands replaced by the safety filter"
 
 
 def _paced(stats) -> str:

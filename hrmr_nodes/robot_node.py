@@ -44,6 +44,12 @@ from policies.model import (
     local_encoding,
     to_env_action,
 )
+from policies.safety_filter import (
+    MAX_HORIZON,
+    ROBOT_CHOICES,
+    Kinematics,
+    filter_observed_command,
+)
 from sim_node.observation import build_local_observation
 
 SIMULATOR, TRAINER = ["simulator"], ["trainer"]  # the receivers of commands, transitions
@@ -69,6 +75,12 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                                    "checkpoint's meppo_config, else 1)"),
     "keyring": ("", "the run's keyring folder (messages signed and checked); empty: insecure"),
     "run_id": (0, "the launch's id in every Auth block (0: the keyring's own run id)"),
+    "safety_filter": (0, "steps (1-32) policies.safety_filter looks ahead on each command: "
+                         "one whose straight line meets an observed obstacle (or robot, see "
+                         "filter_robots) is replaced by a safer one (0: off; not in training)"),
+    "filter_robots": ("none", "robots the safety filter avoids too: none, parked, all"),
+    "step_dt": (0.0, "the simulator's step [s], which the safety filter's straight lines "
+                     "need (the launcher sets it)"),
     "update_dir": ("", "training: file:// policy updates are read only from under this folder "
                        "(the trainer's output folder; empty: any folder)"),
 }
@@ -98,6 +110,8 @@ class RobotNodeStats:
     messages_missing: int = 0
     messages_resent: int = 0
     """own messages sent again: while a hop waited, or answering a neighbour still at it"""
+    commands_filtered: int = 0
+    """commands the safety filter replaced"""
     dropped: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     decision_wall_s: list[float] = field(default_factory=list)
 
@@ -132,6 +146,7 @@ class RobotNode(Node):
                              f"{self.hop_deadline} and {self.resend_after}")
         self.comm_range = float(self.get_parameter("comm_range").value)
         self.future_steps = int(self.get_parameter("future_steps_kept").value)
+        self._read_safety_filter()
         checkpoint = None
         if model is None:
             policy = str(self.get_parameter("policy").value)
@@ -198,6 +213,23 @@ class RobotNode(Node):
         self.train = bool(self.get_parameter("train").value)
         if self.train:
             self._init_training(checkpoint, group_arg)
+
+    def _read_safety_filter(self) -> None:
+        self.safety_filter = int(self.get_parameter("safety_filter").value)
+        self.filter_robots = str(self.get_parameter("filter_robots").value)
+        self.step_dt = float(self.get_parameter("step_dt").value)
+        if not 0 <= self.safety_filter <= MAX_HORIZON:
+            raise ValueError(f"safety_filter must be 0 (off) or 1 to {MAX_HORIZON} steps, got "
+                             f"{self.safety_filter}")
+        if self.filter_robots not in ROBOT_CHOICES:
+            raise ValueError(f"filter_robots must be one of {ROBOT_CHOICES}, got "
+                             f"{self.filter_robots!r}")
+        if self.safety_filter and not (self.step_dt > 0 and np.isfinite(self.step_dt)):
+            raise ValueError(f"safety_filter needs step_dt, the simulator's step [s] > 0, got "
+                             f"{self.step_dt}")
+        if self.safety_filter and bool(self.get_parameter("train").value):
+            raise ValueError("safety_filter is not for training: a Transition must carry the "
+                             "command the robot sampled")
 
     # ---- observation -> local encoding -------------------------------------------------------
     def _on_observation(self, msg: Observation) -> None:
@@ -415,18 +447,34 @@ class RobotNode(Node):
             v_pref = torch.tensor(np.float32(self._obs["v_pref"]))
             speed, turn = to_env_action(out.raw, v_pref, float(self._obs["max_turn"]),
                                         self.model.config.speed_headroom)
+        command = float(np.float32(speed.item())), float(np.float32(turn.item()))
+        if self.safety_filter:
+            command = self._filtered(*command)
         episode, step = self._key
         self._last_target = (episode, int(out.target.item()))
         self._send_command(self.auth.sign(to_msg(RobotCommand, {
             "stamp_ns": self._obs["stamp_ns"], "robot_id": self.robot_id, "episode": episode,
-            "step": step, "speed": float(np.float32(speed.item())),
-            "heading_change": float(np.float32(turn.item())),
+            "step": step, "speed": command[0], "heading_change": command[1],
             "target_index": int(out.target.item()),
         }), SIMULATOR))
         self.stats.steps += 1
         self.stats.decision_wall_s.append(time.perf_counter() - self._decision_started)
         if self.train:
             self._remember_action(out, speed, turn)
+
+    def _filtered(self, speed: float, turn: float) -> tuple[float, float]:
+        """The command through the safety filter, on what this step's Observation shows (the
+        simulator sent only what is within detection range)."""
+        data = self._obs
+        kin = Kinematics(float(data["ego"]["radius"]), float(data["v_pref"]),
+                         float(data["max_turn"]), self.step_dt, np.inf)
+        status = np.asarray(data["robot_status"])
+        speed, turn, replaced = filter_observed_command(
+            speed, turn, data["ego"], kin, data["obstacle_states"], data["robot_states"],
+            status == RobotState.STATUS_ARRIVED, status == RobotState.STATUS_ACTIVE,
+            self.safety_filter, self.filter_robots)
+        self.stats.commands_filtered += int(replaced)
+        return float(np.float32(speed)), float(np.float32(turn))
 
     def _send_command(self, msg) -> None:
         if not self._commands_matched and (

@@ -184,6 +184,39 @@ def _with_robots(env, active: np.ndarray, opos: np.ndarray, paths: np.ndarray,
             considered)
 
 
+def filter_observed_command(speed: float, turn: float, ego: dict, kin: Kinematics,
+                            obstacles: np.ndarray, robots: np.ndarray, parked: np.ndarray,
+                            moving: np.ndarray, horizon: int, robots_choice: str = "none",
+                            ) -> tuple[float, float, bool]:
+    """One robot's command through `safer_commands`, from what its own observation carries
+    (the ROS robot node's path; the simulator sent only what is within detection range).
+
+    ego: position (2,), heading; obstacles (n_o, 5) rows [px, py, vx, vy, radius]; robots
+    (n_r, 6) rows [px, py, vx, vy, heading, radius] with (n_r,) masks of the parked and the
+    moving ones.  Returns the speed, the turn and whether the command was replaced."""
+    if robots_choice not in ROBOT_CHOICES:
+        raise ValueError(f"robots must be one of {ROBOT_CHOICES}, got {robots_choice!r}")
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 5)
+    robots = np.asarray(robots, dtype=np.float64).reshape(-1, 6)
+    keep = np.zeros(len(robots), dtype=bool)
+    if robots_choice != "none":
+        keep = np.asarray(parked, dtype=bool) | (
+            np.asarray(moving, dtype=bool) & (robots_choice == "all"))
+    still = np.asarray(parked, dtype=bool)[keep]
+    rvel = np.where(still[:, None], 0.0, robots[keep, 2:4])
+    opos = np.concatenate([obstacles[:, :2], robots[keep, :2]])[None]
+    ovel = np.concatenate([obstacles[:, 2:4], rvel])[None]
+    orad = np.concatenate([obstacles[:, 4], robots[keep, 5]])[None]
+    new_speed, new_turn, replaced = safer_commands(
+        np.asarray(ego["position"], dtype=np.float64).reshape(1, 1, 2),
+        np.array([[float(ego["heading"])]]), np.ones((1, 1), dtype=bool),
+        np.array([[speed]]), np.array([[turn]]), opos,
+        constant_velocity_paths(opos, ovel, kin.dt, horizon), orad, kin)
+    if not replaced[0, 0]:
+        return speed, turn, False
+    return float(new_speed[0, 0]), float(new_turn[0, 0]), True
+
+
 class SafetyFilteredController:
     """Any controller (`act(env, obs)` -> speed, turn, target) with its speeds and heading
     changes passed through `filter_env_commands`; its target choices are kept.

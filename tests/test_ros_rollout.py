@@ -37,8 +37,10 @@ def write_policy(path: Path, seed: int = 0, **model) -> Path:
     return path
 
 
-def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int):
+def in_process_rollout(policy: Path, config: ScenarioConfig, episode: int, wrap=None):
     controller = load_controller(policy, deterministic=True)
+    if wrap is not None:
+        controller = wrap(controller)
     env = BatchedNavEnv(config, num_envs=1, seed=SEED, auto_reset=False)
     obs = env.reset(episode_ids=np.array([episode]))
     controller.reset(env)
@@ -96,6 +98,39 @@ def check_rollout(tmp_path: Path, ros_domain: int, single_process: bool, **model
         assert record["steps"] == expected["steps"]
         assert record["episode_reward"] == pytest.approx(expected["episode_reward"], abs=1e-6)
     check_bag_decodes(model.get("hops", 2) > 0, bag, result.records)
+
+
+def test_the_robot_nodes_safety_filter_equals_the_in_process_one(tmp_path: Path, ros_domain: int):
+    """`hrmr launch --safety-filter 8 --filter-robots all`: each robot node filters its own
+    command from its Observation (`filter_observed_command`); the trajectories equal the
+    in-process rollout behind `SafetyFilteredController`, which reads the whole env."""
+    from policies.safety_filter import SafetyFilteredController
+
+    policy = write_policy(tmp_path / "policy.pt", hidden=32)
+    bag = tmp_path / "run.mcap"
+    result = launch(LaunchConfig(
+        policy=policy, robots=ROBOTS, episodes=1, seed=SEED, record=bag, domain_id=ros_domain,
+        single_process=True, quiet=True, timeout_s=240, step_deadline=30.0, hop_deadline=10.0,
+        safety_filter=8, filter_robots="all",
+    ))
+    assert result.exit_code == 0, result.failures
+    config = ScenarioConfig.builtin("square_crossing").replace(num_robots=ROBOTS)
+    shields = []
+
+    def shielded(controller):
+        shields.append(SafetyFilteredController(controller, 8, robots="all"))
+        return shields[-1]
+
+    expected_pos, expected = in_process_rollout(policy, config, 0, wrap=shielded)
+    assert shields[0].replaced > 0  # the episode exercises the filter
+    recorded = next(iter(episodes_from_bag(bag)))["trajectory"]
+    steps = recorded["steps"]
+    assert len(steps) >= 0.9 * len(expected_pos) and steps[-1] == len(expected_pos) - 1
+    np.testing.assert_allclose(np.asarray(recorded["robot_pos"]), expected_pos[steps], atol=1e-5)
+    assert result.records[0]["outcome"] == expected["outcome"]
+    replaced = sum(int(line.split(" commands replaced")[0].rsplit(", ", 1)[-1])
+                   for line in result.node_reports if "replaced by the safety filter" in line)
+    assert replaced == shields[0].replaced
 
 
 def check_standard_topics(bag: Path, trajectories: list[np.ndarray]) -> None:

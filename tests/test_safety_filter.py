@@ -234,3 +234,39 @@ def test_bad_filter_robots_are_refused():
     env = _two_robots()
     with pytest.raises(ValueError, match="robots must be one of"):
         filter_env_commands(env, np.zeros((1, 2)), np.zeros((1, 2)), 8, robots="moving")
+
+
+@pytest.mark.parametrize("robots", ["none", "parked", "all"])
+def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots):
+    """The ROS robot node filters its own command from its Observation alone
+    (`filter_observed_command`): the same commands as `filter_env_commands` on the env."""
+    from policies.safety_filter import filter_observed_command
+
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=10)
+    env = BatchedNavEnv(cfg, 2, seed=7, auto_reset=False)
+    env.reset(7)
+    kin = Kinematics(cfg.robot_radius, cfg.v_pref, cfg.max_turn, cfg.dt, np.inf)
+    rng = np.random.default_rng(1)
+    compared = replaced_any = 0
+    for _ in range(40):
+        speed = rng.uniform(0, cfg.v_pref, (2, 12))
+        turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (2, 12))
+        want_speed, want_turn, want = filter_env_commands(env, speed, turn, 8, robots=robots)
+        opos, ovel, orad = env.obstacle_state()
+        for b, i in zip(*np.nonzero(env.active & env.running[:, None]), strict=True):
+            near_o = np.linalg.norm(opos[b] - env.pos[b, i], axis=-1) < cfg.detection_range
+            others = (np.arange(12) != i) & (env.active[b] | env.arrived[b]) & (
+                np.linalg.norm(env.pos[b] - env.pos[b, i], axis=-1) < cfg.detection_range)
+            got = filter_observed_command(
+                speed[b, i], turn[b, i], {"position": env.pos[b, i], "heading": env.theta[b, i]},
+                kin, np.column_stack([opos[b], ovel[b], orad[b]])[near_o],
+                np.column_stack([env.pos[b], env.vel[b], env.theta[b],
+                                 np.full(12, cfg.robot_radius)])[others],
+                env.arrived[b][others], env.active[b][others], 8, robots)
+            assert got[2] == want[b, i]
+            assert got[0] == pytest.approx(want_speed[b, i]) and got[1] == pytest.approx(
+                want_turn[b, i])
+            compared += 1
+            replaced_any += int(got[2])
+        env.step(speed, turn, np.zeros((2, 12), np.int64))
+    assert compared > 100 and replaced_any > 0
