@@ -110,6 +110,28 @@ def test_every_scalability_policy_is_compared_with_the_papers_table6_row():
         assert table.paper_extra.get(key) == table.paper_extra["hrmr-r5"], key
 
 
+def test_a_method_behind_the_safety_filter_has_its_own_cells(tmp_path, monkeypatch):
+    """The filter's settings are in the cell's key and its metrics: a method run behind the
+    filter never reads the plain method's cells, and committed cells seed the cache only
+    under the settings they were computed with."""
+    monkeypatch.setattr(runner, "CACHE_DIR", tmp_path / "cache")
+    plain = specs.Method("p", "P", "orca", "-")
+    shielded = specs.Method("p", "P", "orca", "-", safety_filter=8, filter_robots="all")
+    scenario = {"scenario": "scalability", "num_robots": 12}
+    assert runner._cache_path(plain, scenario, 2, 777) != runner._cache_path(
+        shielded, scenario, 2, 777)
+    monkeypatch.setitem(runner.METHODS, "p", shielded)
+    metrics = runner.evaluate_cell("p", scenario, 2, 777, fresh=True)
+    assert metrics["safety_filter"] == 8 and metrics["filter_robots"] == "all"
+    column = {"header": "12", "scenario": scenario, "resolved": runner.resolved_scenario(scenario)}
+    raw = {"episodes": 2, "seed": 777, "columns": [column], "missing": {}, "checkpoints": {},
+           "results": {"p": [dict(metrics, filter_robots="parked")]}}
+    runner._cache_path(shielded, scenario, 2, 777).unlink()
+    assert runner.seed_cache_from_committed(raw) == 0  # computed with other settings
+    raw["results"]["p"] = [metrics]
+    assert runner.seed_cache_from_committed(raw) == 1
+
+
 def test_every_committed_table_still_holds_for_todays_scenarios():
     """A scenario option added without its old value in `ADDED_AT_OLD_BEHAVIOUR` changes every
     cell's key: every recorded cell is then recomputed, and the committed tables no longer

@@ -58,13 +58,21 @@ def resolved_scenario(scenario: dict) -> dict:
 
 def _cache_path(method: Method, scenario: dict, episodes: int, seed: int) -> Path:
     return _cache_file(method.key, policy_id(method), resolved_scenario(scenario), episodes,
-                       seed)
+                       seed, _filter_key(method))
+
+
+def _filter_key(method: Method) -> dict:
+    """The safety filter in a cell's key, only where there is one (older keys stay valid)."""
+    if not method.safety_filter:
+        return {}
+    return {"safety_filter": method.safety_filter, "filter_robots": method.filter_robots}
 
 
 def _cache_file(method_key: str, policy: str, resolved: dict, episodes: int,
-                seed: int) -> Path:
+                seed: int, extra: dict | None = None) -> Path:
     key = json.dumps(
-        {"policy": policy, "scenario": resolved, "episodes": episodes, "seed": seed},
+        {"policy": policy, "scenario": resolved, "episodes": episodes, "seed": seed,
+         **(extra or {})},
         sort_keys=True,
     )
     return CACHE_DIR / f"{method_key}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.json"
@@ -94,7 +102,9 @@ def seed_cache_from_committed(raw: dict) -> int:
                 continue  # or a built-in default changed since the table was written
             if metrics.get("episodes") != episodes or metrics.get("seed") != seed:
                 continue
-            cache = _cache_file(key, policy, resolved, episodes, seed)
+            if any(metrics.get(k) != v for k, v in _filter_key(method).items()):
+                continue  # the filter's settings changed since
+            cache = _cache_file(key, policy, resolved, episodes, seed, _filter_key(method))
             if not cache.is_file():
                 write_json_atomic(cache, metrics)
                 seeded += 1
@@ -162,7 +172,7 @@ def evaluate_cell(
     """Metrics (and, with `trajectories`, the first episodes' records) of one method on one
     setting; from the cache unless `fresh` or trajectories are asked for."""
     from hrmr_nodes.commands.bench import write_json_atomic
-    from hrmr_nodes.commands.eval import load_controller
+    from hrmr_nodes.commands.eval import filtered, load_controller
     from sim_node.config import ScenarioConfig
     from sim_node.evaluate import evaluate
 
@@ -171,13 +181,14 @@ def evaluate_cell(
     if cache.is_file() and not fresh and not trajectories:
         return json.loads(cache.read_text())
     config = ScenarioConfig.from_dict(scenario)
-    controller = load_controller(str(method.path or "orca"), deterministic=True,
-                                 orca_assignment=method.orca_assignment)
+    controller = filtered(load_controller(str(method.path or "orca"), deterministic=True,
+                                          orca_assignment=method.orca_assignment),
+                          method.safety_filter, method.filter_robots)
     start = time.perf_counter()
     result = evaluate(controller, config, episodes, seed, batch_size=100,
                       record_trajectories=trajectories)
     wall = round(time.perf_counter() - start, 2)
-    metrics = dict(result.metrics, policy=method.policy, wall_s=wall)
+    metrics = dict(result.metrics, policy=method.policy, **_filter_key(method), wall_s=wall)
     write_json_atomic(cache, metrics)
     if trajectories:
         metrics["records"] = [r for r in result.records if "trajectory" in r]

@@ -31,6 +31,11 @@ class Method:
     label: str
     policy: str
     trained: str
+    safety_filter: int = 0
+    """steps `policies.safety_filter` looks ahead on every command at execution (0: the
+    policy alone)"""
+    filter_robots: str = "none"
+    """the robots the filter avoids too (`policies.safety_filter.ROBOT_CHOICES`)"""
 
     @property
     def path(self) -> Path | None:
@@ -67,6 +72,10 @@ METHODS = {m.key: m for m in [
            "hrmr-navi-r5 + 2.67M steps of issue 10's recipe on 5 robots (collision -1.0 last)"),
     Method("hrmr-scal-v8", "HRMR-Navi scal-v8 (8-20 robots)", "hrmr-navi-scal-v8.pt",
            "scal-v7 + 102k steps with the safety teacher (--teacher-weight 4; issue 11)"),
+    Method("hrmr-scal-v8-filter", "HRMR-Navi scal-v8 + safety filter (all robots)",
+           "hrmr-navi-scal-v8.pt", "scal-v8; at execution every command through the safety "
+           "filter, 8 steps, all robots (--safety-filter 8 --filter-robots all)",
+           safety_filter=8, filter_robots="all"),
     Method("hrmr-scal-v7", "HRMR-Navi scal-v7 (8-20 robots)", "hrmr-navi-scal-v7.pt",
            "scal-v6 + 102k steps with twice the obstacles, step size decayed to 0 (issue 11)"),
     Method("hrmr-scal-v6", "HRMR-Navi scal-v6 (8-20 robots)", "hrmr-navi-scal-v6.pt",
@@ -127,8 +136,8 @@ def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
 
 
 OURS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
-        "hrmr-r5", "hrmr-scal-v8", "hrmr-scal-v7", "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4",
-        "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"]
+        "hrmr-r5", "hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7", "hrmr-scal-v6",
+        "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"]
 """our HRMR-Navi rows: the text under each table compares each with ORCA and with the paper."""
 ALL_METHODS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
                "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca",
@@ -164,9 +173,9 @@ TABLES = {t.name: t for t in [
         "table6",
         "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, d_min 0.1 m, 400 steps",
         [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
-        ["hrmr-scal-v8", "hrmr-scal-v7", "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4",
-         "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar",
-         "ta", "lstm", "orca", "orca-nearest"],
+        ["hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7", "hrmr-scal-v6", "hrmr-scal-v5",
+         "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal", "hrmr-r5", "hrmr", "ppo2",
+         "non-hierar", "ta", "lstm", "orca", "orca-nearest"],
         episodes=100, paper_success=paper.TABLE6_SUCCESS, paper_extra=paper.TABLE6_EXTRA,
     ),
 ]}
