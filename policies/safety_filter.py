@@ -7,10 +7,13 @@ range and their current velocities.  A command is unsafe when the straight line 
 (new heading and speed held for `horizon` steps) comes within `margin` of an obstacle that
 moves straight on at its current velocity; an unsafe command is replaced by the command of a
 fixed grid of speeds and heading changes that stays clear the longest, nearest the original
-velocity among those.  `tools/reactive_shield.py` measures it in front of a policy; the trainer
-uses it as a teacher (`MEPPOConfig.teacher_weight`).
+velocity among those.  The other robots in range can be avoided too (`ROBOT_CHOICES`).
+`tools/reactive_shield.py` measures it in front of a policy; `hrmr eval` and the ROS robot node
+(`hrmr launch --safety-filter`) run a policy behind it; the trainer uses it as a teacher
+(`MEPPOConfig.teacher_weight`).
 
-Pure numpy on the batched simulator's arrays: (B, N) robots, (B, M) obstacles.
+Pure numpy on the batched simulator's arrays: (B, N) robots, (B, M) obstacles; or on one
+robot's observation (`filter_observed_command`).
 """
 
 from __future__ import annotations
@@ -29,8 +32,9 @@ current step (`sim_node.env.OBSTACLE_ROWS_AHEAD`, which the true-path variant re
 ROBOT_CHOICES = ("none", "parked", "all")
 """which other robots the check avoids besides the obstacles: none; the robots parked on
 their targets (static discs); or also every moving robot, taken to keep its current velocity.
-Why "parked": a robot steered away from an obstacle by the obstacle-only check can drive into
-a robot parked on its target (run G20); the policy already avoids the moving robots."""
+Why: a robot steered away from an obstacle by the obstacle-only check can drive into a robot
+parked on its target (run G20).  On seed 777 "all" did best in front of scal-v8 (0.990 at 20
+robots against 0.950 with "parked" and 0.930 for the policy alone; `tools/reactive_shield.py`)."""
 
 
 @dataclass(frozen=True)
