@@ -37,6 +37,11 @@ parked on its target (run G20).  On seed 777 "all" did best in front of scal-v8 
 robots against 0.950 with "parked" and 0.930 for the policy alone; `tools/reactive_shield.py`)."""
 
 
+def check_robots(robots: str) -> None:
+    if robots not in ROBOT_CHOICES:
+        raise ValueError(f"robots must be one of {ROBOT_CHOICES}, got {robots!r}")
+
+
 @dataclass(frozen=True)
 class Kinematics:
     """What the check needs of the scenario."""
@@ -145,8 +150,7 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
     avoided too (`ROBOT_CHOICES`), only those a robot could observe: the parked ones where
     the scenario keeps them as obstacles, the moving ones at their current velocity.
     """
-    if robots not in ROBOT_CHOICES:
-        raise ValueError(f"robots must be one of {ROBOT_CHOICES}, got {robots!r}")
+    check_robots(robots)
     kin = Kinematics.of(env.config)
     opos, ovel, orad = env.obstacle_state()
     if true_paths:
@@ -198,8 +202,7 @@ def filter_observed_command(speed: float, turn: float, ego: dict, kin: Kinematic
     ego: position (2,), heading; obstacles (n_o, 5) rows [px, py, vx, vy, radius]; robots
     (n_r, 6) rows [px, py, vx, vy, heading, radius] with (n_r,) masks of the parked and the
     moving ones.  Returns the speed, the turn and whether the command was replaced."""
-    if robots_choice not in ROBOT_CHOICES:
-        raise ValueError(f"robots must be one of {ROBOT_CHOICES}, got {robots_choice!r}")
+    check_robots(robots_choice)
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 5)
     robots = np.asarray(robots, dtype=np.float64).reshape(-1, 6)
     keep = np.zeros(len(robots), dtype=bool)
@@ -232,9 +235,7 @@ class SafetyFilteredController:
         if not 1 <= horizon <= MAX_HORIZON:
             raise ValueError(f"safety filter horizon must be 1 to {MAX_HORIZON} steps, got "
                              f"{horizon}")
-        if robots not in ROBOT_CHOICES:
-            raise ValueError(f"safety filter robots must be one of {ROBOT_CHOICES}, got "
-                             f"{robots!r}")
+        check_robots(robots)
         self.inner, self.horizon, self.margin, self.true_paths, self.robots = (
             inner, horizon, margin, true_paths, robots)
         self.decisions = self.replaced = 0

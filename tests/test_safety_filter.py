@@ -270,3 +270,42 @@ def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots):
             replaced_any += int(got[2])
         env.step(speed, turn, np.zeros((2, 12), np.int64))
     assert compared > 100 and replaced_any > 0
+
+
+def test_the_grid_for_the_unsafe_robots_only_gives_what_the_grid_for_every_robot_gives():
+    """`safer_commands` searches the grid only where a robot's own command is unsafe; the
+    reference here searches it for every robot at once and applies the same rule."""
+    from policies.safety_filter import candidate_grid, first_touch
+
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=20, num_obstacles=10)
+    env = BatchedNavEnv(cfg, 8, seed=3, auto_reset=False)
+    env.reset(3)
+    kin = Kinematics.of(cfg)
+    rng = np.random.default_rng(0)
+    replaced_total = 0
+    for _ in range(20):
+        speed = rng.uniform(0, cfg.v_pref, (8, 20))
+        turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (8, 20))
+        opos, ovel, orad = env.obstacle_state()
+        paths = constant_velocity_paths(opos, ovel, kin.dt, 8)
+        active = env.active & env.running[:, None]
+        got = safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin)
+        grid_speed, grid_turn = candidate_grid(kin)
+        all_speed = np.concatenate([speed[..., None], np.broadcast_to(
+            grid_speed, (8, 20, len(grid_speed)))], -1)
+        all_turn = np.concatenate([turn[..., None], np.broadcast_to(
+            grid_turn, (8, 20, len(grid_turn)))], -1)
+        heading = env.theta[..., None] + all_turn
+        vel = all_speed[..., None] * np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+        seen = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1) < kin.detection_range
+        first = first_touch(env.pos, vel, paths, orad, seen, kin.robot_radius, kin.dt, 0.0)
+        longest = first[..., 1:].max(axis=-1)
+        deviation = np.linalg.norm(vel[..., 1:, :] - vel[..., :1, :], axis=-1)
+        choice = np.argmin(np.where(first[..., 1:] == longest[..., None], deviation, np.inf), -1)
+        want = active & (first[..., 0] <= 8) & (longest > first[..., 0])
+        np.testing.assert_array_equal(got[2], want)
+        np.testing.assert_allclose(got[0], np.where(want, grid_speed[choice], speed))
+        np.testing.assert_allclose(got[1], np.where(want, grid_turn[choice], turn))
+        replaced_total += int(want.sum())
+        env.step(speed, turn, np.zeros((8, 20), np.int64))
+    assert replaced_total > 0

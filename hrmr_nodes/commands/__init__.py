@@ -40,6 +40,37 @@ def threads_flag(requested: int) -> int:
         raise CommandError(str(err)) from err
 
 
+def add_safety_filter_flags(parser: argparse.ArgumentParser, where: str) -> None:
+    """`--safety-filter STEPS` and `--filter-robots R`, the same for every command that runs a
+    policy (`where`: who applies the filter, for the help)."""
+    from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES
+
+    parser.add_argument(
+        "--safety-filter", type=int, default=0, metavar="STEPS",
+        help=f"{where} passes the policy's speeds and heading changes through "
+        f"policies.safety_filter, looking STEPS (1-{MAX_HORIZON}) ahead: a command whose "
+        "straight line meets an obstacle the robot sees (moving on at its current velocity) is "
+        "replaced by the grid command that stays clear longest; targets are the policy's "
+        "(default 0: no filter)")
+    parser.add_argument(
+        "--filter-robots", choices=ROBOT_CHOICES, default=None,
+        help="with --safety-filter: other robots the filter avoids besides the obstacles: "
+        "none, the robots parked on their targets, or all (moving ones at their current "
+        "velocity) (default: none)")
+
+
+def safety_filter_flags(args: argparse.Namespace) -> tuple[int, str]:
+    """The checked (steps, robots) of `add_safety_filter_flags`."""
+    from policies.safety_filter import MAX_HORIZON
+
+    if not 0 <= args.safety_filter <= MAX_HORIZON:
+        raise CommandError(f"--safety-filter must be 0 (off) or 1 to {MAX_HORIZON} steps, got "
+                           f"{args.safety_filter}")
+    if args.filter_robots is not None and not args.safety_filter:
+        raise CommandError("--filter-robots needs --safety-filter STEPS")
+    return args.safety_filter, args.filter_robots or "none"
+
+
 def renamed_flag(parser: argparse.ArgumentParser, old: str, new: str) -> None:
     """Refuse `old` with "OLD is now NEW" (hidden from --help)."""
     parser.add_argument(old, action=_Renamed, new=new, dest=f"_renamed_{old.strip('-')}",

@@ -8,11 +8,16 @@ import json
 import time
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError, renamed_flag, threads_flag
+from hrmr_nodes.commands import (
+    CommandError,
+    add_safety_filter_flags,
+    renamed_flag,
+    safety_filter_flags,
+    threads_flag,
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from policies.safety_filter import ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
     parser = subparsers.add_parser(
@@ -38,19 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--stochastic", action="store_true", help="sample the policy's actions (default: mean)"
     )
-    parser.add_argument(
-        "--safety-filter", type=int, default=0, metavar="STEPS",
-        help="pass the policy's speeds and heading changes through policies.safety_filter, "
-        "looking STEPS (1-32) ahead: a command whose straight line meets an obstacle the "
-        "robot sees (moving on at its current velocity) is replaced by the grid command that "
-        "stays clear longest; targets are the policy's (default 0: no filter)",
-    )
-    parser.add_argument(
-        "--filter-robots", choices=ROBOT_CHOICES, default="none",
-        help="with --safety-filter: other robots the filter avoids besides the obstacles: "
-        "none, the robots parked on their targets, or all (moving ones at their current "
-        "velocity) (default: %(default)s)",
-    )
+    add_safety_filter_flags(parser, "the evaluation")
     parser.add_argument("--json", type=Path, default=None, help="write metrics and records here")
     parser.add_argument(
         "--plot", type=Path, default=None, metavar="DIR",
@@ -126,11 +119,7 @@ def run(args: argparse.Namespace) -> int:
     args.threads = threads_flag(args.threads)
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
-    from policies.safety_filter import MAX_HORIZON
-
-    if not (args.safety_filter == 0 or 1 <= args.safety_filter <= MAX_HORIZON):
-        raise CommandError(f"--safety-filter must be 0 (off) or 1 to {MAX_HORIZON} steps, got "
-                           f"{args.safety_filter}")
+    args.safety_filter, args.filter_robots = safety_filter_flags(args)
     import torch
 
     torch.set_num_threads(args.threads)

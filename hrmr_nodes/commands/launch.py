@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from hrmr_nodes.commands import CommandError, renamed_flag
+from hrmr_nodes.commands import (
+    CommandError,
+    add_safety_filter_flags,
+    renamed_flag,
+    safety_filter_flags,
+)
 
 DEFAULT_POLICY_NAMES = (
     "hrmr-navi-v8.pt", "hrmr-navi-v7.pt", "hrmr-navi-v6.pt", "hrmr-navi-v5.pt",
@@ -79,16 +84,7 @@ def add_launch_arguments(parser: argparse.ArgumentParser, episodes: int = 3,
                         help="seconds a robot waits for its neighbours' messages per hop")
     parser.add_argument("--stochastic", action="store_true",
                         help="sample actions instead of taking the most likely ones")
-    from policies.safety_filter import ROBOT_CHOICES
-
-    parser.add_argument("--safety-filter", type=int, default=0, metavar="STEPS",
-                        help="each robot node passes its commands through "
-                        "policies.safety_filter, looking STEPS (1-32) ahead, as `hrmr eval "
-                        "--safety-filter` does (default 0: off; not with --train)")
-    parser.add_argument("--filter-robots", choices=ROBOT_CHOICES, default="none",
-                        help="with --safety-filter: robots the filter avoids too: none, those "
-                        "parked on their targets, or all (moving ones at their current "
-                        "velocity) (default: %(default)s)")
+    add_safety_filter_flags(parser, "each robot node (not with --train)")
     parser.add_argument("--json", type=Path, default=None,
                         help="write metrics and episode records to this JSON file")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -164,11 +160,7 @@ def config_from_args(args: argparse.Namespace):
         raise CommandError("--episodes must be >= 1")
     if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
         raise CommandError(f"--foxglove must be a port in 1..65535, got {args.foxglove}")
-    from policies.safety_filter import MAX_HORIZON
-
-    if not 0 <= args.safety_filter <= MAX_HORIZON:
-        raise CommandError(f"--safety-filter must be 0 (off) or 1 to {MAX_HORIZON} steps, got "
-                           f"{args.safety_filter}")
+    safety_filter, filter_robots = safety_filter_flags(args)
     if args.safety_filter and getattr(args, "train", False):
         raise CommandError("--safety-filter is not for --train: a Transition must carry the "
                            "command the robot sampled")
@@ -187,7 +179,7 @@ def config_from_args(args: argparse.Namespace):
         scenario_overrides=_overrides(args.scn_set),
         params_file=args.ros_params, mode=args.mode, step_deadline=args.step_deadline,
         hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.no_progress,
-        safety_filter=args.safety_filter, filter_robots=args.filter_robots,
+        safety_filter=safety_filter, filter_robots=filter_robots,
         foxglove_port=args.foxglove, foxglove_host=args.foxglove_host,
         **_train_options(args),
     )
