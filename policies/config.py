@@ -175,6 +175,12 @@ class MEPPOConfig:
     teacher_robots: str = "none"
     """which other robots the safety teacher's filter avoids besides the obstacles
     (`policies.safety_filter.ROBOT_CHOICES`: none, parked, all)."""
+    teacher_envs: int = 0
+    """this many of each rollout's envs run the deterministic policy (the Gaussian's mean,
+    the most likely target) and give the safety teacher's labels only, not PPO's samples.
+    Why: the network is executed deterministically, so the states whose labels matter are
+    the deterministic policy's; the sampled envs visit states its noise leads to (DAgger
+    labels the learner's own state distribution). 0 = every env is sampled."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
@@ -201,6 +207,11 @@ class MEPPOConfig:
         if not 1 <= self.teacher_horizon <= MAX_HORIZON:
             raise ValueError(f"teacher_horizon must be 1 to {MAX_HORIZON} steps, got "
                              f"{self.teacher_horizon}")
+        if not self.teacher_envs >= 0:
+            raise ValueError(f"teacher_envs must be >= 0, got {self.teacher_envs}")
+        if self.teacher_envs and self.teacher_weight == 0.0:
+            raise ValueError("teacher_envs needs teacher_weight > 0 (their only use is the "
+                             "teacher's labels)")
 
 
 @dataclass

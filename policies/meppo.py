@@ -178,6 +178,9 @@ class Rollout:
     """(T, B, N, 2) the safety teacher's command, pre-squash (`MEPPOConfig.teacher_weight`)"""
     teacher_mask: torch.Tensor | None = None
     """(T, B, N) bool: the robot-steps the teacher labelled (its filter replaced the mean)"""
+    teacher_valid: torch.Tensor | None = None
+    """(T, B, N) the robot-steps the teacher's term averages over, where they are more than
+    PPO's `valid` (`MEPPOConfig.teacher_envs`); None: `valid`"""
 
 
 def sample_weights(obs: TorchObs, valid: torch.Tensor, cfg: MEPPOConfig) -> torch.Tensor:
@@ -242,6 +245,8 @@ def update(
     teach = cfg.teacher_weight > 0.0 and rollout.teacher_mask is not None
     if teach:
         b_teacher, b_taught = flat(rollout.teacher_raw), flat(rollout.teacher_mask)
+        t_valid = rollout.valid if rollout.teacher_valid is None else rollout.teacher_valid
+        b_teacher_valid = flat(t_valid)
     total = t_len * b
     mb_size = max(1, total // cfg.minibatches)
     step = chunk if chunk > 0 else mb_size
@@ -282,7 +287,7 @@ def update(
                 )
                 if teach:
                     parts["teacher"] = teacher_loss(out.mean, b_teacher[cidx], b_taught[cidx],
-                                                    b_valid[cidx])
+                                                    b_teacher_valid[cidx])
                     parts["loss"] = parts["loss"] + cfg.teacher_weight * parts["teacher"]
                 (parts["loss"] * weight).backward()
                 for k, v in parts.items():
@@ -300,9 +305,10 @@ def update(
     valid_count = max(workers.total(w.sum()), 1.0)
     stats["reward_ex"] = workers.total((rollout.reward * w).sum()) / valid_count
     stats["rollout_entropy"] = workers.total((rollout.entropy * w).sum()) / valid_count
-    if teach:  # the share of valid robot-steps the safety teacher labelled
-        stats["taught"] = workers.total((rollout.teacher_mask & rollout.valid.bool()).double()
-                                        .sum()) / valid_count
+    if teach:  # the share of the robot-steps it averages over that the safety teacher labelled
+        t_w = t_valid.double()
+        stats["taught"] = workers.total((rollout.teacher_mask & t_valid.bool()).double()
+                                        .sum()) / max(workers.total(t_w.sum()), 1.0)
     return stats
 
 

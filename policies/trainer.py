@@ -137,6 +137,7 @@ class _SummedStats:
 def collect_rollout(
     env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9,
     speed_entropy_weight: float = 1.0, teacher_horizon: int = 0, teacher_robots: str = "none",
+    teacher_envs: int = 0,
 ):
     """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
 
@@ -146,16 +147,23 @@ def collect_rollout(
     `policies.safety_filter` (that many steps ahead), and the rollout carries its labels
     (`teacher_raw`, `teacher_mask`); the executed actions are the sampled ones all the same.
     teacher_robots: which other robots the filter avoids too (`safety_filter.ROBOT_CHOICES`).
+    teacher_envs: the first that many envs execute the deterministic policy instead; their
+    robot-steps are labelled (`teacher_valid`) but not valid for PPO, and their episodes are
+    not in the stats (`MEPPOConfig.teacher_envs`).
     """
     stored: list[TorchObs] = []
     keys = ("raw", "target", "log_prob", "value", "entropy", "reward", "done", "valid")
-    keys = keys + ("bootstrap",) + (("teacher_raw", "teacher_mask") if teacher_horizon else ())
+    keys = keys + ("bootstrap",)
+    if teacher_horizon:
+        keys = keys + ("teacher_raw", "teacher_mask") + (("teacher_valid",) if teacher_envs else ())
     buf: dict[str, list] = {k: [] for k in keys}
     stats = EpisodeStats()
     with torch.no_grad():
         for _ in range(steps):
             tobs = TorchObs.from_numpy(obs)
             out = batched_forward(model, tobs, generator=generator)
+            if teacher_envs:  # the sampled forward first: the generator's draws stay the same
+                out = _deterministic_in_front(model, tobs, out, teacher_envs)
             speed, turn = to_env_action(out.raw, tobs.ego[..., 3], max_turn,
                                         model.config.speed_headroom)
             if teacher_horizon:
@@ -166,7 +174,7 @@ def collect_rollout(
             active = np.asarray(obs.active, dtype=bool)
             episode_done = np.asarray(result.episode_done, dtype=bool)
             done = np.asarray(result.robot_done, dtype=bool) | episode_done[:, None]
-            for b in np.flatnonzero(episode_done):
+            for b in np.flatnonzero(episode_done[teacher_envs:]) + teacher_envs:
                 stats.returns.append(float(result.episode_reward[b]))
                 stats.outcomes.append(_outcome(result, int(b)))
             bootstrap = torch.zeros(reward.shape)
@@ -184,11 +192,27 @@ def collect_rollout(
             buf["entropy"].append(objective_entropy(out, speed_entropy_weight))
             buf["reward"].append(torch.from_numpy(reward))
             buf["done"].append(torch.from_numpy(done))
-            buf["valid"].append(tobs.active.clone())
+            valid = tobs.active.clone()
+            if teacher_envs:
+                buf["teacher_valid"].append(tobs.active.clone())
+                valid[:teacher_envs] = False
+            buf["valid"].append(valid)
             obs = result.obs
         last_value = batched_forward(model, TorchObs.from_numpy(obs), generator=generator).value
     data = {k: torch.stack(v) for k, v in buf.items()}
     return Rollout(obs=stack_obs(stored), last_value=last_value, **data), stats, obs
+
+
+def _deterministic_in_front(model, tobs: TorchObs, out, count: int):
+    """`out` with its first `count` envs replaced by the deterministic policy's output (raw =
+    mean, the most likely target); what the update needs of them is the mean given that
+    target, which the stored (raw, target) reproduce."""
+    front = batched_forward(model, tobs.map(lambda x: x[:count]), deterministic=True)
+    return type(out)(**{
+        name: torch.cat([getattr(front, name), value[count:]])
+        if isinstance(value, torch.Tensor) else value
+        for name, value in out.__dict__.items()
+    })
 
 
 def _label_with_teacher(env, out, tobs, max_turn: float, speed_headroom: float, horizon: int,
@@ -231,6 +255,10 @@ class Trainer:
                 f"speed_headroom {self.model_config.speed_headroom} > 1 needs "
                 f"speed_entropy_weight 0 (got {self.meppo_config.speed_entropy_weight}): the "
                 "speed entropy is that of the uncapped command (--speed-entropy-weight 0)")
+        envs_each = self.run_config.num_envs // max(workers.world, 1)
+        if self.meppo_config.teacher_envs >= envs_each:
+            raise ValueError(f"teacher_envs {self.meppo_config.teacher_envs} leaves no sampled "
+                             f"env of the {envs_each} each worker runs")
         self.env_factory = env_factory
         torch.manual_seed(self.run_config.seed)
         self.model = HRMRNavi(self.model_config).eval()
@@ -370,7 +398,7 @@ class Trainer:
         rollout, stats, _ = collect_rollout(
             env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma,
             cfg.speed_entropy_weight, cfg.teacher_horizon if cfg.teacher_weight > 0 else 0,
-            cfg.teacher_robots,
+            cfg.teacher_robots, cfg.teacher_envs,
         )
         stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)

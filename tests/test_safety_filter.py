@@ -159,9 +159,53 @@ def test_collect_rollout_labels_a_subset_of_the_valid_steps():
     assert plain.teacher_mask is None
 
 
+def test_teacher_envs_run_the_deterministic_policy_and_leave_the_sampled_envs_as_they_were():
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+
+    def rollout(teacher_envs: int):
+        env = BatchedNavEnv(cfg, 3, seed=5)
+        return collect_rollout(env, model, env.reset(seed=5), 40, cfg.max_turn,
+                               torch.Generator().manual_seed(0), teacher_horizon=8,
+                               teacher_envs=teacher_envs)
+
+    plain, plain_stats, _ = rollout(0)
+    mixed, mixed_stats, _ = rollout(1)
+    assert plain.teacher_valid is None
+    # the sampled envs: the same draws, the same states, the same PPO samples (for the first
+    # steps: later, a batch padded to another neighbour count rounds differently, 1e-3 at
+    # step 17 here, and the envs drift apart)
+    early = slice(0, 12)
+    assert torch.allclose(mixed.raw[early, 1:], plain.raw[early, 1:], atol=1e-4)
+    assert torch.equal(mixed.valid[early, 1:], plain.valid[early, 1:])
+    assert torch.equal(mixed.teacher_mask[early, 1:], plain.teacher_mask[early, 1:])
+    # the teacher's env: executed deterministically, labelled, no PPO sample
+    front = mixed.teacher_valid[:, 0].bool()
+    assert not mixed.valid[:, 0].any() and front.any()
+    assert not torch.equal(mixed.raw[:, 0], plain.raw[:, 0])
+    deterministic = mixed.obs.map(lambda x: x[:, 0])
+    with torch.no_grad():
+        from policies.model import batched_forward
+        again = batched_forward(model, deterministic, deterministic=True)
+    assert torch.allclose(mixed.raw[:, 0][front], again.raw[front], atol=1e-5)
+    assert torch.equal(mixed.target[:, 0][front], again.target[front])
+    assert mixed.teacher_mask[:, 0].any()
+    assert len(mixed_stats.outcomes) <= len(plain_stats.outcomes)
+
+
+def test_teacher_envs_need_the_teacher_and_a_sampled_env():
+    with pytest.raises(ValueError, match="teacher_envs needs teacher_weight"):
+        MEPPOConfig(teacher_envs=1)
+    from policies.config import RunConfig
+    from policies.trainer import Trainer
+    with pytest.raises(ValueError, match="leaves no sampled env"):
+        Trainer(ScenarioConfig.builtin("square_crossing"), ModelConfig(hidden=16),
+                MEPPOConfig(teacher_weight=1.0, teacher_envs=2), RunConfig(num_envs=2))
+
+
 @pytest.mark.parametrize("kwargs", [{"teacher_weight": -1.0}, {"teacher_weight": math.nan},
                                     {"teacher_horizon": 0}, {"teacher_horizon": 33},
-                                    {"teacher_robots": "some"}])
+                                    {"teacher_robots": "some"}, {"teacher_envs": -1}])
 def test_bad_teacher_settings_are_refused(kwargs):
     with pytest.raises(ValueError, match="teacher_"):
         MEPPOConfig(**kwargs)

@@ -110,6 +110,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="other robots the safety teacher avoids besides the obstacles: none, "
                    "the robots parked on their targets, or all (moving ones at their current "
                    "velocity) (default: %(default)s)")
+    g.add_argument("--teacher-envs", type=int, default=0, metavar="K",
+                   help="with --teacher-weight: K of each worker's envs run the deterministic "
+                   "policy, the one that is executed, and give only the teacher's labels of "
+                   "the states it visits, not PPO samples (default 0)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -250,6 +254,11 @@ def _handler(args: argparse.Namespace) -> int:
                            f"{args.teacher_horizon}")
     if args.workers < 1:
         raise CommandError(f"--workers must be >= 1, got {args.workers}")
+    if args.teacher_envs < 0:
+        raise CommandError(f"--teacher-envs must be >= 0, got {args.teacher_envs}")
+    if args.teacher_envs and args.teacher_weight == 0:
+        raise CommandError("--teacher-envs needs --teacher-weight > 0 (the teacher's labels "
+                           "are all those envs give)")
     from policies.distributed import Workers
 
     workers = Workers(0, args.workers)
@@ -281,6 +290,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_weight=args.teacher_weight,
                     teacher_horizon=args.teacher_horizon,
                     teacher_robots=args.teacher_robots,
+                    teacher_envs=args.teacher_envs,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
