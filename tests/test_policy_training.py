@@ -203,3 +203,31 @@ def test_recipe_speed_entropy_weight_reads_the_checkpoint_or_the_default():
     assert recipe_speed_entropy_weight(trained) == 0.25
     assert recipe_speed_entropy_weight({"meppo_config": {}}) == 1.0  # predates the option
     assert recipe_speed_entropy_weight(None) == 1.0
+
+
+@pytest.mark.slow
+def test_hrmr_train_resume_without_total_steps_keeps_the_runs_budget(tmp_path):
+    """`--resume` alone used to replace the run's budget with --total-steps' default (2M):
+    the run went on past its end, with its --lr-final schedule stretched to 2M steps."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "p.pt"
+    base = [sys.executable, "-m", "hrmr_nodes.cli", "train", "--no-progress", "--threads", "1"]
+    first = subprocess.run(base + ["--robots", "2", "--obstacles", "1", "--num-envs", "2",
+                                   "--steps-per-update", "12", "--total-steps", "48",
+                                   "--lr-final", "0", "--out", str(out)],
+                           capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stdout + first.stderr
+    again = subprocess.run(base + ["--resume", str(out)], capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    state = torch.load(out, weights_only=True)
+    assert state["run_config"]["total_steps"] == 48
+    assert state["counters"]["global_step"] == 48
+    longer = subprocess.run(base + ["--resume", str(out), "--total-steps", "72"],
+                            capture_output=True, text=True, timeout=300)
+    assert longer.returncode == 0, longer.stdout + longer.stderr
+    state = torch.load(out, weights_only=True)
+    assert state["run_config"]["total_steps"] == 72
+    assert state["counters"]["global_step"] == 72

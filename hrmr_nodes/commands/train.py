@@ -74,7 +74,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--hops", type=int, default=None,
         help="communication hops K (0 = none; default 2, and 0 for --model lstm)",
     )
-    g.add_argument("--total-steps", type=int, default=2_000_000, help="env steps budget")
+    g.add_argument("--total-steps", type=int, default=None,
+                   help="env steps budget (default 2,000,000; with --resume the checkpoint's, "
+                   "which a value given here replaces)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--num-envs", type=int, default=24)
     g.add_argument("--steps-per-update", type=int, default=640)
@@ -241,7 +243,7 @@ def _handler(args: argparse.Namespace) -> int:
 
     threads = threads_flag(args.threads)
     torch.set_num_threads(threads)
-    if args.total_steps < 1:
+    if args.total_steps is not None and args.total_steps < 1:
         raise CommandError(f"--total-steps must be >= 1, got {args.total_steps}")
     if args.update_chunk < 0:
         raise CommandError(f"--update-chunk must be >= 0, got {args.update_chunk}")
@@ -268,10 +270,13 @@ def _handler(args: argparse.Namespace) -> int:
     try:
         if args.resume is not None:
             # --snapshot-every given on resume replaces the checkpoint's (0: keep it)
-            snapshots = {"snapshot_every": args.snapshot_every} if args.snapshot_every else {}
+            # and so does --total-steps (not given: the run's own budget and step-size schedule)
+            overrides = {"snapshot_every": args.snapshot_every} if args.snapshot_every else {}
+            if args.total_steps is not None:
+                overrides["total_steps"] = args.total_steps
             trainer = Trainer.from_checkpoint(
-                args.resume, total_steps=args.total_steps, threads=threads,
-                update_chunk=args.update_chunk, workers=workers, **snapshots,
+                args.resume, threads=threads, update_chunk=args.update_chunk, workers=workers,
+                **overrides,
             )
         else:
             curriculum = _curriculum(args.curriculum)
@@ -300,7 +305,8 @@ def _handler(args: argparse.Namespace) -> int:
                 RunConfig(
                     num_envs=args.num_envs,
                     steps_per_update=args.steps_per_update,
-                    total_steps=args.total_steps,
+                    total_steps=RunConfig.total_steps if args.total_steps is None
+                    else args.total_steps,
                     seed=args.seed,
                     threads=threads,
                     checkpoint_every_s=args.checkpoint_every,
