@@ -264,7 +264,7 @@ def test_hrmr_plot_of_one_episode_keeps_the_default_picture(tmp_path):
 
 @pytest.mark.parametrize("command, shown", [
     (["train"], ["--lr LR               (default: 0.001)", "--seed SEED           (default: 0)",
-                 "(default: the scenario's)", "(default 2,000,000; with --resume the checkpoint's"]),
+                 "(default: the scenario's)", "(default 2,000,000; with --resume"]),
     (["eval"], ["(default: 100)", "(default: the scenario's)"]),
     (["bench", "train"], ["(default: 5/5 12/10 20/10"]),
 ])
