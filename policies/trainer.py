@@ -151,6 +151,8 @@ def collect_rollout(
     robot-steps are labelled (`teacher_valid`) but not valid for PPO, and their episodes are
     not in the stats (`MEPPOConfig.teacher_envs`).
     """
+    if teacher_envs and not teacher_horizon:
+        raise ValueError("teacher_envs needs teacher_horizon > 0: their labels are all they give")
     stored: list[TorchObs] = []
     keys = ("raw", "target", "log_prob", "value", "entropy", "reward", "done", "valid")
     keys = keys + ("bootstrap",)
@@ -205,8 +207,8 @@ def collect_rollout(
 
 def _deterministic_in_front(model, tobs: TorchObs, out, count: int):
     """`out` with its first `count` envs replaced by the deterministic policy's output (raw =
-    mean, the most likely target); what the update needs of them is the mean given that
-    target, which the stored (raw, target) reproduce."""
+    mean, the most likely target). The update reads only their mean, in the teacher's term,
+    and recomputes it from the stored observations."""
     front = batched_forward(model, tobs.map(lambda x: x[:count]), deterministic=True)
     return type(out)(**{
         name: torch.cat([getattr(front, name), value[count:]])

@@ -196,6 +196,10 @@ def test_teacher_envs_run_the_deterministic_policy_and_leave_the_sampled_envs_as
 def test_teacher_envs_need_the_teacher_and_a_sampled_env():
     with pytest.raises(ValueError, match="teacher_envs needs teacher_weight"):
         MEPPOConfig(teacher_envs=1)
+    env = BatchedNavEnv(ScenarioConfig.builtin("square_crossing"), 2, seed=0)
+    with pytest.raises(ValueError, match="teacher_envs needs teacher_horizon"):
+        collect_rollout(env, HRMRNavi(ModelConfig(hidden=16)), env.reset(seed=0), 2, 1.0,
+                        torch.Generator(), teacher_envs=1)
     from policies.config import RunConfig
     from policies.trainer import Trainer
     with pytest.raises(ValueError, match="leaves no sampled env"):
