@@ -288,7 +288,9 @@ def test_an_update_does_not_stop_the_run(ros_domain, tiny_policy, short_episodes
     robots go on stepping meanwhile; what arrives during an update is used by the next one
     (policy lag 1, the PPO ratio corrects it), where max_version_lag 0 drops it as stale.
     The accounting adds up either way.  Unpaced: paced, the simulator waits for each update
-    by design."""
+    by design.  8 episodes: with 3, an update slowed by a busy machine (1.8 s, the CI's other
+    test worker running the README chains) outlasted the rest of the run, and with lag 0 every
+    transition after the first update was stale, so there was no second update."""
     from hrmr_nodes.launcher import LaunchConfig, launch
 
     figures = {}
@@ -296,7 +298,7 @@ def test_an_update_does_not_stop_the_run(ros_domain, tiny_policy, short_episodes
         params = tmp_path / f"trainer{lag}.yaml"
         params.write_text(f"/trainer:\n  ros__parameters:\n    max_version_lag: {lag}\n")
         cfg = LaunchConfig(policy=tiny_policy, robots=2, obstacles=0, static_obstacles=0,
-                           scenario_file=short_episodes, episodes=3, train=True,
+                           scenario_file=short_episodes, episodes=8, train=True,
                            steps_per_update=8, train_output=tmp_path / f"t{lag}.pt",
                            paced=False, domain_id=ros_domain, quiet=True, timeout_s=90,
                            single_process=True, params_file=params)
