@@ -257,7 +257,7 @@ class Trainer:
                 f"speed_headroom {self.model_config.speed_headroom} > 1 needs "
                 f"speed_entropy_weight 0 (got {self.meppo_config.speed_entropy_weight}): the "
                 "speed entropy is that of the uncapped command (--speed-entropy-weight 0)")
-        envs_each = self.run_config.num_envs // max(workers.world, 1)
+        envs_each = self.run_config.num_envs // workers.world
         if self.meppo_config.teacher_envs >= envs_each:
             raise ValueError(f"teacher_envs {self.meppo_config.teacher_envs} leaves no sampled "
                              f"env of the {envs_each} each worker runs")

@@ -169,12 +169,12 @@ def test_teacher_envs_run_the_deterministic_policy_and_leave_the_sampled_envs_as
                                torch.Generator().manual_seed(0), teacher_horizon=8,
                                teacher_envs=teacher_envs)
 
-    plain, plain_stats, _ = rollout(0)
-    mixed, mixed_stats, _ = rollout(1)
+    plain, _, _ = rollout(0)
+    mixed, _, _ = rollout(1)
     assert plain.teacher_valid is None
     # the sampled envs: the same draws, the same states, the same PPO samples (for the first
-    # steps: later, a batch padded to another neighbour count rounds differently, 1e-3 at
-    # step 17 here, and the envs drift apart)
+    # steps: later, a batch padded to another neighbour count rounds differently and the envs
+    # drift apart)
     early = slice(0, 12)
     assert torch.allclose(mixed.raw[early, 1:], plain.raw[early, 1:], atol=1e-4)
     assert torch.equal(mixed.valid[early, 1:], plain.valid[early, 1:])
@@ -190,7 +190,22 @@ def test_teacher_envs_run_the_deterministic_policy_and_leave_the_sampled_envs_as
     assert torch.allclose(mixed.raw[:, 0][front], again.raw[front], atol=1e-5)
     assert torch.equal(mixed.target[:, 0][front], again.target[front])
     assert mixed.teacher_mask[:, 0].any()
-    assert len(mixed_stats.outcomes) <= len(plain_stats.outcomes)
+
+
+def test_the_teacher_envs_episodes_are_not_in_the_stats():
+    cfg = ScenarioConfig.builtin("square_crossing").replace(max_steps=10)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+
+    def outcomes(teacher_envs: int) -> list:
+        env = BatchedNavEnv(cfg, 2, seed=1)
+        _, stats, _ = collect_rollout(env, model, env.reset(seed=1), 40, cfg.max_turn,
+                                      torch.Generator().manual_seed(0), teacher_horizon=8,
+                                      teacher_envs=teacher_envs)
+        return stats.outcomes
+
+    assert len(outcomes(0)) >= 8  # at most 10 steps an episode: 4 or more per env
+    assert 4 <= len(outcomes(1)) < len(outcomes(0))
+    assert outcomes(2) == []  # every env the teacher's: no episode counted
 
 
 def test_teacher_envs_need_the_teacher_and_a_sampled_env():

@@ -256,11 +256,6 @@ def _handler(args: argparse.Namespace) -> int:
                            f"{args.teacher_horizon}")
     if args.workers < 1:
         raise CommandError(f"--workers must be >= 1, got {args.workers}")
-    if args.teacher_envs < 0:
-        raise CommandError(f"--teacher-envs must be >= 0, got {args.teacher_envs}")
-    if args.teacher_envs and args.teacher_weight == 0:
-        raise CommandError("--teacher-envs needs --teacher-weight > 0 (the teacher's labels "
-                           "are all those envs give)")
     from policies.distributed import Workers
 
     workers = Workers(0, args.workers)

@@ -139,8 +139,8 @@ def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
 
 OURS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
         "hrmr-r5", "hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7",
-        "hrmr-scal-v6",
-        "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"]
+        "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2",
+        "hrmr-scal"]
 """our HRMR-Navi rows: the text under each table compares each with ORCA and with the paper."""
 ALL_METHODS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
                "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca",
