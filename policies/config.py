@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field
 
 ARCHITECTURES = ("hrmr", "lstm", "ta")
+TEACHER_PREDICTIONS = ("constant", "true")
+"""how the safety teacher predicts the obstacles (`MEPPOConfig.teacher_prediction`)"""
 
 
 @dataclass
@@ -175,6 +177,17 @@ class MEPPOConfig:
     teacher_robots: str = "none"
     """which other robots the safety teacher's filter avoids besides the obstacles
     (`policies.safety_filter.ROBOT_CHOICES`: none, parked, all)."""
+    teacher_margin: float = 0.0
+    """surface gap [m] the safety teacher keeps from what it avoids (0 = touching is the only
+    miss).  Why: the network imitates the teacher's command only approximately; a teacher
+    that keeps a margin leaves room for that error before it becomes a hit."""
+    teacher_prediction: str = "constant"
+    """how the safety teacher predicts the obstacles: "constant" (straight on at their current
+    velocity, what the robot observes) or "true" (their true future, which the simulator
+    knows because obstacles never see the robots).  Why: the network sees the obstacles'
+    relations to each other (the inter-agent GCN) and can learn that an obstacle will swerve
+    around another one; a constant-velocity teacher labels as if it never did.  The labels
+    are the only privileged thing: the network still sees only its observation."""
     teacher_envs: int = 0
     """this many of each rollout's envs run the deterministic policy (the Gaussian's mean,
     the most likely target) and give the safety teacher's labels only, not PPO's samples.
@@ -207,6 +220,11 @@ class MEPPOConfig:
         if not 1 <= self.teacher_horizon <= MAX_HORIZON:
             raise ValueError(f"teacher_horizon must be 1 to {MAX_HORIZON} steps, got "
                              f"{self.teacher_horizon}")
+        if not (self.teacher_margin >= 0.0 and math.isfinite(self.teacher_margin)):
+            raise ValueError(f"teacher_margin must be a number >= 0 [m], got {self.teacher_margin}")
+        if self.teacher_prediction not in TEACHER_PREDICTIONS:
+            raise ValueError(f"teacher_prediction must be one of {TEACHER_PREDICTIONS}, got "
+                             f"{self.teacher_prediction!r}")
         if not self.teacher_envs >= 0:
             raise ValueError(f"teacher_envs must be >= 0, got {self.teacher_envs}")
         if self.teacher_envs and self.teacher_weight == 0.0:

@@ -100,7 +100,9 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     which of them each robot may avoid at all (default every one; other robots appended as
     obstacles are not considered by themselves).  Returns the new speed, the new turn and the
     (B, N) mask of replaced commands.  A command is only replaced by one that stays clear for
-    longer, so a robot that cannot do better keeps its own.
+    longer, so a robot that cannot do better keeps its own.  margin: a command that comes
+    within it of an obstacle is unsafe too, and among the commands that avoid contact equally
+    long the one that keeps the margin longest is taken.
     """
     speed = np.clip(np.asarray(speed, dtype=np.float64), 0.0, kin.v_pref)
     turn = np.clip(np.asarray(turn, dtype=np.float64), -kin.max_turn, kin.max_turn)
@@ -112,21 +114,32 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     if considered is not None:
         seen &= considered
     own_vel = _velocities(theta, speed, turn)[..., None, :]  # (B, N, 1, 2)
-    own_first = first_touch(pos, own_vel, paths, orad, seen, kin.robot_radius, kin.dt,
-                            margin)[..., 0]
-    unsafe = active & (own_first <= horizon)
+
+    def clear_for(p, vel, paths, orad, seen):
+        # how long a command stays clear: first of contact, then (a tie-break among the
+        # equally long) of the margin; so a margin never gives up a command that avoids
+        # contact longer, in the tight spots where every candidate enters the margin at once
+        touch = first_touch(p, vel, paths, orad, seen, kin.robot_radius, kin.dt, 0.0)
+        if margin == 0.0:
+            return touch, touch
+        near = first_touch(p, vel, paths, orad, seen, kin.robot_radius, kin.dt, margin)
+        return touch * (horizon + 2) + near, near
+
+    own_clear, own_near = clear_for(pos, own_vel, paths, orad, seen)
+    own_clear, own_near = own_clear[..., 0], own_near[..., 0]
+    unsafe = active & (own_near <= horizon)
     if not unsafe.any():
         return speed, turn, replaced
     # the grid only for the unsafe robots (a few in a hundred): each one its own batch row
     b, n = np.nonzero(unsafe)
     grid_speed, grid_turn = candidate_grid(kin)
     grid_vel = _velocities(theta[b, n, None], grid_speed, grid_turn)  # (K, C, 2)
-    grid_first = first_touch(pos[b, n, None], grid_vel[:, None], paths[b], orad[b],
-                             seen[b, n, None], kin.robot_radius, kin.dt, margin)[:, 0]
+    grid_first = clear_for(pos[b, n, None], grid_vel[:, None], paths[b], orad[b],
+                           seen[b, n, None])[0][:, 0]
     longest = grid_first.max(axis=-1)
     deviation = np.linalg.norm(grid_vel - own_vel[b, n], axis=-1)
     choice = np.argmin(np.where(grid_first == longest[:, None], deviation, np.inf), axis=-1)
-    better = longest > own_first[b, n]
+    better = longest > own_clear[b, n]
     b, n, choice = b[better], n[better], choice[better]
     speed, turn = speed.copy(), turn.copy()
     speed[b, n], turn[b, n], replaced[b, n] = grid_speed[choice], grid_turn[choice], True

@@ -137,7 +137,7 @@ class _SummedStats:
 def collect_rollout(
     env, model: HRMRNavi, obs, steps: int, max_turn: float, generator, gamma: float = 0.9,
     speed_entropy_weight: float = 1.0, teacher_horizon: int = 0, teacher_robots: str = "none",
-    teacher_envs: int = 0,
+    teacher_envs: int = 0, teacher_margin: float = 0.0, teacher_true_paths: bool = False,
 ):
     """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
 
@@ -149,7 +149,9 @@ def collect_rollout(
     teacher_robots: which other robots the filter avoids too (`safety_filter.ROBOT_CHOICES`).
     teacher_envs: the first that many envs execute the deterministic policy instead; their
     robot-steps are labelled (`teacher_valid`) but not valid for PPO, and their episodes are
-    not in the stats (`MEPPOConfig.teacher_envs`).
+    not in the stats (`MEPPOConfig.teacher_envs`).  teacher_margin, teacher_true_paths: the
+    filter's margin [m] and whether it takes the obstacles' true future
+    (`MEPPOConfig.teacher_margin`, `MEPPOConfig.teacher_prediction`).
     """
     if teacher_envs and not teacher_horizon:
         raise ValueError("teacher_envs needs teacher_horizon > 0: their labels are all they give")
@@ -170,7 +172,8 @@ def collect_rollout(
                                         model.config.speed_headroom)
             if teacher_horizon:
                 _label_with_teacher(env, out, tobs, max_turn, model.config.speed_headroom,
-                                    teacher_horizon, teacher_robots, buf)
+                                    teacher_horizon, teacher_robots, buf, teacher_margin,
+                                    teacher_true_paths)
             result = env.step(speed.numpy(), turn.numpy(), out.target.numpy())
             reward = np.asarray(result.reward, dtype=np.float32)
             active = np.asarray(obs.active, dtype=bool)
@@ -218,13 +221,14 @@ def _deterministic_in_front(model, tobs: TorchObs, out, count: int):
 
 
 def _label_with_teacher(env, out, tobs, max_turn: float, speed_headroom: float, horizon: int,
-                        robots: str, buf: dict[str, list]) -> None:
+                        robots: str, buf: dict[str, list], margin: float = 0.0,
+                        true_paths: bool = False) -> None:
     """The safety teacher's label of this step (before the env moves): the filter's command
     where it replaced the deterministic one."""
     v_pref = tobs.ego[..., 3]
     mean_speed, mean_turn = to_env_action(out.mean, v_pref, max_turn, speed_headroom)
     speed, turn, replaced = filter_env_commands(env, mean_speed.numpy(), mean_turn.numpy(),
-                                                horizon, robots=robots)
+                                                horizon, margin, true_paths, robots)
     raw = from_env_action(torch.from_numpy(speed).to(out.mean.dtype),
                           torch.from_numpy(turn).to(out.mean.dtype), v_pref, max_turn,
                           speed_headroom)
@@ -400,7 +404,8 @@ class Trainer:
         rollout, stats, _ = collect_rollout(
             env, self.model, obs, run.steps_per_update, self._max_turn, self.generator, cfg.gamma,
             cfg.speed_entropy_weight, cfg.teacher_horizon if cfg.teacher_weight > 0 else 0,
-            cfg.teacher_robots, cfg.teacher_envs,
+            cfg.teacher_robots, cfg.teacher_envs, cfg.teacher_margin,
+            cfg.teacher_prediction == "true",
         )
         stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)

@@ -56,6 +56,36 @@ def test_a_robot_driving_into_an_oncoming_obstacle_gets_a_command_that_stays_cle
         assert gap >= 0.1
 
 
+def test_a_margin_never_gives_up_a_command_that_avoids_contact_longer():
+    """A crowded batch: 300 robots heading at random among 40 oncoming obstacles.  Wherever
+    the plain filter saves a robot, the filter with a margin replaces its command too, and
+    the command it picks stays out of contact at least as long: in a tight spot where every
+    candidate enters the margin at once, the margin is only a tie-break."""
+    from policies.safety_filter import _velocities, first_touch
+
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(-1.0, 1.0, size=(1, 300, 2))
+    theta = rng.uniform(-np.pi, np.pi, size=(1, 300))
+    opos = rng.uniform(-1.0, 1.0, size=(1, 40, 2))
+    ovel = -0.2 * opos / np.linalg.norm(opos, axis=-1, keepdims=True)
+    paths = constant_velocity_paths(opos, ovel, KIN.dt, 8)
+    orad = np.full((1, 40), 0.05)
+    args = (pos, theta, np.ones((1, 300), bool), np.full((1, 300), 0.2), np.zeros((1, 300)),
+            opos, paths, orad, KIN)
+
+    def contact(speed, turn):
+        vel = _velocities(theta, speed, turn)[..., None, :]
+        seen = np.linalg.norm(pos[:, :, None] - opos[:, None], axis=-1) < KIN.detection_range
+        return first_touch(pos, vel, paths, orad, seen, KIN.robot_radius, KIN.dt, 0.0)[..., 0]
+
+    plain_speed, plain_turn, plain_replaced = safer_commands(*args)
+    wide_speed, wide_turn, wide_replaced = safer_commands(*args, margin=0.08)
+    assert plain_replaced.sum() >= 20  # the batch has tight spots
+    assert not (plain_replaced & ~wide_replaced).any()
+    assert wide_replaced.sum() > plain_replaced.sum()
+    assert (contact(wide_speed, wide_turn) >= contact(plain_speed, plain_turn)).all()
+
+
 def test_commands_with_nothing_in_the_way_are_kept():
     # obstacle behind and moving away; obstacle ahead but beyond the detection range
     for obstacle, vel in (([-0.5, 0.0], [-0.2, 0.0]), ([1.2, 0.0], [-0.3, 0.0])):
@@ -159,6 +189,45 @@ def test_collect_rollout_labels_a_subset_of_the_valid_steps():
     assert plain.teacher_mask is None
 
 
+def test_the_teachers_margin_and_true_paths_reach_its_labels(monkeypatch):
+    """The same rollout (the teacher never changes what is executed) labelled by four teachers.
+    A margin only widens what counts as a touch, so it labels every step the plain teacher
+    does and more; true paths label other steps (obstacles swerve around each other)."""
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+
+    def rollout(**teacher):
+        env = BatchedNavEnv(cfg, 2, seed=5)
+        return collect_rollout(env, model, env.reset(seed=5), 40, cfg.max_turn,
+                               torch.Generator().manual_seed(0), teacher_horizon=12, **teacher)[0]
+
+    plain = rollout()
+    wide = rollout(teacher_margin=0.05)
+    true = rollout(teacher_true_paths=True)
+    assert torch.equal(wide.raw, plain.raw) and torch.equal(true.raw, plain.raw)
+    assert not (plain.teacher_mask & ~wide.teacher_mask).any()
+    assert wide.teacher_mask.sum() > plain.teacher_mask.sum()
+    assert not torch.equal(true.teacher_mask, plain.teacher_mask)
+    assert not (true.teacher_mask & ~true.valid.bool()).any()
+    # the trainer passes the config's settings on to the filter
+    import policies.trainer as trainer_module
+    from policies.config import RunConfig
+    seen_settings = []
+
+    def recording(env, speed, turn, horizon, margin=0.0, true_paths=False, robots="none"):
+        seen_settings.append((horizon, margin, true_paths, robots))
+        return filter_env_commands(env, speed, turn, horizon, margin, true_paths, robots)
+
+    monkeypatch.setattr(trainer_module, "filter_env_commands", recording)
+    trainer = trainer_module.Trainer(
+        cfg, ModelConfig(hidden=16),
+        MEPPOConfig(teacher_weight=1.0, teacher_horizon=12, teacher_margin=0.05,
+                    teacher_prediction="true", teacher_robots="parked"),
+        RunConfig(num_envs=2, steps_per_update=8, total_steps=16, seed=0))
+    trainer.train_update()
+    assert set(seen_settings) == {(12, 0.05, True, "parked")}
+
+
 def test_teacher_envs_run_the_deterministic_policy_and_leave_the_sampled_envs_as_they_were():
     cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
     model = HRMRNavi(ModelConfig(hidden=16)).eval()
@@ -224,7 +293,9 @@ def test_teacher_envs_need_the_teacher_and_a_sampled_env():
 
 @pytest.mark.parametrize("kwargs", [{"teacher_weight": -1.0}, {"teacher_weight": math.nan},
                                     {"teacher_horizon": 0}, {"teacher_horizon": 33},
-                                    {"teacher_robots": "some"}, {"teacher_envs": -1}])
+                                    {"teacher_robots": "some"}, {"teacher_envs": -1},
+                                    {"teacher_margin": -0.01}, {"teacher_margin": math.inf},
+                                    {"teacher_prediction": "linear"}])
 def test_bad_teacher_settings_are_refused(kwargs):
     with pytest.raises(ValueError, match="teacher_"):
         MEPPOConfig(**kwargs)

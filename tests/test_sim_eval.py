@@ -202,6 +202,8 @@ def test_threads_zero_is_every_core_in_every_subcommand(monkeypatch):
     (["train", "--total-steps", "10", "--teacher-horizon", "0"], "--teacher-horizon must be"),
     (["train", "--total-steps", "10", "--teacher-envs", "1"], "teacher_envs needs teacher_w"),
     (["train", "--total-steps", "10", "--teacher-envs", "-1"], "teacher_envs must be >= 0"),
+    (["train", "--total-steps", "10", "--teacher-weight", "1", "--teacher-margin", "-0.1"],
+     "teacher_margin must be a number >= 0"),
     (["train", "--total-steps", "10", "--num-envs", "4", "--teacher-weight", "1",
       "--teacher-envs", "4"], "teacher_envs 4 leaves no sampled env"),
     (["eval", "--policy", "orca", "--safety-filter", "33"], "--safety-filter must be 0 (off)"),

@@ -20,6 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
+    from policies.config import TEACHER_PREDICTIONS
     from policies.safety_filter import ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
@@ -112,6 +113,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="other robots the safety teacher avoids besides the obstacles: none, "
                    "the robots parked on their targets, or all (moving ones at their current "
                    "velocity) (default: %(default)s)")
+    g.add_argument("--teacher-margin", type=float, default=0.0, metavar="M",
+                   help="surface gap [m] the safety teacher keeps from what it avoids, room "
+                   "for the network's imitation error (default 0)")
+    g.add_argument("--teacher-prediction", choices=TEACHER_PREDICTIONS, default="constant",
+                   help="how the safety teacher predicts the obstacles: straight on at their "
+                   "current velocity, or their true future (privileged labels; the network "
+                   "still sees only its observation) (default: %(default)s)")
     g.add_argument("--teacher-envs", type=int, default=0, metavar="K",
                    help="with --teacher-weight: K of each worker's envs run the deterministic "
                    "policy, the one that is executed, and give only the teacher's labels of "
@@ -291,6 +299,8 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_horizon=args.teacher_horizon,
                     teacher_robots=args.teacher_robots,
                     teacher_envs=args.teacher_envs,
+                    teacher_margin=args.teacher_margin,
+                    teacher_prediction=args.teacher_prediction,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
