@@ -11,7 +11,8 @@ each obstacle it can see (within the detection range) straight on at its current
 (`--prediction true`, which no robot knows: obstacles never see the robots, so the simulator
 has it in advance).  If that line touches an obstacle (gap below `--margin`), the action is
 replaced by the one of a grid of speeds and heading changes that touches nothing for the
-longest (contact first; among equals, the margin), nearest the policy's velocity among those.  The policy still chooses the targets.
+longest (contact first; among equals, the margin), nearest the policy's velocity among
+those.  The policy still chooses the targets.
 
 The episodes are the same with and without the filter (seeded evaluation), so the printed
 rows compare outcome by outcome: if the filter removes most obstacle hits, they were avoidable
