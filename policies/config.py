@@ -12,8 +12,6 @@ import math
 from dataclasses import dataclass, field
 
 ARCHITECTURES = ("hrmr", "lstm", "ta")
-TEACHER_PREDICTIONS = ("constant", "true")
-"""how the safety teacher predicts the obstacles (`MEPPOConfig.teacher_prediction`)"""
 
 
 @dataclass
@@ -211,7 +209,7 @@ class MEPPOConfig:
             raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
         if not (self.teacher_weight >= 0.0 and math.isfinite(self.teacher_weight)):
             raise ValueError(f"teacher_weight must be a number >= 0, got {self.teacher_weight}")
-        from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES
+        from policies.safety_filter import MAX_HORIZON, PREDICTIONS, ROBOT_CHOICES
 
         if self.teacher_robots not in ROBOT_CHOICES:
             raise ValueError(f"teacher_robots must be one of {ROBOT_CHOICES}, got "
@@ -222,8 +220,8 @@ class MEPPOConfig:
                              f"{self.teacher_horizon}")
         if not (self.teacher_margin >= 0.0 and math.isfinite(self.teacher_margin)):
             raise ValueError(f"teacher_margin must be a number >= 0 [m], got {self.teacher_margin}")
-        if self.teacher_prediction not in TEACHER_PREDICTIONS:
-            raise ValueError(f"teacher_prediction must be one of {TEACHER_PREDICTIONS}, got "
+        if self.teacher_prediction not in PREDICTIONS:
+            raise ValueError(f"teacher_prediction must be one of {PREDICTIONS}, got "
                              f"{self.teacher_prediction!r}")
         if not self.teacher_envs >= 0:
             raise ValueError(f"teacher_envs must be >= 0, got {self.teacher_envs}")

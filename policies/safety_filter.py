@@ -37,6 +37,11 @@ parked on its target (run G20).  On seed 777 "all" did best in front of scal-v8 
 robots against 0.950 with "parked" and 0.930 for the policy alone; `tools/reactive_shield.py`)."""
 
 
+PREDICTIONS = ("constant", "true")
+"""how the obstacles ahead are predicted: straight on at their current velocity (what a robot
+observes), or along their true future (`filter_env_commands(true_paths=True)`)"""
+
+
 def check_robots(robots: str) -> None:
     if robots not in ROBOT_CHOICES:
         raise ValueError(f"robots must be one of {ROBOT_CHOICES}, got {robots!r}")
@@ -80,11 +85,20 @@ def first_touch(pos: np.ndarray, vel: np.ndarray, paths: np.ndarray, orad: np.nd
     """(B, N, C): the first step 1..H at which a robot at pos (B, N, 2) moving at vel
     (B, N, C, 2) comes within `margin` of a seen (B, N, M) obstacle on `paths` (B, H, M, 2);
     H + 1 where it never does."""
-    horizon = paths.shape[1]
-    steps = np.arange(1, horizon + 1) * dt
+    return _first_below(_gaps(pos, vel, paths, orad, robot_radius, dt), seen, margin)
+
+
+def _gaps(pos: np.ndarray, vel: np.ndarray, paths: np.ndarray, orad: np.ndarray,
+          robot_radius: float, dt: float) -> np.ndarray:
+    """(B, N, C, H, M) surface gaps along each command's straight line, steps 1..H."""
+    steps = np.arange(1, paths.shape[1] + 1) * dt
     robot = pos[:, :, None, None] + vel[:, :, :, None] * steps[None, None, None, :, None]
-    gap = (np.linalg.norm(robot[:, :, :, :, None] - paths[:, None, None], axis=-1)
-           - robot_radius - orad[:, None, None, None])  # (B, N, C, H, M)
+    return (np.linalg.norm(robot[:, :, :, :, None] - paths[:, None, None], axis=-1)
+            - robot_radius - orad[:, None, None, None])
+
+
+def _first_below(gap: np.ndarray, seen: np.ndarray, margin: float) -> np.ndarray:
+    horizon = gap.shape[3]
     touch = ((gap < margin) & seen[:, :, None, None, :]).any(axis=-1)  # (B, N, C, H)
     return np.where(touch.any(axis=-1), touch.argmax(axis=-1) + 1, horizon + 1)
 
@@ -115,14 +129,15 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
         seen &= considered
     own_vel = _velocities(theta, speed, turn)[..., None, :]  # (B, N, 1, 2)
 
-    def clear_for(p, vel, paths, orad, seen):
+    def clear_for(p, vel, paths_, orad_, seen_):
         # how long a command stays clear: first of contact, then (a tie-break among the
         # equally long) of the margin; so a margin never gives up a command that avoids
         # contact longer, in the tight spots where every candidate enters the margin at once
-        touch = first_touch(p, vel, paths, orad, seen, kin.robot_radius, kin.dt, 0.0)
+        gap = _gaps(p, vel, paths_, orad_, kin.robot_radius, kin.dt)
+        touch = _first_below(gap, seen_, 0.0)
         if margin == 0.0:
             return touch, touch
-        near = first_touch(p, vel, paths, orad, seen, kin.robot_radius, kin.dt, margin)
+        near = _first_below(gap, seen_, margin)
         return touch * (horizon + 2) + near, near
 
     own_clear, own_near = clear_for(pos, own_vel, paths, orad, seen)

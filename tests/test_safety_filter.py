@@ -190,9 +190,10 @@ def test_collect_rollout_labels_a_subset_of_the_valid_steps():
 
 
 def test_the_teachers_margin_and_true_paths_reach_its_labels(monkeypatch):
-    """The same rollout (the teacher never changes what is executed) labelled by four teachers.
-    A margin only widens what counts as a touch, so it labels every step the plain teacher
-    does and more; true paths label other steps (obstacles swerve around each other)."""
+    """The same rollout (the teacher never changes what is executed) labelled by three
+    teachers.  A margin only widens what counts as a touch, so it labels every step the plain
+    teacher does and more; true paths label other steps (obstacles swerve around each other).
+    Then the Trainer's teacher, whose settings must reach the filter."""
     cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
     model = HRMRNavi(ModelConfig(hidden=16)).eval()
 

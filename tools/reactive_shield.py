@@ -24,7 +24,12 @@ from __future__ import annotations
 
 from analysis_setup import policy_parser, scenario_and_controller
 
-from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES, SafetyFilteredController
+from policies.safety_filter import (
+    MAX_HORIZON,
+    PREDICTIONS,
+    ROBOT_CHOICES,
+    SafetyFilteredController,
+)
 from sim_node.evaluate import evaluate
 
 
@@ -40,7 +45,7 @@ def main() -> int:
     parser.add_argument("--horizon", type=int, default=8, help="steps looked ahead (%(default)s)")
     parser.add_argument("--margin", type=float, default=0.0,
                         help="gap below which a predicted pass counts as a touch [m]")
-    parser.add_argument("--prediction", choices=("constant", "true"), default="constant",
+    parser.add_argument("--prediction", choices=PREDICTIONS, default="constant",
                         help="obstacles ahead: at their current velocity (what a robot sees) "
                         "or along their true future path (%(default)s)")
     parser.add_argument("--filter-robots", choices=ROBOT_CHOICES, default="none",

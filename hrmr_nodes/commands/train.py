@@ -20,8 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
-    from policies.config import TEACHER_PREDICTIONS
-    from policies.safety_filter import ROBOT_CHOICES
+    from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
     add_scenario_arguments(parser)
@@ -116,7 +115,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--teacher-margin", type=float, default=0.0, metavar="M",
                    help="surface gap [m] the safety teacher keeps from what it avoids, room "
                    "for the network's imitation error (default 0)")
-    g.add_argument("--teacher-prediction", choices=TEACHER_PREDICTIONS, default="constant",
+    g.add_argument("--teacher-prediction", choices=PREDICTIONS, default="constant",
                    help="how the safety teacher predicts the obstacles: straight on at their "
                    "current velocity, or their true future (privileged labels; the network "
                    "still sees only its observation) (default: %(default)s)")
