@@ -105,6 +105,10 @@ class ModelConfig:
         return "hrmr" if self.hierarchical else "non-hierar"
 
 
+TEACHER_SPACES = ("raw", "command")
+"""where the safety teacher's squared distance is taken (`MEPPOConfig.teacher_space`)"""
+
+
 @dataclass
 class MEPPOConfig:
     """The MEPPO / PPO2 update (Section IV-D, Eq. 13-19)."""
@@ -186,6 +190,13 @@ class MEPPOConfig:
     relations to each other (the inter-agent GCN) and can learn that an obstacle will swerve
     around another one; a constant-velocity teacher labels as if it never did.  The labels
     are the only privileged thing: the network still sees only its observation."""
+    teacher_space: str = "raw"
+    """where the teacher's squared distance is taken: "raw" (the Gaussian's pre-squash u) or
+    "command" (tanh u, the command's share of its range).  Why "command": the filter's grid
+    rounds a mean at 0.9-0.97 of v_pref up to full speed, whose pre-squash label sits at the
+    squash's edge (u = 2.65, `policies.model.RAW_LIMIT`), so in raw space about 80% of the
+    term pulls speeds the robot already nearly has further into saturation instead of the
+    heading change that avoids the obstacle (scal-v9 at 20 robots, `tools/teacher_error.py`)."""
     teacher_envs: int = 0
     """this many of each rollout's envs run the deterministic policy (the Gaussian's mean,
     the most likely target) and give the safety teacher's labels only, not PPO's samples.
@@ -223,6 +234,9 @@ class MEPPOConfig:
         if self.teacher_prediction not in PREDICTIONS:
             raise ValueError(f"teacher_prediction must be one of {PREDICTIONS}, got "
                              f"{self.teacher_prediction!r}")
+        if self.teacher_space not in TEACHER_SPACES:
+            raise ValueError(f"teacher_space must be one of {TEACHER_SPACES}, got "
+                             f"{self.teacher_space!r}")
         if not self.teacher_envs >= 0:
             raise ValueError(f"teacher_envs must be >= 0, got {self.teacher_envs}")
         if self.teacher_envs and self.teacher_weight == 0.0:

@@ -120,10 +120,14 @@ def ppo_loss(
 
 
 def teacher_loss(mean: torch.Tensor, teacher_raw: torch.Tensor, taught: torch.Tensor,
-                 valid: torch.Tensor) -> torch.Tensor:
-    """Sum over the taught robot-steps of |mean - teacher|^2 (pre-squash), over the valid
-    ones: its size is the taught share times the distance, so rare dangerous states do not
-    outweigh the surrogate however few they are."""
+                 valid: torch.Tensor, space: str = "raw") -> torch.Tensor:
+    """Sum over the taught robot-steps of |mean - teacher|^2, over the valid ones: its size
+    is the taught share times the distance, so rare dangerous states do not outweigh the
+    surrogate however few they are.  space "raw": pre-squash u; "command": tanh u, where a
+    label on the squash's edge costs what the command differs, not what u does
+    (`MEPPOConfig.teacher_space`)."""
+    if space == "command":
+        mean, teacher_raw = torch.tanh(mean), torch.tanh(teacher_raw)
     err = ((mean - teacher_raw) ** 2).sum(-1) * (taught & valid.bool()).to(mean.dtype)
     return err.sum() / valid.to(mean.dtype).sum().clamp(min=1.0)
 
@@ -287,7 +291,7 @@ def update(
                 )
                 if teach:
                     parts["teacher"] = teacher_loss(out.mean, b_teacher[cidx], b_taught[cidx],
-                                                    b_teacher_valid[cidx])
+                                                    b_teacher_valid[cidx], cfg.teacher_space)
                     parts["loss"] = parts["loss"] + cfg.teacher_weight * parts["teacher"]
                 (parts["loss"] * weight).backward()
                 for k, v in parts.items():

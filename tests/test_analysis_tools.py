@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).parents[1]
 POLICY = "policies/checkpoints/hrmr-navi-v8.pt"
 
@@ -76,3 +78,23 @@ def test_reactive_shield_compares_the_policy_with_and_without_the_filter():
                           "--horizon", "40"], cwd=REPO, capture_output=True, text=True,
                          timeout=60)
     assert bad.returncode == 2 and "--horizon must be 1 to 32" in bad.stderr
+
+
+def test_teacher_error_splits_the_teachers_distance_by_component():
+    done = subprocess.run(
+        [sys.executable, "tools/teacher_error.py", "policies/checkpoints/hrmr-navi-scal-v9.pt",
+         "--robots", "12", "--scenario", "scalability", "--steps", "40", "--envs", "2"],
+        cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    labelled, decisions = (int(w) for w in done.stdout.split("labels ")[1].split()[::2][:2])
+    assert 0 < labelled < decisions
+    rows = {line[:16].strip(): [float(x) for x in line[16:].split()]
+            for line in done.stdout.splitlines() if line.startswith(("speed", "heading"))}
+    assert set(rows) == {"speed", "heading change"}
+    for column in (1, 3):  # each space's shares add up to one
+        assert sum(r[column] for r in rows.values()) == pytest.approx(1.0, abs=0.011)
+    for raw, _, command, _, edge in rows.values():
+        assert raw >= 0.0 and 0.0 <= command <= 4.0 and 0.0 <= edge <= 1.0
+    bad = subprocess.run([sys.executable, "tools/teacher_error.py", "orca", "--robots", "3"],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "give a checkpoint" in bad.stderr

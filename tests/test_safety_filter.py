@@ -167,6 +167,53 @@ def test_the_teacher_term_pulls_the_mean_towards_its_labels():
     assert stats["teacher"] > 0.0
 
 
+def test_in_command_space_a_label_on_the_squashs_edge_costs_what_the_command_differs():
+    """A mean at 96% of v_pref labelled full speed (the grid's nearest speed, u = 2.65):
+    pre-squash that costs far more than a heading change of a fifth of max_turn, as a
+    command far less."""
+    from policies.meppo import teacher_loss
+    v_pref = torch.tensor([0.2])
+    mean = torch.tensor([[1.6, 0.0]])
+    full_speed = from_env_action(torch.tensor([0.2]), torch.tensor([0.0]), v_pref, math.pi / 3)
+    mean_speed = to_env_action(mean, v_pref, math.pi / 3)[0]
+    turned = from_env_action(mean_speed, torch.tensor([0.2 * math.pi / 3]), v_pref, math.pi / 3)
+    taught, valid = torch.ones(1, dtype=torch.bool), torch.ones(1)
+
+    def loss(label, space):
+        return float(teacher_loss(mean, label, taught, valid, space))
+
+    assert loss(full_speed, "raw") > 10 * loss(turned, "raw")
+    assert loss(full_speed, "command") < 0.2 * loss(turned, "command")
+    expected = ((torch.tanh(mean) - torch.tanh(turned)) ** 2).sum()
+    assert loss(turned, "command") == pytest.approx(float(expected))
+
+
+@pytest.mark.parametrize("space", ["raw", "command"])
+def test_the_update_takes_the_teacher_term_in_the_configs_space(space):
+    """With a zero step size the update's teacher term is the loss of the model as it is, so
+    it shows which space the config's setting reached."""
+    from policies.meppo import teacher_loss
+    from policies.model import batched_forward
+    torch.manual_seed(0)
+    model = HRMRNavi(ModelConfig(hidden=16)).eval()
+    rollout = _tiny_rollout(model)
+    shape = rollout.valid.shape
+    rollout.teacher_raw = torch.full((*shape, 2), 2.5)
+    rollout.teacher_mask = torch.zeros(shape, dtype=torch.bool)
+    rollout.teacher_mask[:, :, 0] = True
+    flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
+    with torch.no_grad():
+        mean = batched_forward(model, flat).mean.reshape(*shape, 2)
+    expected = {s: float(teacher_loss(mean, rollout.teacher_raw, rollout.teacher_mask,
+                                      rollout.valid, s)) for s in ("raw", "command")}
+    assert expected["raw"] > 2 * expected["command"]
+    cfg = MEPPOConfig(epochs=1, minibatches=1, teacher_weight=1.0, learning_rate=0.0,
+                      teacher_space=space)
+    opt = torch.optim.Adam(model.parameters(), lr=0.0)
+    stats = update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
+    assert stats["teacher"] == pytest.approx(expected[space], rel=1e-4)
+
+
 def test_collect_rollout_labels_a_subset_of_the_valid_steps():
     cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
     env = BatchedNavEnv(cfg, 2, seed=5)
@@ -296,7 +343,8 @@ def test_teacher_envs_need_the_teacher_and_a_sampled_env():
                                     {"teacher_horizon": 0}, {"teacher_horizon": 33},
                                     {"teacher_robots": "some"}, {"teacher_envs": -1},
                                     {"teacher_margin": -0.01}, {"teacher_margin": math.inf},
-                                    {"teacher_prediction": "linear"}])
+                                    {"teacher_prediction": "linear"},
+                                    {"teacher_space": "tanh"}])
 def test_bad_teacher_settings_are_refused(kwargs):
     with pytest.raises(ValueError, match="teacher_"):
         MEPPOConfig(**kwargs)

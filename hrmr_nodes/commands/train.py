@@ -20,6 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
+    from policies.config import TEACHER_SPACES
     from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
@@ -119,6 +120,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="how the safety teacher predicts the obstacles: straight on at their "
                    "current velocity, or their true future (privileged labels; the network "
                    "still sees only its observation) (default: %(default)s)")
+    g.add_argument("--teacher-space", choices=TEACHER_SPACES, default="raw",
+                   help="where the teacher's squared distance is taken: raw (pre-squash u) "
+                   "or command (tanh u: a label on the squash's edge, such as full speed, "
+                   "costs what the command differs) (default: %(default)s)")
     g.add_argument("--teacher-envs", type=int, default=0, metavar="K",
                    help="with --teacher-weight: K of each worker's envs run the deterministic "
                    "policy, the one that is executed, and give only the teacher's labels of "
@@ -300,6 +305,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_envs=args.teacher_envs,
                     teacher_margin=args.teacher_margin,
                     teacher_prediction=args.teacher_prediction,
+                    teacher_space=args.teacher_space,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
