@@ -83,7 +83,8 @@ def test_reactive_shield_compares_the_policy_with_and_without_the_filter():
 def test_teacher_error_splits_the_teachers_distance_by_component():
     done = subprocess.run(
         [sys.executable, "tools/teacher_error.py", "policies/checkpoints/hrmr-navi-scal-v9.pt",
-         "--robots", "12", "--scenario", "scalability", "--steps", "40", "--envs", "2"],
+         "--robots", "12", "--scenario", "scalability", "--steps", "40", "--envs", "2",
+         "--fit-steps", "5"],
         cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     labelled, decisions = (int(w) for w in done.stdout.split("labels ")[1].split()[::2][:2])
@@ -95,6 +96,14 @@ def test_teacher_error_splits_the_teachers_distance_by_component():
         assert sum(r[column] for r in rows.values()) == pytest.approx(1.0, abs=0.011)
     for raw, _, command, _, edge in rows.values():
         assert raw >= 0.0 and 0.0 <= command <= 4.0 and 0.0 <= edge <= 1.0
-    bad = subprocess.run([sys.executable, "tools/teacher_error.py", "orca", "--robots", "3"],
-                         cwd=REPO, capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "give a checkpoint" in bad.stderr
+    # the fit: a row of train and held-out distances before the first step and after the last
+    fit_rows = [line.split() for line in done.stdout.split("held-out heading")[1].splitlines()
+                if line.strip()]
+    assert [int(row[0]) for row in fit_rows] == [0, 1, 2, 3, 4, 5]
+    assert all(0.0 <= float(x) <= 4.0 for row in fit_rows for x in row[1:])
+    for args, message in [(["orca", "--robots", "3"], "give a checkpoint"),
+                          ([POLICY, "--robots", "3", "--envs", "1", "--fit-steps", "3"],
+                           "give --envs 2 or more")]:
+        bad = subprocess.run([sys.executable, "tools/teacher_error.py", *args], cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and message in bad.stderr
