@@ -65,6 +65,16 @@ class ModelConfig:
     is told from a passing one only through Eq. 6-8's bilinear relations; at 20 robots the
     failures are such encounters (`tools/obstacle_hits.py`).  A departure from the paper's
     inputs, off by default: the features are functions of the same observation."""
+    clearance: bool = False
+    """also feed the actor and critic heads, beside h, how long each of a fan of straight
+    commands stays clear (`model.clearance_features`): 9 heading changes at v_pref and a
+    stop, against the observed obstacles and, separately, the observed robots, each moving
+    straight on at its current velocity.  Why: the safety filter that removes two thirds of
+    scal-v9's obstacle hits (`policies.safety_filter`) decides from exactly this, yet the
+    network, which sees the same rows, does not learn the rule from the filter's labels:
+    fitted to them alone it reproduces the states it was shown but not held-out ones
+    (`tools/teacher_error.py --fit-steps`).  A departure from the paper's inputs, off by
+    default; the features are functions of the robot's own observation."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -277,7 +287,8 @@ class RunConfig:
 
 
 LEGACY_MODEL_FIELDS = {"max_observed": 0, "max_targets": 0, "obstacle_closing": False,
-                       "intents": False, "own_intent": False, "speed_headroom": 1.0}
+                       "intents": False, "own_intent": False, "speed_headroom": 1.0,
+                       "clearance": False}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""
 

@@ -117,6 +117,8 @@ class RobotState:
     target_valid: torch.Tensor
     hop: int = 0
     target_rows: torch.Tensor | None = None
+    clearance: torch.Tensor | None = None
+    """(..., CLEARANCE_DIM) what the heads read beside h (`ModelConfig.clearance`), else None"""
 
     def message(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(Q, K, V) this robot sends to its in-range neighbours in the current hop."""
@@ -273,8 +275,9 @@ class HRMRNavi(nn.Module):
         self.w_out = nn.ModuleList(nn.Linear(d, d) for _ in range(hops))
         # h <- MLP([h, V', target encoding]); with K = 0 one MLP fuses [h_hat, 0, targets].
         self.update = nn.ModuleList(_mlp([3 * d, d, d]) for _ in range(max(hops, 1)))
-        self.critic = _mlp([d, d, 1], last_act=False)
-        self.actor = _mlp([d, d, 4], last_act=False)  # mean (2) and log-std (2) of u
+        heads_in = d + (CLEARANCE_DIM if config.clearance else 0)
+        self.critic = _mlp([heads_in, d, 1], last_act=False)
+        self.actor = _mlp([heads_in, d, 4], last_act=False)  # mean (2) and log-std (2) of u
         self.target_query = nn.Linear(d, d, bias=False)
 
 
@@ -452,6 +455,55 @@ def obstacle_closing_features(ego: torch.Tensor, obstacles: torch.Tensor,
     return feats * mask.unsqueeze(-1).to(feats.dtype)
 
 
+CLEARANCE_TURNS = 9
+"""heading changes of the fan, evenly from -CLEARANCE_MAX_TURN to +CLEARANCE_MAX_TURN (the
+safety filter's grid, `policies.safety_filter.TURN_STEPS`)"""
+CLEARANCE_MAX_TURN = math.radians(60.0)
+"""the fan's widest heading change: the scenarios' max_turn"""
+CLEARANCE_HORIZON_S = 3.0
+"""a command clear this long counts as clear: the safety teacher's 12 steps of 0.25 s"""
+CLEARANCE_DIM = 2 * (CLEARANCE_TURNS + 1)
+
+
+def clearance_features(obs: TorchObs) -> torch.Tensor:
+    """(..., CLEARANCE_DIM): for each command of a fan (CLEARANCE_TURNS heading changes at
+    v_pref, then a stop), the time until the robot driving it straight on first touches an
+    observed obstacle moving straight on at its current velocity, as a share of
+    CLEARANCE_HORIZON_S (1: clear for the whole horizon, 0: touching now); then the same
+    against the observed robots.  From the robot's own observation (its frame: x along its
+    heading), in closed form: the first root of |p + w t| = r_i + r_j."""
+    ego = obs.ego
+    angles = torch.linspace(-CLEARANCE_MAX_TURN, CLEARANCE_MAX_TURN, CLEARANCE_TURNS,
+                            dtype=ego.dtype)
+    stop = torch.zeros(1, 2, dtype=ego.dtype)
+    fan = torch.cat([torch.stack([angles.cos(), angles.sin()], -1), stop])
+    commands = fan * ego[..., None, 3:4]  # (..., K, 2) [m/s]
+    groups = [(obs.obstacles, obs.obstacles_mask), (obs.robots, obs.robots_mask)]
+    return torch.cat([_first_contact(ego, rows, mask, commands) for rows, mask in groups], -1)
+
+
+def _first_contact(ego: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor,
+                   commands: torch.Tensor) -> torch.Tensor:
+    """(..., K): the earliest first contact over the rows (..., R, >= 5: dx, dy, vx, vy,
+    radius) of each command (..., K, 2), in shares of CLEARANCE_HORIZON_S."""
+    p = rows[..., None, 0:2]  # (..., R, 1, 2)
+    w = rows[..., None, 2:4] - commands.unsqueeze(-3)  # (..., R, K, 2)
+    reach = (rows[..., 4] + ego[..., None, 2])[..., None]  # (..., R, 1)
+    a = (w * w).sum(-1)
+    b = (p * w).sum(-1)  # half the quadratic's b
+    c = (p * p).sum(-1) - reach * reach
+    disc = b * b - a * c
+    meets = (b < 0.0) & (disc >= 0.0) & (a > 1e-12)
+    root = (-b - disc.clamp(min=0.0).sqrt()) / a.clamp(min=1e-12)
+    t = torch.where(meets, root, torch.full_like(root, CLEARANCE_HORIZON_S))
+    t = torch.where(c <= 0.0, torch.zeros_like(t), t)  # touching already
+    t = t.clamp(0.0, CLEARANCE_HORIZON_S)
+    t = torch.where(mask[..., None], t, torch.full_like(t, CLEARANCE_HORIZON_S))
+    if t.shape[-2] == 0:
+        return torch.ones(commands.shape[:-1], dtype=ego.dtype)
+    return t.amin(-2) / CLEARANCE_HORIZON_S
+
+
 def _obstacle_rows(model: HRMRNavi, ego: torch.Tensor, obstacles: torch.Tensor,
                    mask: torch.Tensor) -> torch.Tensor:
     """f_o of the obstacle rows (raw ego (..., 6), rows (..., O, 6), mask (..., O)), with the
@@ -485,8 +537,9 @@ def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotS
         valid = torch.where(unclaimed.any(-1, keepdim=True), unclaimed, tmask)
     valid = valid | ~valid.any(-1, keepdim=True)  # no rows at all: keep the softmax finite
     q, k, v = _messages(model, h_hat, 0)
+    clearance = clearance_features(obs) if cfg.clearance else None
     return RobotState(h_hat, h_hat, q, k, v, target_enc, target_emb, valid, hop=0,
-                      target_rows=rows)
+                      target_rows=rows, clearance=clearance)
 
 
 def nearest_target_rows(targets: torch.Tensor, mask: torch.Tensor, k: int,
@@ -533,7 +586,7 @@ def _update(model: HRMRNavi, state: RobotState, v_agg: torch.Tensor) -> RobotSta
     q, k, v = _messages(model, h, hop + 1)
     return RobotState(
         state.h_hat, h, q, k, v, state.target_enc, state.target_emb, state.target_valid, hop + 1,
-        target_rows=state.target_rows,
+        target_rows=state.target_rows, clearance=state.clearance,
     )
 
 
@@ -594,8 +647,9 @@ def act(
     cfg = model.config
     state = finish_hops(model, state)
     h = state.h
-    value = model.critic(h).squeeze(-1)
-    head = model.actor(h)
+    heads_in = h if state.clearance is None else torch.cat([h, state.clearance], dim=-1)
+    value = model.critic(heads_in).squeeze(-1)
+    head = model.actor(heads_in)
     mean = head[..., :2]
     log_std = head[..., 2:].clamp(cfg.log_std_min, cfg.log_std_max)
     std = log_std.exp()

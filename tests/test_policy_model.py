@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -31,7 +33,7 @@ BASELINES = [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}]
 @pytest.mark.parametrize("n", [1, 2, 3, 7, 20])
 @pytest.mark.parametrize(
     "kw", [{}, {"hierarchical": False}, {"gcn_layers": 0}, {"hops": 0}, *BASELINES,
-           {"obstacle_closing": True}, {"max_targets": 3}]
+           {"obstacle_closing": True}, {"max_targets": 3}, {"clearance": True}]
 )
 def test_shapes_and_no_nan(n, kw):
     model = _model(hidden=32, **kw)
@@ -113,7 +115,7 @@ def _decentralised(model, tobs, b, n, raw, target):
 
 @pytest.mark.parametrize(
     "kw", [{}, {"hops": 0}, {"hierarchical": False}, {"hops": 3}, *BASELINES,
-           {"obstacle_closing": True}, {"max_targets": 3}]
+           {"obstacle_closing": True}, {"max_targets": 3}, {"clearance": True}]
 )
 def test_decentralised_equals_batched(kw):
     model = _model(**kw)
@@ -220,7 +222,8 @@ def test_baseline_configs_are_checked():
 
 
 @pytest.mark.parametrize("kw", [{}, {"hierarchical": False}, *BASELINES,
-                                {"obstacle_closing": True}, {"max_targets": 3}])
+                                {"obstacle_closing": True}, {"max_targets": 3},
+                                {"clearance": True}])
 def test_a_robot_that_observes_nobody_still_acts(kw):
     """The robot node passes only the rows it observed: zero robots and zero obstacles."""
     model = _model(hidden=16, **kw)
@@ -366,6 +369,69 @@ def test_obstacle_closing_widened_from_an_older_policy_starts_as_that_policy():
     assert not torch.allclose(a.raw, c.raw)
     with pytest.raises(ValueError, match="obstacle_closing"):
         ModelConfig(architecture="ta", obstacle_closing=True)
+
+
+def test_clearance_features_time_each_command_of_the_fan():
+    """Head-on obstacle, a robot parked to the left, a receding obstacle, padding: the time
+    each command stays clear is what straight lines give, in shares of the horizon."""
+    from policies.model import CLEARANCE_HORIZON_S, CLEARANCE_TURNS, clearance_features
+
+    ego = torch.tensor([[0.2, 0.0, 0.05, 0.2, 0.0, 0.0]])  # at v_pref 0.2 m/s along x
+    obstacles = torch.tensor([[
+        [1.0, 0.0, -0.2, 0.0, 0.05, 1.0],   # head-on at 0.2 m/s
+        [-1.0, 0.0, -0.2, 0.0, 0.05, 1.0],  # behind, moving away from a robot that stops
+        [0.1, 0.0, 0.0, 0.0, 0.05, 0.1],    # padding (it would touch at once)
+    ]])
+    robots = torch.zeros(1, 2, 11)
+    robots[0, 0, :7] = torch.tensor([0.5, 0.3, 0.0, 0.0, 0.05, 0.583, 1.0])  # parked ahead-left
+    obs = TorchObs(ego, robots, torch.tensor([[True, False]]), obstacles,
+                   torch.tensor([[True, True, False]]), torch.zeros(1, 1, 4),
+                   torch.ones(1, 1, dtype=torch.bool), torch.ones(1, dtype=torch.bool))
+    f = clearance_features(obs)[0]
+    k = CLEARANCE_TURNS
+    obstacle, robot = f[: k + 1], f[k + 1:]
+    horizon = CLEARANCE_HORIZON_S
+    # straight ahead: closing at 0.4 m/s over a 0.9 m gap; stopped: 0.2 m/s, 4.5 s > horizon
+    assert obstacle[k // 2].item() == pytest.approx(2.25 / horizon, abs=1e-5)
+    assert obstacle[k].item() == 1.0
+    # a turn of 60 degrees either way closes more slowly than straight ahead, symmetrically
+    assert obstacle[0].item() == pytest.approx(obstacle[k - 1].item(), abs=1e-6)
+    assert obstacle[0] > obstacle[k // 2]
+    # the robot parked at (0.5, 0.3), 31 degrees to the left: only the 30-degree turn meets
+    # it, after the distance along it less the chord within the 0.1 m reach; stopping never
+    along = 0.5 * math.cos(math.pi / 6) + 0.3 * math.sin(math.pi / 6)
+    off = 0.34 - along ** 2
+    assert robot[6].item() == pytest.approx((along - math.sqrt(0.01 - off)) / 0.2 / horizon,
+                                            abs=1e-4)
+    assert torch.equal(torch.cat([robot[:6], robot[7:]]), torch.ones(k))
+    # touching now is 0 whatever the command; nothing observed is clear
+    touching = obs.map(lambda x: x.clone())
+    touching.obstacles_mask[0, 2] = True
+    assert torch.equal(clearance_features(touching)[0, : k + 1], torch.zeros(k + 1))
+    alone = TorchObs(ego[0], robots[0, :0], torch.zeros(0, dtype=torch.bool), obstacles[0, :0],
+                     torch.zeros(0, dtype=torch.bool), torch.zeros(1, 4),
+                     torch.ones(1, dtype=torch.bool), torch.tensor(True))
+    assert torch.equal(clearance_features(alone), torch.ones(2 * (k + 1)))
+
+
+def test_clearance_widened_from_an_older_policy_starts_as_that_policy():
+    """--init-from with --clearance: the zero-padded heads compute what the old ones did, and
+    the new columns change the decision once their weights are not zero."""
+    from policies.checkpoint import widen_input_columns
+    from policies.model import CLEARANCE_DIM
+
+    old, new = _model(hidden=32), _model(hidden=32, clearance=True)
+    new.load_state_dict(widen_input_columns(old.state_dict(), new))
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(5), 2, 6, 4))
+    with torch.no_grad():
+        a = batched_forward(old, obs, deterministic=True)
+        b = batched_forward(new, obs, deterministic=True)
+        torch.testing.assert_close(a.raw, b.raw)
+        torch.testing.assert_close(a.value, b.value)
+        new.actor[0].weight[:, -CLEARANCE_DIM:] = 0.5
+        new.critic[0].weight[:, -CLEARANCE_DIM:] = 0.5
+        c = batched_forward(new, obs, deterministic=True)
+    assert not torch.allclose(a.raw, c.raw) and not torch.allclose(a.value, c.value)
 
 
 def test_a_new_default_never_changes_an_old_checkpoint():

@@ -54,6 +54,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "without them, the new columns start with zero weights)",
     )
     g.add_argument(
+        "--clearance", action="store_true",
+        help="the actor and critic heads also read, for a fan of 9 heading changes at v_pref "
+        "and a stop, how long each stays clear of the observed obstacles and robots moving "
+        "straight on (what the safety filter decides from; a departure from the paper's "
+        "inputs; with --init-from a checkpoint without them, the new columns start with zero "
+        "weights)",
+    )
+    g.add_argument(
         "--intents", action="store_true",
         help="the model reads the neighbours' intents (the target each observed robot heads "
         "for) for target deconfliction (hrmr only; with --init-from an older checkpoint its "
@@ -184,6 +192,7 @@ def _model_config(args: argparse.Namespace):
         hierarchical=args.model != "non-hierar",
         intents=args.intents,
         obstacle_closing=args.obstacle_closing,
+        clearance=args.clearance,
         own_intent=args.own_intent,
         speed_headroom=args.speed_headroom,
         max_observed=args.max_observed,
@@ -336,7 +345,8 @@ def _handler(args: argparse.Namespace) -> int:
             )
 
             state = load_checkpoint(args.init_from)["model"]
-            if trainer.model_config.intents or trainer.model_config.obstacle_closing:
+            mc = trainer.model_config
+            if mc.intents or mc.obstacle_closing or mc.clearance:
                 # an older policy learns to read the new columns, starting from zero weights
                 state = widen_input_columns(state, trainer.model)
             load_model_state(args.init_from, trainer.model, state)
