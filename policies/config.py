@@ -66,8 +66,8 @@ class ModelConfig:
     failures are such encounters (`tools/obstacle_hits.py`).  A departure from the paper's
     inputs, off by default: the features are functions of the same observation."""
     clearance: bool = False
-    """also feed the actor and critic heads, beside h, how long each of a fan of straight
-    commands stays clear (`model.clearance_features`): 9 heading changes at v_pref and a
+    """also feed the actor and critic heads, beside h, how soon each of a fan of straight
+    commands would touch something (`model.clearance_features`): 9 heading changes at v_pref and a
     stop, against the observed obstacles and, separately, the observed robots, each moving
     straight on at its current velocity.  Why: the safety filter that removes two thirds of
     scal-v9's obstacle hits (`policies.safety_filter`) decides from exactly this, yet the

@@ -467,11 +467,14 @@ CLEARANCE_DIM = 2 * (CLEARANCE_TURNS + 1)
 
 def clearance_features(obs: TorchObs) -> torch.Tensor:
     """(..., CLEARANCE_DIM): for each command of a fan (CLEARANCE_TURNS heading changes at
-    v_pref, then a stop), the time until the robot driving it straight on first touches an
-    observed obstacle moving straight on at its current velocity, as a share of
-    CLEARANCE_HORIZON_S (1: clear for the whole horizon, 0: touching now); then the same
-    against the observed robots.  From the robot's own observation (its frame: x along its
-    heading), in closed form: the first root of |p + w t| = r_i + r_j."""
+    v_pref, then a stop), how soon the robot driving it straight on first touches an observed
+    obstacle moving straight on at its current velocity: 1 - t / CLEARANCE_HORIZON_S (0: clear
+    for the whole horizon, 1: touching now); then the same against the observed robots.  From
+    the robot's own observation (its frame: x along its heading), in closed form: the first
+    root of |p + w t| = r_i + r_j.  Why 0 for clear: most commands are clear most of the time,
+    so the columns are zero there, change nothing where nothing is near, and their first-layer
+    weights get gradients only from the encounters (as 1 for clear they learned at a tenth
+    of the rate: mean |w| 0.0004 after 6 updates at step size 1e-4)."""
     ego = obs.ego
     angles = torch.linspace(-CLEARANCE_MAX_TURN, CLEARANCE_MAX_TURN, CLEARANCE_TURNS,
                             dtype=ego.dtype)
@@ -484,8 +487,8 @@ def clearance_features(obs: TorchObs) -> torch.Tensor:
 
 def _first_contact(ego: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor,
                    commands: torch.Tensor) -> torch.Tensor:
-    """(..., K): the earliest first contact over the rows (..., R, >= 5: dx, dy, vx, vy,
-    radius) of each command (..., K, 2), in shares of CLEARANCE_HORIZON_S."""
+    """(..., K): how soon (1 - t / CLEARANCE_HORIZON_S) the earliest first contact over the
+    rows (..., R, >= 5: dx, dy, vx, vy, radius) of each command (..., K, 2) comes."""
     p = rows[..., None, 0:2]  # (..., R, 1, 2)
     w = rows[..., None, 2:4] - commands.unsqueeze(-3)  # (..., R, K, 2)
     reach = (rows[..., 4] + ego[..., None, 2])[..., None]  # (..., R, 1)
@@ -500,8 +503,8 @@ def _first_contact(ego: torch.Tensor, rows: torch.Tensor, mask: torch.Tensor,
     t = t.clamp(0.0, CLEARANCE_HORIZON_S)
     t = torch.where(mask[..., None], t, torch.full_like(t, CLEARANCE_HORIZON_S))
     if t.shape[-2] == 0:
-        return torch.ones(commands.shape[:-1], dtype=ego.dtype)
-    return t.amin(-2) / CLEARANCE_HORIZON_S
+        return torch.zeros(commands.shape[:-1], dtype=ego.dtype)
+    return 1.0 - t.amin(-2) / CLEARANCE_HORIZON_S
 
 
 def _obstacle_rows(model: HRMRNavi, ego: torch.Tensor, obstacles: torch.Tensor,

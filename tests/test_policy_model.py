@@ -373,7 +373,7 @@ def test_obstacle_closing_widened_from_an_older_policy_starts_as_that_policy():
 
 def test_clearance_features_time_each_command_of_the_fan():
     """Head-on obstacle, a robot parked to the left, a receding obstacle, padding: the time
-    each command stays clear is what straight lines give, in shares of the horizon."""
+    until each command touches something is what straight lines give: 1 - t / horizon."""
     from policies.model import CLEARANCE_HORIZON_S, CLEARANCE_TURNS, clearance_features
 
     ego = torch.tensor([[0.2, 0.0, 0.05, 0.2, 0.0, 0.0]])  # at v_pref 0.2 m/s along x
@@ -387,7 +387,7 @@ def test_clearance_features_time_each_command_of_the_fan():
     obs = TorchObs(ego, robots, torch.tensor([[True, False]]), obstacles,
                    torch.tensor([[True, True, False]]), torch.zeros(1, 1, 4),
                    torch.ones(1, 1, dtype=torch.bool), torch.ones(1, dtype=torch.bool))
-    f = clearance_features(obs)[0]
+    f = 1.0 - clearance_features(obs)[0]  # t / horizon
     k = CLEARANCE_TURNS
     obstacle, robot = f[: k + 1], f[k + 1:]
     horizon = CLEARANCE_HORIZON_S
@@ -404,14 +404,14 @@ def test_clearance_features_time_each_command_of_the_fan():
     assert robot[6].item() == pytest.approx((along - math.sqrt(0.01 - off)) / 0.2 / horizon,
                                             abs=1e-4)
     assert torch.equal(torch.cat([robot[:6], robot[7:]]), torch.ones(k))
-    # touching now is 0 whatever the command; nothing observed is clear
+    # touching now is 1 whatever the command; with nothing observed every command is clear (0)
     touching = obs.map(lambda x: x.clone())
     touching.obstacles_mask[0, 2] = True
-    assert torch.equal(clearance_features(touching)[0, : k + 1], torch.zeros(k + 1))
+    assert torch.equal(clearance_features(touching)[0, : k + 1], torch.ones(k + 1))
     alone = TorchObs(ego[0], robots[0, :0], torch.zeros(0, dtype=torch.bool), obstacles[0, :0],
                      torch.zeros(0, dtype=torch.bool), torch.zeros(1, 4),
                      torch.ones(1, dtype=torch.bool), torch.tensor(True))
-    assert torch.equal(clearance_features(alone), torch.ones(2 * (k + 1)))
+    assert torch.equal(clearance_features(alone), torch.zeros(2 * (k + 1)))
 
 
 def test_clearance_widened_from_an_older_policy_starts_as_that_policy():

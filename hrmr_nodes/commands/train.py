@@ -56,7 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument(
         "--clearance", action="store_true",
         help="the actor and critic heads also read, for a fan of 9 heading changes at v_pref "
-        "and a stop, how long each stays clear of the observed obstacles and robots moving "
+        "and a stop, how soon each would touch an observed obstacle or robot moving "
         "straight on (what the safety filter decides from; a departure from the paper's "
         "inputs; with --init-from a checkpoint without them, the new columns start with zero "
         "weights)",
