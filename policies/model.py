@@ -473,8 +473,8 @@ def clearance_features(obs: TorchObs) -> torch.Tensor:
     the robot's own observation (its frame: x along its heading), in closed form: the first
     root of |p + w t| = r_i + r_j.  Why 0 for clear: most commands are clear most of the time,
     so the columns are zero there, change nothing where nothing is near, and their first-layer
-    weights get gradients only from the encounters (as 1 for clear they learned at a tenth
-    of the rate: mean |w| 0.0004 after 6 updates at step size 1e-4)."""
+    weights get gradients only from the encounters (as 1 for clear they learned about a third
+    as fast: mean |w| 0.0004 after 6 updates at step size 1e-4, against 0.0006 after 3)."""
     ego = obs.ego
     angles = torch.linspace(-CLEARANCE_MAX_TURN, CLEARANCE_MAX_TURN, CLEARANCE_TURNS,
                             dtype=ego.dtype)
