@@ -10,6 +10,8 @@ import torch
 
 from policies.config import ModelConfig
 from policies.model import (
+    CLEARANCE_DIM,
+    CLOSING_DIM,
     HRMRNavi,
     TorchObs,
     act,
@@ -351,26 +353,6 @@ def test_obstacle_closing_features_describe_the_encounter():
     assert torch.equal(f[3], torch.zeros(6))
 
 
-def test_obstacle_closing_widened_from_an_older_policy_starts_as_that_policy():
-    """--init-from with --obstacle-closing: the zero-padded f_o computes what the old one
-    did, and the new columns change the decision once their weights are not zero."""
-    from policies.checkpoint import widen_input_columns
-
-    old, new = _model(hidden=32), _model(hidden=32, obstacle_closing=True)
-    new.load_state_dict(widen_input_columns(old.state_dict(), new))
-    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(5), 2, 6, 4))
-    with torch.no_grad():
-        a = batched_forward(old, obs, deterministic=True)
-        b = batched_forward(new, obs, deterministic=True)
-        torch.testing.assert_close(a.raw, b.raw)
-        torch.testing.assert_close(a.value, b.value)
-        new.f_o[0].weight[:, -6:] = 0.5
-        c = batched_forward(new, obs, deterministic=True)
-    assert not torch.allclose(a.raw, c.raw)
-    with pytest.raises(ValueError, match="obstacle_closing"):
-        ModelConfig(architecture="ta", obstacle_closing=True)
-
-
 def test_clearance_features_time_each_command_of_the_fan():
     """Head-on obstacle, a robot parked to the left, a receding obstacle, padding: the time
     until each command touches something is what straight lines give: 1 - t / horizon."""
@@ -414,13 +396,17 @@ def test_clearance_features_time_each_command_of_the_fan():
     assert torch.equal(clearance_features(alone), torch.zeros(2 * (k + 1)))
 
 
-def test_clearance_widened_from_an_older_policy_starts_as_that_policy():
-    """--init-from with --clearance: the zero-padded heads compute what the old ones did, and
-    the new columns change the decision once their weights are not zero."""
+@pytest.mark.parametrize("option, widened", [
+    ("obstacle_closing", {"f_o": CLOSING_DIM}),
+    ("clearance", {"actor": CLEARANCE_DIM, "critic": CLEARANCE_DIM}),
+])
+def test_new_input_columns_widened_from_an_older_policy_start_as_that_policy(option, widened):
+    """--init-from with --obstacle-closing or --clearance: the zero-padded first layers
+    compute what the old ones did, and the new columns change the decision once their
+    weights are not zero."""
     from policies.checkpoint import widen_input_columns
-    from policies.model import CLEARANCE_DIM
 
-    old, new = _model(hidden=32), _model(hidden=32, clearance=True)
+    old, new = _model(hidden=32), _model(hidden=32, **{option: True})
     new.load_state_dict(widen_input_columns(old.state_dict(), new))
     obs = TorchObs.from_numpy(random_observation(np.random.default_rng(5), 2, 6, 4))
     with torch.no_grad():
@@ -428,10 +414,15 @@ def test_clearance_widened_from_an_older_policy_starts_as_that_policy():
         b = batched_forward(new, obs, deterministic=True)
         torch.testing.assert_close(a.raw, b.raw)
         torch.testing.assert_close(a.value, b.value)
-        new.actor[0].weight[:, -CLEARANCE_DIM:] = 0.5
-        new.critic[0].weight[:, -CLEARANCE_DIM:] = 0.5
+        for layer, columns in widened.items():
+            getattr(new, layer)[0].weight[:, -columns:] = 0.5
         c = batched_forward(new, obs, deterministic=True)
-    assert not torch.allclose(a.raw, c.raw) and not torch.allclose(a.value, c.value)
+    assert not torch.allclose(a.raw, c.raw)
+    if "critic" in widened:
+        assert not torch.allclose(a.value, c.value)
+    if option == "obstacle_closing":
+        with pytest.raises(ValueError, match="obstacle_closing"):
+            ModelConfig(architecture="ta", obstacle_closing=True)
 
 
 def test_a_new_default_never_changes_an_old_checkpoint():

@@ -139,14 +139,22 @@ def test_from_env_action_inverts_to_env_action(headroom):
         0.2, abs=0.002)
 
 
-def test_the_teacher_term_pulls_the_mean_towards_its_labels():
+def _taught_rollout(label: float):
+    """A tiny model and rollout whose first robot the teacher labels `label` (pre-squash) at
+    every step."""
     torch.manual_seed(0)
     model = HRMRNavi(ModelConfig(hidden=16)).eval()
     rollout = _tiny_rollout(model)
     shape = rollout.valid.shape
-    rollout.teacher_raw = torch.full((*shape, 2), 1.5)
+    rollout.teacher_raw = torch.full((*shape, 2), label)
     rollout.teacher_mask = torch.zeros(shape, dtype=torch.bool)
     rollout.teacher_mask[:, :, 0] = True
+    return model, rollout
+
+
+def test_the_teacher_term_pulls_the_mean_towards_its_labels():
+    model, rollout = _taught_rollout(1.5)
+    shape = rollout.valid.shape
 
     def distance() -> float:
         from policies.model import batched_forward
@@ -194,13 +202,8 @@ def test_the_update_takes_the_teacher_term_in_the_configs_space(space):
     it shows which space the config's setting reached."""
     from policies.meppo import teacher_loss
     from policies.model import batched_forward
-    torch.manual_seed(0)
-    model = HRMRNavi(ModelConfig(hidden=16)).eval()
-    rollout = _tiny_rollout(model)
+    model, rollout = _taught_rollout(2.5)
     shape = rollout.valid.shape
-    rollout.teacher_raw = torch.full((*shape, 2), 2.5)
-    rollout.teacher_mask = torch.zeros(shape, dtype=torch.bool)
-    rollout.teacher_mask[:, :, 0] = True
     flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
     with torch.no_grad():
         mean = batched_forward(model, flat).mean.reshape(*shape, 2)
