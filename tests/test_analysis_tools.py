@@ -103,7 +103,9 @@ def test_teacher_error_splits_the_teachers_distance_by_component():
     assert all(0.0 <= float(x) <= 4.0 for row in fit_rows for x in row[1:])
     for args, message in [(["orca", "--robots", "3"], "give a checkpoint"),
                           ([POLICY, "--robots", "3", "--envs", "1", "--fit-steps", "3"],
-                           "give --envs 2 or more")]:
+                           "give --envs 2 or more"),
+                          ([POLICY, "--robots", "3", "--lr", "nan"], "--lr must be a number > 0"),
+                          ([POLICY, "--robots", "3", "--episodes", "5"], "not episodes")]:
         bad = subprocess.run([sys.executable, "tools/teacher_error.py", *args], cwd=REPO,
                              capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and message in bad.stderr

@@ -17,6 +17,8 @@ v_pref the mean already is.
 
 from __future__ import annotations
 
+import math
+
 import torch
 from analysis_setup import policy_parser, scenario_and_controller
 
@@ -77,6 +79,10 @@ def fit(model, data, args) -> None:
     or only the examples it was shown (the training distance alone falls)."""
     train = labelled_steps(*data, slice(0, args.envs - 1))
     held_out = labelled_steps(*data, slice(args.envs - 1, args.envs))
+    if not (train[2].any() and held_out[2].any()):
+        print("fit: skipped, the teacher labelled nothing in the training envs or in the "
+              "held-out one (give more --steps or --envs)")
+        return
     print(f"fit: Adam (lr {args.lr}) on the teacher term alone in {args.space} space, "
           f"{args.fit_steps} steps of 64 env-steps; {int(train[2].sum())} labelled robot-steps "
           f"in {args.envs - 1} envs, {int(held_out[2].sum())} held out in the last env")
@@ -123,6 +129,10 @@ def main() -> int:
         parser.error("--steps and --envs must be >= 1, --fit-steps >= 0")
     if args.fit_steps and args.envs < 2:
         parser.error("--fit-steps holds the last env out: give --envs 2 or more")
+    if not (args.lr > 0.0 and math.isfinite(args.lr)):
+        parser.error(f"--lr must be a number > 0, got {args.lr}")
+    if args.episodes:
+        parser.error("--episodes: this tool runs --steps env steps in --envs envs, not episodes")
     if args.policy == "orca":
         parser.error("the teacher labels a policy's mean command: give a checkpoint")
     cfg, controller = scenario_and_controller(args)
