@@ -84,3 +84,32 @@ def widen_input_columns(state: dict, model: torch.nn.Module) -> dict:
         wide[:, : value.shape[1]] = value
         out[key] = wide
     return out
+
+
+def source_clearance_gain(checkpoint: dict) -> float | None:
+    """The clearance gain `checkpoint`'s heads were trained at, or None if they read no
+    clearance columns (then the widened columns are zero and no gain applies)."""
+    from policies.config import model_config_of
+
+    config = model_config_of(checkpoint["model_config"])
+    return config.clearance_gain if config.clearance else None
+
+
+def regain_clearance_columns(state: dict, model: torch.nn.Module, source_gain: float | None,
+                             gain: float) -> dict:
+    """`state` with the heads' clearance weights scaled by source_gain / gain.
+
+    Why: the heads read gain x the columns, so the rescaled weights compute exactly what the
+    source policy did, and a fine-tune at a new gain starts from that policy.
+    """
+    if source_gain is None or source_gain == gain:
+        return state
+    from policies.model import CLEARANCE_DIM
+
+    out = dict(state)
+    for head in ("actor", "critic"):
+        key = f"{head}.0.weight"
+        weight = out[key].clone()
+        weight[:, -CLEARANCE_DIM:] *= source_gain / gain
+        out[key] = weight
+    return out

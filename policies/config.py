@@ -75,6 +75,13 @@ class ModelConfig:
     fitted to them alone it reproduces the states it was shown but not held-out ones
     (`tools/teacher_error.py --fit-steps`).  A departure from the paper's inputs, off by
     default; the features are functions of the robot's own observation."""
+    clearance_gain: float = 1.0
+    """the heads read the clearance columns times this.  Why: Adam moves every weight by about
+    its step size per step whatever the gradient's scale, so a gain g on a zero-initialised
+    input lets its weights move the output g times as fast as the rest of the network moves,
+    the one way to give a slice of a layer its own step size.  At gain 1 the columns of runs G38
+    and G39 reached a mean |w| of 0.0026 and 0.0077 in 32 updates, against 0.050 for the
+    columns they sit beside (policies/training/README.md)."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -104,6 +111,8 @@ class ModelConfig:
             raise ValueError(f"speed_headroom must be in [1, 2], got {self.speed_headroom}")
         if self.own_intent and not self.intents:
             raise ValueError("own_intent needs intents (it is a column after theirs)")
+        if not (math.isfinite(self.clearance_gain) and self.clearance_gain > 0.0):
+            raise ValueError(f"clearance_gain must be finite and > 0, got {self.clearance_gain}")
         if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):
             raise ValueError("hierarchical and gcn_layers apply to the hrmr architecture only")
 
@@ -288,7 +297,7 @@ class RunConfig:
 
 LEGACY_MODEL_FIELDS = {"max_observed": 0, "max_targets": 0, "obstacle_closing": False,
                        "intents": False, "own_intent": False, "speed_headroom": 1.0,
-                       "clearance": False}
+                       "clearance": False, "clearance_gain": 1.0}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""
 

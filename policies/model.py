@@ -541,7 +541,7 @@ def _with_targets(model: HRMRNavi, obs: TorchObs, h_hat: torch.Tensor) -> RobotS
         valid = torch.where(unclaimed.any(-1, keepdim=True), unclaimed, tmask)
     valid = valid | ~valid.any(-1, keepdim=True)  # no rows at all: keep the softmax finite
     q, k, v = _messages(model, h_hat, 0)
-    clearance = clearance_features(obs) if cfg.clearance else None
+    clearance = clearance_features(obs) * cfg.clearance_gain if cfg.clearance else None
     return RobotState(h_hat, h_hat, q, k, v, target_enc, target_emb, valid, hop=0,
                       target_rows=rows, clearance=clearance)
 

@@ -425,6 +425,36 @@ def test_new_input_columns_widened_from_an_older_policy_start_as_that_policy(opt
             ModelConfig(architecture="ta", obstacle_closing=True)
 
 
+def test_a_fine_tune_at_another_clearance_gain_starts_as_the_source_policy():
+    """--init-from a clearance checkpoint with another --clearance-gain: the heads read the
+    columns times the gain, so the rescaled weights decide as the source did, while the same
+    weights read at the new gain (no rescale) decide differently; a bad gain is refused."""
+    from policies.checkpoint import regain_clearance_columns, source_clearance_gain
+    from policies.config import to_dict
+
+    source = _model(hidden=32, clearance=True)
+    with torch.no_grad():
+        for head in (source.actor, source.critic):
+            head[0].weight[:, -CLEARANCE_DIM:] = 0.3
+    checkpoint = {"model_config": to_dict(source.config), "model": source.state_dict()}
+    assert source_clearance_gain(checkpoint) == 1.0
+    assert source_clearance_gain({"model_config": to_dict(ModelConfig()), "model": {}}) is None
+    tuned = _model(hidden=32, clearance=True, clearance_gain=10.0)
+    obs = TorchObs.from_numpy(random_observation(np.random.default_rng(5), 2, 6, 4))
+    with torch.no_grad():
+        a = batched_forward(source, obs, deterministic=True)
+        tuned.load_state_dict(source.state_dict())
+        unscaled = batched_forward(tuned, obs, deterministic=True)
+        tuned.load_state_dict(regain_clearance_columns(source.state_dict(), tuned, 1.0, 10.0))
+        b = batched_forward(tuned, obs, deterministic=True)
+    torch.testing.assert_close(a.raw, b.raw)
+    torch.testing.assert_close(a.value, b.value)
+    assert not torch.allclose(a.raw, unscaled.raw)
+    for bad in (0.0, -1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="clearance_gain"):
+            ModelConfig(clearance=True, clearance_gain=bad)
+
+
 def test_a_new_default_never_changes_an_old_checkpoint():
     """Checkpoints saved before `max_observed` and `intents` existed load with what they were
     trained with (everything in range, no intent columns), not with today's defaults."""

@@ -62,6 +62,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "weights)",
     )
     g.add_argument(
+        "--clearance-gain", type=float, default=1.0, metavar="G",
+        help="with --clearance: the heads read the columns times G, so that under Adam their "
+        "weights move the output G times as fast as the rest of the network (a step size of "
+        "their own); with --init-from a checkpoint trained at another gain, its clearance "
+        "weights are rescaled so that training starts from the same policy",
+    )
+    g.add_argument(
         "--intents", action="store_true",
         help="the model reads the neighbours' intents (the target each observed robot heads "
         "for) for target deconfliction (hrmr only; with --init-from an older checkpoint its "
@@ -193,6 +200,7 @@ def _model_config(args: argparse.Namespace):
         intents=args.intents,
         obstacle_closing=args.obstacle_closing,
         clearance=args.clearance,
+        clearance_gain=args.clearance_gain,
         own_intent=args.own_intent,
         speed_headroom=args.speed_headroom,
         max_observed=args.max_observed,
@@ -341,14 +349,20 @@ def _handler(args: argparse.Namespace) -> int:
             from policies.checkpoint import (
                 load_checkpoint,
                 load_model_state,
+                regain_clearance_columns,
+                source_clearance_gain,
                 widen_input_columns,
             )
 
-            state = load_checkpoint(args.init_from)["model"]
+            source = load_checkpoint(args.init_from)
+            state = source["model"]
             mc = trainer.model_config
             if mc.intents or mc.obstacle_closing or mc.clearance:
                 # an older policy learns to read the new columns, starting from zero weights
                 state = widen_input_columns(state, trainer.model)
+            if mc.clearance:
+                state = regain_clearance_columns(
+                    state, trainer.model, source_clearance_gain(source), mc.clearance_gain)
             load_model_state(args.init_from, trainer.model, state)
             print(f"initialised from the weights of {args.init_from}", flush=True)
     except (CheckpointError, ConfigError, ValueError) as exc:
