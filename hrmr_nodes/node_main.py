@@ -22,7 +22,7 @@ import signal
 import sys
 import time
 
-from hrmr_nodes.teardown import bounded_teardown
+from hrmr_nodes.teardown import bounded_teardown, exit_process
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         line = report_line(node)
         if line:
             print(line, flush=True)
-        bounded_teardown(kind, node)
+        bounded_teardown(kind, node, executor=executor)
     return 0
 
 
@@ -246,4 +246,4 @@ def _window(stats) -> str:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_process(main())

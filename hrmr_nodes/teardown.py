@@ -17,9 +17,11 @@ TEARDOWN_S = 5.0
 """how long a finished process waits for its ROS teardown before it exits anyway"""
 
 
-def bounded_teardown(name: str, node, timeout_s: float | None = None) -> None:
-    """`node.destroy_node()` then `rclpy.try_shutdown()`; if they take longer than
-    `timeout_s` (default TEARDOWN_S), say so on stderr and exit the process with status 0."""
+def bounded_teardown(name: str, node, timeout_s: float | None = None,
+                     executor=None) -> None:
+    """`executor.shutdown()` (when given), `node.destroy_node()` then `rclpy.try_shutdown()`;
+    if they take longer than `timeout_s` (default TEARDOWN_S), say so on stderr and exit the
+    process with status 0."""
     limit = TEARDOWN_S if timeout_s is None else timeout_s
     done = threading.Event()
 
@@ -27,6 +29,8 @@ def bounded_teardown(name: str, node, timeout_s: float | None = None) -> None:
         import rclpy
 
         try:
+            if executor is not None:
+                executor.shutdown(timeout_sec=limit)
             node.destroy_node()
             rclpy.try_shutdown()
         finally:
@@ -38,3 +42,17 @@ def bounded_teardown(name: str, node, timeout_s: float | None = None) -> None:
               file=sys.stderr, flush=True)
         sys.stdout.flush()
         os._exit(0)
+
+
+def exit_process(code: int) -> None:
+    """Flush and end the process now, without the interpreter's finalisation.
+
+    Why: a node process has printed its report and torn its node down by then, and owes the
+    run nothing more; yet a robot process once stayed alive more than 5 s after a teardown
+    that had finished (its report printed, no teardown message): the garbage collection of
+    rclpy's and Fast DDS's objects at interpreter exit is the one step left that nothing
+    bounds, and the launcher's 10 s stop deadline then killed it and failed the run
+    (`tests/test_trainer_node.py::test_groups_feed_one_trainer`, once in 4 full runs)."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -984,3 +984,22 @@ def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
     assert time.monotonic() - began < 20
     assert done.returncode == 0 and "not reached" not in done.stdout
     assert "robot: ROS teardown did not finish within 1 s" in done.stderr
+
+
+def test_a_finished_node_process_ends_without_the_interpreters_finalisation():
+    """`exit_process` (the end of every node_main process) keeps what was printed and the
+    status, and no finaliser runs: one that hangs (as rclpy's and Fast DDS's object deletion
+    once did, past the launcher's 10 s stop deadline) cannot keep the process alive."""
+    code = (
+        "import atexit, sys, time\n"
+        "from hrmr_nodes.teardown import exit_process\n"
+        "atexit.register(lambda: time.sleep(60))\n"
+        "print('robot_0: report', end='')\n"
+        "sys.stderr.write('last words')\n"
+        "exit_process(3)\n"
+    )
+    began = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30, cwd=Path(__file__).parents[1])
+    assert time.monotonic() - began < 20
+    assert (done.returncode, done.stdout, done.stderr) == (3, "robot_0: report", "last words")
