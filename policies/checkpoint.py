@@ -95,8 +95,7 @@ def source_clearance_gain(checkpoint: dict) -> float | None:
     return config.clearance_gain if config.clearance else None
 
 
-def regain_clearance_columns(state: dict, model: torch.nn.Module, source_gain: float | None,
-                             gain: float) -> dict:
+def regain_clearance_columns(state: dict, source_gain: float | None, gain: float) -> dict:
     """`state` with the heads' clearance weights scaled by source_gain / gain.
 
     Why: the heads read gain x the columns, so the rescaled weights compute exactly what the

@@ -109,3 +109,38 @@ def test_teacher_error_splits_the_teachers_distance_by_component():
         bad = subprocess.run([sys.executable, "tools/teacher_error.py", *args], cwd=REPO,
                              capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and message in bad.stderr
+
+
+def test_clearance_use_reads_the_columns_at_their_gain(tmp_path):
+    """tools/clearance_use.py: weights with the columns zeroed move nothing, and the same policy
+    stored at gain 10 (weights a tenth, rescaled as --init-from does) reads as the same policy."""
+    from policies.checkpoint import load_checkpoint, regain_clearance_columns, save_checkpoint
+
+    source = "policies/training/hrmr-navi-scal-G38.pt"
+    data = load_checkpoint(REPO / source)
+    zero = {**data, "model": {k: v.clone() for k, v in data["model"].items()}}
+    for head in ("actor", "critic"):
+        zero["model"][f"{head}.0.weight"][:, -20:] = 0.0
+    save_checkpoint(tmp_path / "zero.pt", zero)
+    gain10 = {**data, "model_config": {**data["model_config"], "clearance_gain": 10.0},
+              "model": regain_clearance_columns(data["model"], 1.0, 10.0)}
+    save_checkpoint(tmp_path / "gain10.pt", gain10)
+    done = subprocess.run(
+        [sys.executable, "tools/clearance_use.py", source, str(tmp_path / "zero.pt"),
+         str(tmp_path / "gain10.pt"), "--robots", "12", "--scenario", "scalability",
+         "--steps", "30", "--envs", "2"],
+        cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    rows = [[float(x) for x in line.split()[1:]] for line in done.stdout.splitlines()
+            if line.startswith(("policies/", str(tmp_path)))]
+    (g1, w1, e1, rest1, near1, *d1), (_, w0, _, _, _, *d0), (g10, w10, e10, _, near10, *d10) = rows
+    assert (g1, g10) == (1.0, 10.0) and w1 > 0.0 and rest1 > 10 * w1
+    assert w0 == 0.0 and d0 == [0.0, 0.0, 0.0]
+    assert 0.0 < near1 < 1.0 and min(d1) > 0.0
+    assert w10 == pytest.approx(w1 / 10, abs=1e-4) and e10 == pytest.approx(e1, abs=1e-4)
+    assert near10 == near1 and d10 == pytest.approx(d1, abs=2e-4)
+    for args, message in [([POLICY, "--robots", "3"], "trained without --clearance"),
+                          ([source, "--robots", "3", "--within", "4"], "--within must be in")]:
+        bad = subprocess.run([sys.executable, "tools/clearance_use.py", *args], cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+        assert bad.returncode == 2 and message in bad.stderr

@@ -445,7 +445,7 @@ def test_a_fine_tune_at_another_clearance_gain_starts_as_the_source_policy():
         a = batched_forward(source, obs, deterministic=True)
         tuned.load_state_dict(source.state_dict())
         unscaled = batched_forward(tuned, obs, deterministic=True)
-        tuned.load_state_dict(regain_clearance_columns(source.state_dict(), tuned, 1.0, 10.0))
+        tuned.load_state_dict(regain_clearance_columns(source.state_dict(), 1.0, 10.0))
         b = batched_forward(tuned, obs, deterministic=True)
     torch.testing.assert_close(a.raw, b.raw)
     torch.testing.assert_close(a.value, b.value)

@@ -362,7 +362,7 @@ def _handler(args: argparse.Namespace) -> int:
                 state = widen_input_columns(state, trainer.model)
             if mc.clearance:
                 state = regain_clearance_columns(
-                    state, trainer.model, source_clearance_gain(source), mc.clearance_gain)
+                    state, source_clearance_gain(source), mc.clearance_gain)
             load_model_state(args.init_from, trainer.model, state)
             print(f"initialised from the weights of {args.init_from}", flush=True)
     except (CheckpointError, ConfigError, ValueError) as exc:
