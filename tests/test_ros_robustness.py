@@ -969,6 +969,15 @@ def test_startup_parameters_are_read_only(tmp_path, ros_context):
         sim.destroy_node()
 
 
+def _ends_soon(code: str) -> subprocess.CompletedProcess:
+    """`code` run in a fresh interpreter, which must end within 20 s (it waits on 60 s)."""
+    began = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=30, cwd=Path(__file__).parents[1])
+    assert time.monotonic() - began < 20
+    return done
+
+
 def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
     """A process whose participant deletion hangs exits after the bound, saying so, with 0."""
     code = (
@@ -978,10 +987,7 @@ def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
         "bounded_teardown('robot', node, timeout_s=1.0)\n"
         "print('not reached')\n"
     )
-    began = time.monotonic()
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=30, cwd=Path(__file__).parents[1])
-    assert time.monotonic() - began < 20
+    done = _ends_soon(code)
     assert done.returncode == 0 and "not reached" not in done.stdout
     assert "robot: ROS teardown did not finish within 1 s" in done.stderr
 
@@ -998,8 +1004,5 @@ def test_a_finished_node_process_ends_without_the_interpreters_finalisation():
         "sys.stderr.write('last words')\n"
         "exit_process(3)\n"
     )
-    began = time.monotonic()
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=30, cwd=Path(__file__).parents[1])
-    assert time.monotonic() - began < 20
+    done = _ends_soon(code)
     assert (done.returncode, done.stdout, done.stderr) == (3, "robot_0: report", "last words")
