@@ -113,6 +113,9 @@ class ModelConfig:
             raise ValueError("own_intent needs intents (it is a column after theirs)")
         if not (math.isfinite(self.clearance_gain) and self.clearance_gain > 0.0):
             raise ValueError(f"clearance_gain must be finite and > 0, got {self.clearance_gain}")
+        if self.clearance_gain != 1.0 and not self.clearance:
+            raise ValueError("clearance_gain scales the clearance columns: it needs clearance "
+                             "(--clearance)")
         if self.architecture != "hrmr" and (not self.hierarchical or self.gcn_layers != 2):
             raise ValueError("hierarchical and gcn_layers apply to the hrmr architecture only")
 

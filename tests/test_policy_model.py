@@ -453,6 +453,8 @@ def test_a_fine_tune_at_another_clearance_gain_starts_as_the_source_policy():
     for bad in (0.0, -1.0, math.nan, math.inf):
         with pytest.raises(ValueError, match="clearance_gain"):
             ModelConfig(clearance=True, clearance_gain=bad)
+    with pytest.raises(ValueError, match="needs clearance"):
+        ModelConfig(clearance_gain=10.0)
 
 
 def test_a_new_default_never_changes_an_old_checkpoint():
