@@ -970,10 +970,13 @@ def test_startup_parameters_are_read_only(tmp_path, ros_context):
 
 
 def _ends_soon(code: str) -> subprocess.CompletedProcess:
-    """`code` run in a fresh interpreter, which must end within 20 s (it waits on 60 s)."""
+    """`code` run in a fresh interpreter, which must end within 20 s (it waits on 60 s); with
+    Python's own buffering (no PYTHONUNBUFFERED), so that what it prints is lost unless
+    flushed."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
     began = time.monotonic()
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                          timeout=30, cwd=Path(__file__).parents[1])
+                          timeout=30, cwd=Path(__file__).parents[1], env=env)
     assert time.monotonic() - began < 20
     return done
 
