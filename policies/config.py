@@ -79,7 +79,7 @@ class ModelConfig:
     """the heads read the clearance columns times this.  Why: Adam moves every weight by about
     its step size per step whatever the gradient's scale, so a gain g on a zero-initialised
     input lets its weights move the output g times as fast as the rest of the network moves,
-    the one way to give a slice of a layer its own step size.  At gain 1 the columns of runs G38
+    a way to give a slice of a layer its own step size.  At gain 1 the columns of runs G38
     and G39 reached a mean |w| of 0.0026 and 0.0077 in 32 updates, against 0.050 for the
     columns they sit beside (policies/training/README.md)."""
     intents: bool = False

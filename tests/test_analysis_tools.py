@@ -105,7 +105,8 @@ def test_teacher_error_splits_the_teachers_distance_by_component():
                           ([POLICY, "--robots", "3", "--envs", "1", "--fit-steps", "3"],
                            "give --envs 2 or more"),
                           ([POLICY, "--robots", "3", "--lr", "nan"], "--lr must be a number > 0"),
-                          ([POLICY, "--robots", "3", "--episodes", "5"], "not episodes")]:
+                          ([POLICY, "--robots", "3", "--episodes", "5"],
+                           "unrecognized arguments: --episodes")]:
         bad = subprocess.run([sys.executable, "tools/teacher_error.py", *args], cwd=REPO,
                              capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and message in bad.stderr
@@ -115,12 +116,13 @@ def test_clearance_use_reads_the_columns_at_their_gain(tmp_path):
     """tools/clearance_use.py: weights with the columns zeroed move nothing, and the same policy
     stored at gain 10 (weights a tenth, rescaled as --init-from does) reads as the same policy."""
     from policies.checkpoint import load_checkpoint, regain_clearance_columns, save_checkpoint
+    from policies.model import CLEARANCE_DIM
 
     source = "policies/training/hrmr-navi-scal-G38.pt"
     data = load_checkpoint(REPO / source)
     zero = {**data, "model": {k: v.clone() for k, v in data["model"].items()}}
     for head in ("actor", "critic"):
-        zero["model"][f"{head}.0.weight"][:, -20:] = 0.0
+        zero["model"][f"{head}.0.weight"][:, -CLEARANCE_DIM:] = 0.0
     save_checkpoint(tmp_path / "zero.pt", zero)
     gain10 = {**data, "model_config": {**data["model_config"], "clearance_gain": 10.0},
               "model": regain_clearance_columns(data["model"], 1.0, 10.0)}

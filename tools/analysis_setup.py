@@ -17,12 +17,14 @@ from sim_node.config import ConfigError, ScenarioConfig  # noqa: E402
 from sim_node.orca_baseline import OrcaController  # noqa: E402
 
 
-def policy_parser(doc: str, episodes: int) -> argparse.ArgumentParser:
-    """POLICY --robots N [--episodes] [--seed 777], described by the tool's docstring."""
+def policy_parser(doc: str, episodes: int | None) -> argparse.ArgumentParser:
+    """POLICY --robots N [--episodes] [--seed 777], described by the tool's docstring;
+    episodes=None: no --episodes (a tool that runs env steps, which argparse then refuses)."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("policy", help="checkpoint, or `orca` for the ORCA baseline")
     parser.add_argument("--robots", type=int, required=True)
-    parser.add_argument("--episodes", type=int, default=episodes)
+    if episodes is not None:
+        parser.add_argument("--episodes", type=int, default=episodes)
     parser.add_argument("--seed", type=int, default=777)
     parser.add_argument("--scenario", default="square_crossing",
                         help="built-in scenario (%(default)s; e.g. scalability for Table VI)")

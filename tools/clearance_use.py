@@ -80,7 +80,7 @@ def column_effect(model, cfg, args) -> tuple[float, torch.Tensor, float]:
 
 
 def main() -> int:
-    parser = policy_parser(__doc__, episodes=0)
+    parser = policy_parser(__doc__, episodes=None)
     parser.add_argument("more", nargs="*", metavar="POLICY.pt", help="further checkpoints")
     parser.add_argument("--steps", type=int, default=100, help="env steps (%(default)s)")
     parser.add_argument("--envs", type=int, default=4, help="envs side by side (%(default)s)")
@@ -93,8 +93,6 @@ def main() -> int:
         parser.error("--steps and --envs must be >= 1")
     if not (math.isfinite(args.within) and 0.0 < args.within <= CLEARANCE_HORIZON_S):
         parser.error(f"--within must be in (0, {CLEARANCE_HORIZON_S:g}] s, got {args.within}")
-    if args.episodes:
-        parser.error("--episodes: this tool runs --steps env steps in --envs envs, not episodes")
     print(f"{'policy':<44}{'gain':>6}{'|w| columns':>13}{'x gain':>9}{'|w| rest':>10}"
           f"{'near':>7}{'d speed':>9}{'d heading':>11}{'d value':>9}")
     for policy in [args.policy, *args.more]:

@@ -109,7 +109,7 @@ def fit(model, data, args) -> None:
 
 
 def main() -> int:
-    parser = policy_parser(__doc__, episodes=0)
+    parser = policy_parser(__doc__, episodes=None)
     parser.add_argument("--steps", type=int, default=300, help="env steps (%(default)s)")
     parser.add_argument("--envs", type=int, default=8, help="envs side by side (%(default)s)")
     parser.add_argument("--horizon", type=int, default=12,
@@ -131,8 +131,6 @@ def main() -> int:
         parser.error("--fit-steps holds the last env out: give --envs 2 or more")
     if not (args.lr > 0.0 and math.isfinite(args.lr)):
         parser.error(f"--lr must be a number > 0, got {args.lr}")
-    if args.episodes:
-        parser.error("--episodes: this tool runs --steps env steps in --envs envs, not episodes")
     if args.policy == "orca":
         parser.error("the teacher labels a policy's mean command: give a checkpoint")
     cfg, controller = scenario_and_controller(args)
