@@ -36,31 +36,6 @@ def test_obstacle_hits_attention_needs_a_checkpoint():
     assert done.returncode == 2 and "need a checkpoint" in done.stderr
 
 
-def test_average_weights_is_the_mean_and_refuses_another_run(tmp_path):
-    import torch
-
-    from policies.checkpoint import load_checkpoint, save_checkpoint
-
-    base = load_checkpoint(REPO / POLICY)
-    shifted = {**base, "model": {k: v + 1.0 for k, v in base["model"].items()}}
-    for key in ("format", "version"):
-        shifted.pop(key)
-    save_checkpoint(tmp_path / "shifted.pt", shifted)
-    out = tmp_path / "mean.pt"
-    done = subprocess.run([sys.executable, "tools/average_weights.py", str(out), POLICY,
-                           str(tmp_path / "shifted.pt")], cwd=REPO, capture_output=True,
-                          text=True, timeout=120)
-    assert done.returncode == 0, done.stderr
-    mean = load_checkpoint(out)
-    assert mean["model_config"] == base["model_config"]
-    for name, weight in base["model"].items():
-        torch.testing.assert_close(mean["model"][name], weight + 0.5)
-    other = subprocess.run([sys.executable, "tools/average_weights.py", str(out), POLICY,
-                            "policies/checkpoints/hrmr-navi-scal-v6.pt"], cwd=REPO,
-                           capture_output=True, text=True, timeout=120)
-    assert other.returncode != 0 and "another model config" in other.stderr
-
-
 def test_reactive_shield_compares_the_policy_with_and_without_the_filter():
     done = subprocess.run(
         [sys.executable, "tools/reactive_shield.py", "policies/checkpoints/hrmr-navi-scal-v7.pt",

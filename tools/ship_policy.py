@@ -78,10 +78,7 @@ def main() -> int:
         "policy": out.name,
         "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
         "trained_with": args.command,
-        "seed": data["run_config"].get("seed"),
-        "steps": data["counters"].get("global_step"),
-        "updates": data["counters"].get("update"),
-        "wall_time_s": round(float(data["counters"].get("wall_s", 0.0)), 1),
+        **_training_figures(data),
         "machine": args.machine or _this_machine(data["run_config"]),
         "model_config": data["model_config"],
         "meppo_config": data["meppo_config"],
@@ -97,6 +94,24 @@ def main() -> int:
     tmp.replace(card_path)
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB) and {card_path}")
     return 0
+
+
+def _training_figures(data: dict) -> dict:
+    """Seed, steps, updates and wall time; for a mean of weights (`hrmr average`), each
+    ingredient's seed and updates, and the steps and wall time of all of them together."""
+    counters = data["counters"]
+    figures = {
+        "seed": data["run_config"].get("seed"),
+        "steps": counters.get("global_step"),
+        "updates": counters.get("update"),
+        "wall_time_s": round(float(counters.get("wall_s", 0.0)), 1),
+    }
+    sources = data.get("averaged_from")
+    if sources:
+        figures["seed"] = [s["seed"] for s in sources]
+        figures["updates"] = [s["updates"] for s in sources]
+        figures["averaged_from"] = sources
+    return figures
 
 
 def _this_machine(run_config: dict) -> str:

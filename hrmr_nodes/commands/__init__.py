@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 
 # Order as listed by `hrmr --help`.
-COMMAND_MODULES = ("run", "launch", "train", "eval", "plot", "bag", "keyring", "bench",
-                   "experiments")
+COMMAND_MODULES = ("run", "launch", "train", "average", "eval", "plot", "bag", "keyring",
+                   "bench", "experiments")
 
 
 class CommandError(Exception):

@@ -1,0 +1,77 @@
+"""`hrmr average`: the mean of fine-tunes' weights is a policy, and what cannot be averaged is
+refused by name."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from policies.controller import load_model
+from policies.weight_average import average_checkpoints, file_sha256
+
+REPO = Path(__file__).parents[1]
+POLICY = REPO / "policies/checkpoints/hrmr-navi-v8.pt"
+
+
+def _shifted(tmp_path: Path, name: str, shift: float) -> Path:
+    data = load_checkpoint(POLICY)
+    data["model"] = {k: v + shift for k, v in data["model"].items()}
+    data["run_config"] = {**data["run_config"], "seed": 1000 + int(shift * 10)}
+    for key in ("format", "version"):
+        data.pop(key)
+    save_checkpoint(tmp_path / name, data)
+    return tmp_path / name
+
+
+def _hrmr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "hrmr_nodes.cli", "average", *map(str, args)],
+                          cwd=REPO, capture_output=True, text=True, timeout=120)
+
+
+def test_the_mean_of_three_policies_is_a_policy_that_records_its_ingredients(tmp_path):
+    low, high = _shifted(tmp_path, "low.pt", -0.3), _shifted(tmp_path, "high.pt", 0.6)
+    out = tmp_path / "soup.pt"
+    done = _hrmr("--out", out, POLICY, low, high)
+    assert done.returncode == 0, done.stderr
+    assert "the mean of 3 policies" in done.stdout
+    base, mean = load_checkpoint(POLICY), load_checkpoint(out)
+    for name, weight in base["model"].items():
+        torch.testing.assert_close(mean["model"][name], weight + 0.1)
+    assert "optimizer" not in mean and mean["model_config"] == base["model_config"]
+    assert [s["sha256"] for s in mean["averaged_from"]] == [
+        file_sha256(p) for p in (POLICY, low, high)]
+    assert [s["seed"] for s in mean["averaged_from"]][1:] == [997, 1006]
+    assert mean["counters"]["global_step"] == 3 * base["counters"]["global_step"]
+    model, _ = load_model(out)  # what hrmr eval and the robot node load
+    assert all(torch.equal(p, mean["model"][n]) for n, p in model.state_dict().items())
+
+
+def test_what_cannot_be_averaged_is_refused_by_name(tmp_path):
+    with pytest.raises(CheckpointError, match="at least two"):
+        average_checkpoints([POLICY])
+    with pytest.raises(CheckpointError, match="the same file as"):
+        average_checkpoints([POLICY, POLICY])
+    with pytest.raises(CheckpointError, match="another model config.*hidden="):
+        data = load_checkpoint(POLICY)
+        data["model_config"] = {**data["model_config"], "hidden": 64}
+        data.pop("format"), data.pop("version")
+        save_checkpoint(tmp_path / "narrow.pt", data)
+        average_checkpoints([POLICY, tmp_path / "narrow.pt"])
+    data = load_checkpoint(POLICY)
+    name = next(iter(data["model"]))
+    data["model"][name] = data["model"][name].clone().fill_(float("nan"))
+    data.pop("format"), data.pop("version")
+    save_checkpoint(tmp_path / "nan.pt", data)
+    with pytest.raises(CheckpointError, match=f"nan.pt: weight {name} is not finite"):
+        average_checkpoints([POLICY, tmp_path / "nan.pt"])
+    other = _hrmr("--out", tmp_path / "x.pt", POLICY, "policies/checkpoints/hrmr-navi-scal-v9.pt")
+    assert other.returncode == 2 and "another model config" in other.stderr
+    assert "Traceback" not in other.stderr
+    onto_input = _hrmr("--out", tmp_path / "nan.pt", POLICY, tmp_path / "nan.pt")
+    assert onto_input.returncode == 2 and "is one of the inputs" in onto_input.stderr
+    assert not (tmp_path / "x.pt").exists()
