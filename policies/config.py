@@ -291,6 +291,10 @@ class RunConfig:
     snapshot_every: int = 0
     """every this many updates also keep OUT_u<update>.pt, so that a checkpoint can be picked
     afterwards on a validation seed (a run's last one is not always its best); 0 = none."""
+    init_from_sha256: str = ""
+    """sha256 of the checkpoint file whose weights the run started from (`--init-from`); ""
+    for a run from scratch or one saved before the field existed. `hrmr average` reads it:
+    only fine-tunes of one policy can be averaged."""
 
     @property
     def batch_steps(self) -> int:

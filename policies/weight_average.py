@@ -5,9 +5,10 @@ land a short way apart in weight space, each with its own small errors. Their se
 success rates scatter within the evaluation's noise of one another, but the mean of their
 weights can be better than each of them (Wortsman et al. 2022, "Model soups"), as it was for
 scal-v9's fine-tunes G30-G35 (`policies/training/README.md`, "Runs G46-G47"). The mean of
-unrelated runs is not a policy at all: the ingredients must share their starting point,
-which the checkpoints of runs before 2026-12-24 do not record, so that is the caller's to
-ensure.
+unrelated runs is not a policy at all: the ingredients must share their starting point.
+A run started with `--init-from` records that file's sha256 (`run_config.init_from_sha256`)
+and two different ones are refused; runs saved before 2026-12-24 do not record it, and for
+them it is the caller's to ensure.
 
 The result is a checkpoint without optimizer or generator state (it is no run's state and
 cannot be resumed; `hrmr train --init-from` trains on from it). It keeps the first
@@ -56,8 +57,8 @@ def average_checkpoints(paths: Sequence[str | Path]) -> dict:
     """The mean of `paths`' weights as a checkpoint dict (see the module docstring).
 
     Refuses, naming the file: fewer than two inputs, one file given twice (it would weigh
-    double), another model config, other weight names, shapes or dtypes, and weights that are
-    not finite."""
+    double), another model config, other weight names, shapes or dtypes, weights that are
+    not finite, and runs that record different starting policies."""
     paths = [Path(p) for p in paths]
     if len(paths) < 2:
         raise CheckpointError("averaging needs at least two checkpoints")
@@ -70,6 +71,15 @@ def average_checkpoints(paths: Sequence[str | Path]) -> dict:
                                   "double in the mean)")
         seen[digest] = path
     _check_alike(paths, checkpoints)
+    recorded = [(p, c["run_config"].get("init_from_sha256", ""))
+                for p, c in zip(paths, checkpoints, strict=True)]
+    recorded = [(p, start) for p, start in recorded if start]
+    for path, start in recorded[1:]:
+        if start != recorded[0][1]:
+            raise CheckpointError(
+                f"{path}: started from another policy than {recorded[0][0]} (sha256 "
+                f"{start[:12]}, not {recorded[0][1][:12]}); only fine-tunes of one policy "
+                "can be averaged")
     for path, data in zip(paths, checkpoints, strict=True):
         for name, weight in data["model"].items():
             if weight.is_floating_point() and not torch.isfinite(weight).all():
@@ -87,6 +97,7 @@ def average_checkpoints(paths: Sequence[str | Path]) -> dict:
         "updates": int(data["counters"].get("update", 0)),
         "steps": int(data["counters"].get("global_step", 0)),
         "wall_s": float(data["counters"].get("wall_s", 0.0)),
+        "init_from_sha256": data["run_config"].get("init_from_sha256", ""),
     } for path, digest, data in zip(paths, digests, checkpoints, strict=True)]
     log_alphas = [float(c["counters"].get("log_alpha", 0.0)) for c in checkpoints]
     return {

@@ -75,3 +75,38 @@ def test_what_cannot_be_averaged_is_refused_by_name(tmp_path):
     onto_input = _hrmr("--out", tmp_path / "nan.pt", POLICY, tmp_path / "nan.pt")
     assert onto_input.returncode == 2 and "is one of the inputs" in onto_input.stderr
     assert not (tmp_path / "x.pt").exists()
+
+
+@pytest.mark.slow
+def test_fine_tunes_record_their_start_and_those_of_two_starts_are_not_averaged(tmp_path):
+    base = [sys.executable, "-m", "hrmr_nodes.cli", "train", "--no-progress", "--threads", "1",
+            "--robots", "2", "--obstacles", "1", "--num-envs", "2", "--steps-per-update", "12",
+            "--total-steps", "24"]
+
+    def train(out: str, *extra: str) -> Path:
+        done = subprocess.run([*base, "--out", str(tmp_path / out), *extra], cwd=REPO,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stdout + done.stderr
+        return tmp_path / out
+
+    start = train("start.pt")
+    first = train("first.pt", "--init-from", str(start), "--seed", "1")
+    second = train("second.pt", "--init-from", str(start), "--seed", "2")
+    later = train("later.pt", "--init-from", str(first), "--seed", "3")
+    assert load_checkpoint(start)["run_config"]["init_from_sha256"] == ""
+    assert load_checkpoint(first)["run_config"]["init_from_sha256"] == file_sha256(start)
+    resumed = subprocess.run([*base[:4], "--resume", str(second), "--total-steps", "48"],
+                             cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0, resumed.stdout + resumed.stderr
+    assert load_checkpoint(second)["run_config"]["init_from_sha256"] == file_sha256(start)
+    done = _hrmr("--out", tmp_path / "soup.pt", first, second)
+    assert done.returncode == 0 and "unchecked" not in done.stdout, done.stderr
+    refused = _hrmr("--out", tmp_path / "mixed.pt", first, later)
+    assert refused.returncode == 2 and "later.pt: started from another policy" in refused.stderr
+    old = load_checkpoint(later)  # as saved before runs recorded their start
+    old["run_config"] = {k: v for k, v in old["run_config"].items() if k != "init_from_sha256"}
+    old.pop("format"), old.pop("version")
+    save_checkpoint(tmp_path / "old.pt", old)
+    unchecked = _hrmr("--out", tmp_path / "unchecked.pt", first, tmp_path / "old.pt")
+    assert unchecked.returncode == 0, unchecked.stderr
+    assert "started from not recorded" in unchecked.stdout and "unchecked" in unchecked.stdout

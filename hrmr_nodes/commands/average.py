@@ -42,6 +42,10 @@ def run(args: argparse.Namespace) -> int:
     sources = mean["averaged_from"]
     print(f"wrote {args.out}: the mean of {len(sources)} policies' weights")
     for source in sources:
+        start = source["init_from_sha256"][:12] or "not recorded"
         print(f"  {source['path']}  seed {source['seed']}, {source['steps']:,} steps, "
-              f"sha256 {source['sha256'][:12]}")
+              f"sha256 {source['sha256'][:12]}, started from {start}")
+    if not all(source["init_from_sha256"] for source in sources):
+        print("note: not every input records the policy it started from (runs saved before "
+              "2026-12-24); that they are fine-tunes of one policy is unchecked")
     return 0

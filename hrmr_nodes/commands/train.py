@@ -364,6 +364,12 @@ def _handler(args: argparse.Namespace) -> int:
                 state = regain_clearance_columns(
                     state, source_clearance_gain(source), mc.clearance_gain)
             load_model_state(args.init_from, trainer.model, state)
+            from dataclasses import replace
+
+            from policies.weight_average import file_sha256
+
+            trainer.run_config = replace(trainer.run_config,
+                                         init_from_sha256=file_sha256(args.init_from))
             print(f"initialised from the weights of {args.init_from}", flush=True)
     except (CheckpointError, ConfigError, ValueError) as exc:
         raise CommandError(str(exc)) from exc
