@@ -20,11 +20,13 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
 
 from policies.checkpoint import CheckpointError, load_checkpoint
+from policies.config import model_config_of
 
 
 def file_sha256(path: str | Path) -> str:
@@ -34,8 +36,9 @@ def file_sha256(path: str | Path) -> str:
 def _check_alike(paths: Sequence[Path], checkpoints: Sequence[dict]) -> None:
     first_path, first = paths[0], checkpoints[0]
     for path, data in zip(paths[1:], checkpoints[1:], strict=True):
-        config, ref = data["model_config"], first["model_config"]
-        differ = sorted(k for k in set(config) | set(ref) if config.get(k) != ref.get(k))
+        # a field saved before it existed reads as its legacy value, as when the model loads
+        config, ref = (asdict(model_config_of(c["model_config"])) for c in (data, first))
+        differ = sorted(k for k in config if config[k] != ref[k])
         if differ:
             shown = ", ".join(f"{k}={config.get(k)!r} (not {ref.get(k)!r})" for k in differ)
             raise CheckpointError(f"{path}: another model config than {first_path}: {shown}")

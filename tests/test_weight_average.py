@@ -47,6 +47,7 @@ def test_the_mean_of_three_policies_is_a_policy_that_records_its_ingredients(tmp
         file_sha256(p) for p in (POLICY, low, high)]
     assert [s["seed"] for s in mean["averaged_from"]][1:] == [997, 1006]
     assert mean["counters"]["global_step"] == 3 * base["counters"]["global_step"]
+    assert mean["model_config"] == base["model_config"]
     model, _ = load_model(out)  # what hrmr eval and the robot node load
     assert all(torch.equal(p, mean["model"][n]) for n, p in model.state_dict().items())
 
@@ -62,6 +63,14 @@ def test_what_cannot_be_averaged_is_refused_by_name(tmp_path):
         data.pop("format"), data.pop("version")
         save_checkpoint(tmp_path / "narrow.pt", data)
         average_checkpoints([POLICY, tmp_path / "narrow.pt"])
+    data = load_checkpoint(POLICY)  # saved before clearance existed: it reads as "off"
+    assert "clearance" not in data["model_config"]
+    data["model_config"] = {**data["model_config"], "clearance": False, "clearance_gain": 1.0}
+    data.pop("format"), data.pop("version")
+    save_checkpoint(tmp_path / "newer.pt", data)
+    newer = _hrmr("--out", tmp_path / "x.pt", POLICY, tmp_path / "newer.pt")
+    assert newer.returncode == 0, newer.stderr
+    (tmp_path / "x.pt").unlink()
     data = load_checkpoint(POLICY)
     name = next(iter(data["model"]))
     data["model"][name] = data["model"][name].clone().fill_(float("nan"))
@@ -109,4 +118,4 @@ def test_fine_tunes_record_their_start_and_those_of_two_starts_are_not_averaged(
     save_checkpoint(tmp_path / "old.pt", old)
     unchecked = _hrmr("--out", tmp_path / "unchecked.pt", first, tmp_path / "old.pt")
     assert unchecked.returncode == 0, unchecked.stderr
-    assert "started from not recorded" in unchecked.stdout and "unchecked" in unchecked.stdout
+    assert "start not recorded" in unchecked.stdout and "unchecked" in unchecked.stdout

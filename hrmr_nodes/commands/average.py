@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     for source in sources:
         start = source["init_from_sha256"][:12] or "not recorded"
         print(f"  {source['path']}  seed {source['seed']}, {source['steps']:,} steps, "
-              f"sha256 {source['sha256'][:12]}, started from {start}")
+              f"sha256 {source['sha256'][:12]}, start {start}")
     if not all(source["init_from_sha256"] for source in sources):
         print("note: not every input records the policy it started from (runs saved before "
               "2026-12-24); that they are fine-tunes of one policy is unchecked")
