@@ -235,6 +235,9 @@ class MEPPOConfig:
         if not 0.0 <= self.speed_entropy_weight <= 1.0:
             raise ValueError(
                 f"speed_entropy_weight must be in [0, 1], got {self.speed_entropy_weight}")
+        if not 0.0 < self.alpha < math.inf:  # the trainer keeps (and auto_alpha tunes) its log
+            raise ValueError(f"alpha must be > 0 and finite, got {self.alpha} (for a near "
+                             "absence of the entropy terms take a small one, e.g. 1e-4)")
         if not self.near_obstacle_weight >= 0.0:
             raise ValueError(
                 f"near_obstacle_weight must be >= 0, got {self.near_obstacle_weight}")

@@ -74,6 +74,15 @@ def test_speed_entropy_weight_frees_only_the_speed():
         MEPPOConfig(speed_entropy_weight=1.5)
 
 
+@pytest.mark.parametrize("alpha", [0.0, -0.01, float("nan"), float("inf")])
+def test_an_entropy_temperature_whose_log_cannot_be_kept_is_refused_by_name(alpha):
+    # it used to reach math.log in the trainer: "math domain error", naming nothing
+    from policies.config import MEPPOConfig
+
+    with pytest.raises(ValueError, match="alpha must be > 0 and finite"):
+        MEPPOConfig(alpha=alpha)
+
+
 def test_timeout_bootstrap_observation_sees_the_neighbours():
     env = hand_env(2, max_steps=2)
     place(env, [[0.0, 0.0], [0.5, 0.0]], targets=[[-1.0, -1.0], [1.0, 1.0]])
