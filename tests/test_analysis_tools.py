@@ -121,3 +121,51 @@ def test_clearance_use_reads_the_columns_at_their_gain(tmp_path):
         bad = subprocess.run([sys.executable, "tools/clearance_use.py", *args], cwd=REPO,
                              capture_output=True, text=True, timeout=60)
         assert bad.returncode == 2 and message in bad.stderr
+
+
+def test_paired_outcomes_counts_the_episodes_one_policy_fixes_and_the_other_breaks(tmp_path):
+    """Two real evaluations of the same episodes (ORCA with two target assignments), then the
+    same file with two outcomes flipped by hand: the fixes and breaks are exactly those."""
+    import json
+
+    def evaluate(name: str, assignment: str) -> Path:
+        out = tmp_path / name
+        done = subprocess.run(
+            [sys.executable, "-m", "hrmr_nodes.cli", "eval", "--policy", "orca",
+             "--orca-assignment", assignment, "--robots", "4", "--episodes", "12", "--seed",
+             "5", "--no-progress", "--json", str(out)],
+            cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        return out
+
+    def tool(*paths: Path) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "tools/paired_outcomes.py", *map(str, paths)],
+                              cwd=REPO, capture_output=True, text=True, timeout=60)
+
+    reference = evaluate("optimal.json", "optimal")
+    nearest = evaluate("nearest.json", "nearest")
+    data = json.loads(reference.read_text())
+    records = data["records"]
+    won = next(r for r in records if r["outcome"] == "success")
+    lost = next((r for r in records if r["outcome"] != "success"), None)
+    won["outcome"] = "collision"
+    if lost is not None:
+        lost["outcome"] = "success"
+    flipped = tmp_path / "flipped.json"
+    flipped.write_text(json.dumps(data))
+    done = tool(reference, nearest, flipped)
+    assert done.returncode == 0, done.stderr
+    row = next(line for line in done.stdout.splitlines() if line.startswith(str(flipped)))
+    fixes = 0 if lost is None else 1
+    assert row.split()[2:4] == [str(fixes), "1"]
+    fails = {r["episode_id"] for r in json.loads(reference.read_text())["records"]
+             if r["outcome"] != "success"}
+    other = {r["episode_id"] for r in json.loads(nearest.read_text())["records"]
+             if r["outcome"] != "success"}
+    row = next(line for line in done.stdout.splitlines() if line.startswith(str(nearest)))
+    assert row.split()[1:4] == [str(len(other)), str(len(fails - other)), str(len(other - fails))]
+    data["seed"] = 6
+    (tmp_path / "other_seed.json").write_text(json.dumps(data))
+    refused = tool(reference, tmp_path / "other_seed.json")
+    assert refused.returncode != 0 and "other episodes than" in refused.stderr
+    assert "seed 6 (not 5)" in refused.stderr
