@@ -33,14 +33,23 @@ def file_sha256(path: str | Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _model_config(path: Path, data: dict) -> dict:
+    """The model config as the model reads it: a field saved before it existed takes its
+    legacy value."""
+    try:
+        return asdict(model_config_of(data["model_config"]))
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: bad model config in checkpoint: {exc}") from exc
+
+
 def _check_alike(paths: Sequence[Path], checkpoints: Sequence[dict]) -> None:
     first_path, first = paths[0], checkpoints[0]
+    ref = _model_config(first_path, first)
     for path, data in zip(paths[1:], checkpoints[1:], strict=True):
-        # a field saved before it existed reads as its legacy value, as when the model loads
-        config, ref = (asdict(model_config_of(c["model_config"])) for c in (data, first))
+        config = _model_config(path, data)
         differ = sorted(k for k in config if config[k] != ref[k])
         if differ:
-            shown = ", ".join(f"{k}={config.get(k)!r} (not {ref.get(k)!r})" for k in differ)
+            shown = ", ".join(f"{k}={config[k]!r} (not {ref[k]!r})" for k in differ)
             raise CheckpointError(f"{path}: another model config than {first_path}: {shown}")
         if data["model"].keys() != first["model"].keys():
             raise CheckpointError(f"{path}: other weight names than {first_path}")

@@ -72,6 +72,12 @@ def test_what_cannot_be_averaged_is_refused_by_name(tmp_path):
     assert newer.returncode == 0, newer.stderr
     (tmp_path / "x.pt").unlink()
     data = load_checkpoint(POLICY)
+    data["model_config"] = {**data["model_config"], "no_such_field": 1}
+    data.pop("format"), data.pop("version")
+    save_checkpoint(tmp_path / "bad.pt", data)
+    with pytest.raises(CheckpointError, match="bad.pt: bad model config"):
+        average_checkpoints([POLICY, tmp_path / "bad.pt"])
+    data = load_checkpoint(POLICY)
     name = next(iter(data["model"]))
     data["model"][name] = data["model"][name].clone().fill_(float("nan"))
     data.pop("format"), data.pop("version")
