@@ -3,8 +3,9 @@
 Why: fine-tunes of one checkpoint that differ in seed and in small changes to the objective
 land a short way apart in weight space, each with its own small errors. Their seed-777
 success rates scatter within the evaluation's noise of one another, but the mean of their
-weights can be better than each of them (Wortsman et al. 2022, "Model soups"), as it was for
-scal-v9's fine-tunes G30-G35 (`policies/training/README.md`, "Runs G46-G47"). The mean of
+weights can be better than each of them (Wortsman et al. 2022, "Model soups"). For scal-v9's
+fine-tunes it was about as good as the best of them (`policies/training/README.md`, "Runs
+G46-G49"). The mean of
 unrelated runs is not a policy at all: the ingredients must share their starting point.
 A run started with `--init-from` records that file's sha256 (`run_config.init_from_sha256`)
 and two different ones are refused; runs saved before 2026-12-24 do not record it, and for
