@@ -10,6 +10,7 @@ Layout (all keys required):
 from __future__ import annotations
 
 import os
+import pickle
 from pathlib import Path
 
 import torch
@@ -39,7 +40,13 @@ def load_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated, not a torch file, or unsafe pickled objects
+    except pickle.UnpicklingError as exc:
+        # torch's own message advises loading with weights_only=False: never for a file the
+        # user did not make, so it is not passed on
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (not a torch file, or one holding objects "
+            "other than tensors and plain values, which are not unpickled here)") from exc
+    except Exception as exc:  # truncated, or not a torch file
         raise CheckpointError(
             f"{path}: not a readable checkpoint ({exc.__class__.__name__}: "
             f"{str(exc).splitlines()[0] if str(exc) else ''})"

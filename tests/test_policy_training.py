@@ -122,8 +122,14 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
         load_controller(missing)
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a checkpoint at all")
-    with pytest.raises(ValueError, match="garbage.pt.*not a readable checkpoint"):
+    with pytest.raises(ValueError, match="garbage.pt.*not a readable checkpoint") as refused:
         load_controller(garbage)
+    assert "weights_only" not in str(refused.value)  # torch's advice to unpickle it is dropped
+    pickled = tmp_path / "pickled.pt"
+    torch.save({"format": "hrmr-navi-checkpoint", "payload": object()}, pickled)
+    with pytest.raises(CheckpointError, match="pickled.pt.*other than tensors") as refused:
+        load_controller(pickled)
+    assert "weights_only" not in str(refused.value)
     trainer = _tiny()
     good = tmp_path / "good.pt"
     trainer.save(good)
