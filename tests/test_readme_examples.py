@@ -48,16 +48,19 @@ SMALL: list[tuple[str, dict[str, str], list[str]]] = [
     ("hrmr bench auth", {}, ["--repeats", "10"]),
     ("hrmr plot", {}, []),
     ("hrmr bag", {}, []),
+    ("hrmr average", {}, []),
 ]
 
 # (command prefix, chain); first matching prefix wins. What a chain's examples write and read:
-# training: the trained policy (evaluated, resumed, plotted); recording: the bags of
+# training: the trained policy (evaluated, resumed, plotted, fine-tuned twice and the two
+# averaged); recording: the bags of
 # `make run` and of the first launch example (plotted, verified, recovered); multihost: the
 # keyring and the trainer the two groups feed.
 CHAINS: list[tuple[str, str]] = [
     ("hrmr train", "training"),
     ("hrmr plot --curves", "training"),
     ("hrmr eval --policy runs/r3o3", "training"),
+    ("hrmr average", "training"),
     ("hrmr plot", "recording"),
     ("hrmr bag", "recording"),
     ("hrmr launch --robots 3 --policy", "recording"),
