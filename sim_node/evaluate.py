@@ -89,7 +89,7 @@ def evaluate(
     batches = [np.arange(first, min(first + batch_size, episodes), dtype=np.int64)
                for first in range(0, episodes, batch_size)]
     records: list[dict] = []
-    near_steps = slow_steps = 0
+    counts = ObstacleCounts()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -102,10 +102,9 @@ def evaluate(
     else:
         done = (_run_batch(controller, config, seed, ids, record_trajectories, bar)
                 for ids in batches)
-    for batch_records, near, slow in done:
+    for batch_records, batch_counts in done:
         records.extend(batch_records)
-        near_steps += near
-        slow_steps += slow
+        counts.add(batch_counts)
         if bar is not None and in_processes:
             bar.update(len(batch_records))
     if bar is not None:
@@ -118,30 +117,66 @@ def evaluate(
         obstacles=config.n_obstacles,
         static_obstacles=config.num_static_obstacles,
         seed=int(seed),
-        near_obstacle_steps=int(near_steps),
-        slow_near_obstacle_share=slow_steps / near_steps if near_steps else None,
+        near_obstacle_steps=int(counts.near_steps),
+        slow_near_obstacle_share=(counts.slow_steps / counts.near_steps
+                                  if counts.near_steps else None),
+        obstacle_pass_within={
+            f"{gap:g} m": n / counts.robot_episodes if counts.robot_episodes else None
+            for gap, n in zip(NEAR_MISS_GAPS, counts.passes, strict=True)},
     )
     return EvalResult(metrics=metrics, records=records)
+
+
+NEAR_MISS_GAPS = (0.01, 0.03)
+"""[m] surface gaps for `obstacle_pass_within`: the share of robot-episodes whose robot came
+this close to an obstacle after some step (a hit counts: its gap is below 0). Why: an
+evaluation cell has only 20-40 failed episodes, and which ones is each policy's own
+(policies/training/README.md, "Runs G46-G49"), so the success rates of two policies differ by
+0.012-0.015 of noise per cell. Close passes are many times more frequent than hits; a policy
+that mishandles fewer encounters should have fewer of them. (Not 0.02: our ORCA robots keep
+almost exactly that gap, so their share would hang on rounding.)"""
+
+
+@dataclass
+class ObstacleCounts:
+    """What a batch of episodes adds to the obstacle figures of `evaluate`'s metrics."""
+
+    near_steps: int = 0
+    """robot-steps with an obstacle's centre within NEAR_OBSTACLE"""
+    slow_steps: int = 0
+    """of those, the ones commanded below 0.5 v_pref"""
+    robot_episodes: int = 0
+    passes: list[int] = field(default_factory=lambda: [0] * len(NEAR_MISS_GAPS))
+    """robot-episodes whose closest surface gap to an obstacle fell below each NEAR_MISS_GAPS"""
+
+    def add(self, other: ObstacleCounts) -> None:
+        self.near_steps += other.near_steps
+        self.slow_steps += other.slow_steps
+        self.robot_episodes += other.robot_episodes
+        self.passes = [a + b for a, b in zip(self.passes, other.passes, strict=True)]
 
 
 def _run_batch(
     controller: Controller, config: ScenarioConfig, seed: int, ids: np.ndarray,
     record_trajectories: int, bar=None,
-) -> tuple[list[dict], int, int]:
-    """(records, robot-steps near an obstacle, of those slow) of the episodes `ids`."""
+) -> tuple[list[dict], ObstacleCounts]:
+    """The records and the obstacle counts of the episodes `ids`."""
     env = BatchedNavEnv(config, len(ids), seed, auto_reset=False)
     obs = env.reset(seed, episode_ids=ids)
     controller.reset(env)
     keep = ids < record_trajectories
     frames = [env.world_state()] if keep.any() else []
     batch_records: list[dict] = []
-    near_steps = slow_steps = 0
+    counts = ObstacleCounts(robot_episodes=env.pos.shape[0] * env.pos.shape[1])
+    closest = np.full(env.pos.shape[:2], np.inf)
     while env.running.any():
         speed, turn, target = controller.act(env, obs)
         near, slow = _slow_near_obstacle(env, speed)
-        near_steps += near
-        slow_steps += slow
+        counts.near_steps += near
+        counts.slow_steps += slow
+        acting = env.active & env.running[:, None]
         result = env.step(speed, turn, target)
+        closest = np.minimum(closest, _obstacle_gap(env, acting))
         obs = result.obs
         batch_records.extend(result.records())
         if frames:
@@ -153,7 +188,8 @@ def _run_batch(
         b = int(np.flatnonzero(ids == rec["episode_id"])[0])
         if keep[b]:
             rec["trajectory"] = trajectory_record(env, frames, b, rec["steps"])
-    return batch_records, near_steps, slow_steps
+    counts.passes = [int((closest < gap).sum()) for gap in NEAR_MISS_GAPS]
+    return batch_records, counts
 
 
 _WORKER_CONTROLLER: Controller | None = None
@@ -165,7 +201,7 @@ def _start_worker(make_controller: Callable[[], Controller]) -> None:
 
 
 def _worker_batch(config: ScenarioConfig, seed: int, ids: np.ndarray,
-                  record_trajectories: int) -> tuple[list[dict], int, int]:
+                  record_trajectories: int) -> tuple[list[dict], ObstacleCounts]:
     assert _WORKER_CONTROLLER is not None, "worker started without its controller"
     return _run_batch(_WORKER_CONTROLLER, config, seed, ids, record_trajectories)
 
@@ -173,7 +209,7 @@ def _worker_batch(config: ScenarioConfig, seed: int, ids: np.ndarray,
 def _batches_in_processes(
     make_controller: Callable[[], Controller], config: ScenarioConfig, seed: int,
     batches: list[np.ndarray], record_trajectories: int, workers: int,
-) -> Iterator[tuple[list[dict], int, int]]:
+) -> Iterator[tuple[list[dict], ObstacleCounts]]:
     """The batches' results in the order they finish (`evaluate` sorts the records)."""
     from concurrent.futures import as_completed
 
@@ -210,6 +246,18 @@ def _slow_near_obstacle(env: BatchedNavEnv, speed: np.ndarray) -> tuple[int, int
     return int(near.sum()), int(slow.sum())
 
 
+def _obstacle_gap(env: BatchedNavEnv, acting: np.ndarray) -> np.ndarray:
+    """(B, N) surface gap from each robot that acted in the last step (`acting`) to its
+    nearest obstacle where the step left them, inf elsewhere: below 0 for a hit, as the
+    simulator's collision test has it."""
+    if env.num_moving + env.num_static == 0:
+        return np.full(acting.shape, np.inf)
+    opos, _, orad = env.obstacle_state()
+    d = np.linalg.norm(env.pos[:, :, None, :] - opos[:, None, :, :], axis=-1)
+    gap = (d - orad[:, None, :]).min(axis=2) - env.config.robot_radius
+    return np.where(acting, gap, np.inf)
+
+
 def trajectory_record(env: BatchedNavEnv, frames: list[dict], b: int, steps: int) -> dict:
     """Plain-list trajectory of env `b` (world frame) from per-step `world_state` frames."""
     frames = frames[: steps + 1]
@@ -240,12 +288,14 @@ def format_table(metrics: dict, title: str = "") -> str:
     def fmt(v) -> str:
         if v is None or (isinstance(v, float) and math.isnan(v)):
             return "-"
+        if isinstance(v, dict):
+            return ", ".join(f"{key}: {fmt(x)}" for key, x in v.items())
         return f"{v:.4f}" if isinstance(v, float) else str(v)
 
     keys = ["scenario", "robots", "obstacles", "static_obstacles", "episodes", "seed",
             "success_rate", "collision_rate", "timeout_rate", "extra_time_mean",
             "extra_time_std", "mean_episode_reward", "mean_episode_steps",
-            "slow_near_obstacle_share"]
+            "slow_near_obstacle_share", "obstacle_pass_within"]
     lines = [title] if title else []
     width = max(len(k) for k in keys)
     lines += [f"{k:<{width}}  {fmt(metrics.get(k))}" for k in keys if k in metrics]

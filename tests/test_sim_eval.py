@@ -32,6 +32,38 @@ def test_orca_evaluation_is_sane_and_batch_independent():
         assert ra["episode_reward"] == pytest.approx(rb["episode_reward"])
 
 
+def test_close_passes_are_the_robots_gaps_after_each_step_hits_included():
+    """`obstacle_pass_within` recomputed from the episodes' trajectories: each robot's closest
+    surface gap to an obstacle over the frames after the steps it acted in."""
+    from sim_node.evaluate import NEAR_MISS_GAPS
+
+    cfg = ScenarioConfig.from_dict({"num_robots": 3, "num_obstacles": 3})
+    result = evaluate(OrcaController(), cfg, episodes=40, seed=0, batch_size=16,
+                      record_trajectories=40)
+    low = [0] * len(NEAR_MISS_GAPS)  # the trajectories are rounded to 0.1 mm: a margin
+    high = [0] * len(NEAR_MISS_GAPS)
+    for record in result.records:
+        traj = record["trajectory"]
+        robots = np.array(traj["robot_pos"])  # (steps + 1, N, 2)
+        obstacles = np.array(traj["obstacle_pos"])  # (steps + 1, M, 2)
+        gap = (np.linalg.norm(robots[:, :, None] - obstacles[:, None], axis=-1)
+               - np.array(traj["obstacle_radius"])[None, None]).min(axis=2) - traj["robot_radius"]
+        for i, arrival in enumerate(traj["arrival_step"]):
+            last = record["steps"] if arrival < 0 else arrival
+            closest = gap[1:last + 1, i].min()
+            low = [c + int(closest < g - 1e-3) for c, g in zip(low, NEAR_MISS_GAPS, strict=True)]
+            high = [c + int(closest < g + 1e-3) for c, g in zip(high, NEAR_MISS_GAPS, strict=True)]
+        if "obstacle" in record["collision_with"]:  # its robot's last gap is below 0
+            assert gap[record["steps"]].min() < 0
+    shares = result.metrics["obstacle_pass_within"]
+    assert list(shares) == [f"{g:g} m" for g in NEAR_MISS_GAPS]
+    counts = [round(v * 40 * 3) for v in shares.values()]
+    assert all(a <= c <= b for a, c, b in zip(low, counts, high, strict=True)), (low, counts, high)
+    assert high[0] - low[0] <= 2 and 0 < counts[0] < counts[1]
+    hits = sum("obstacle" in r["collision_with"] for r in result.records)
+    assert counts[0] >= hits > 0
+
+
 def test_batches_in_processes_give_the_records_of_one_process():
     """`hrmr eval --workers`: the same batches, stepped by spawned processes each with its
     own copy of the checkpoint, give the same records (trajectories included)."""
