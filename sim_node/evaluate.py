@@ -132,8 +132,10 @@ NEAR_MISS_GAPS = (0.01, 0.03)
 this close to an obstacle after some step (a hit counts: its gap is below 0). Why: an
 evaluation cell has only 20-40 failed episodes, and which ones is each policy's own
 (policies/training/README.md, "Runs G46-G49"), so the success rates of two policies differ by
-0.012-0.015 of noise per cell. Close passes are many times more frequent than hits; a policy
-that mishandles fewer encounters should have fewer of them. (Not 0.02: our ORCA robots keep
+0.012-0.015 of noise per cell. A policy that mishandles fewer encounters should also pass
+close to fewer obstacles, and there are more close passes than hits (within 3 cm, 2-3 times
+as many at 20 robots; over six policies the share followed their hits with a correlation of
+0.92, policies/training/README.md). (Not 0.02: our ORCA robots keep
 almost exactly that gap, so their share would hang on rounding.)"""
 
 
