@@ -165,14 +165,14 @@ class LaunchConfig:
 
     def recording_description(self) -> dict[str, str]:
         """What a rosbag2 folder's metadata says about the run (its `custom_data`)."""
-        import hashlib
+        from policies.checkpoint import file_sha256
 
         scenario = self.resolved_scenario()
         return {"scenario": scenario.scenario, "robots": str(scenario.num_robots),
                 "obstacles": str(scenario.n_obstacles), "seed": str(self.seed),
                 "first_episode": str(self.first_episode), "episodes": str(self.episodes),
                 "policy": Path(self.policy).name,
-                "policy_sha256": hashlib.sha256(Path(self.policy).read_bytes()).hexdigest(),
+                "policy_sha256": file_sha256(self.policy),
                 "secure": str(not self.insecure).lower()}
 
     def launcher_sets(self) -> dict[str, set[str]]:

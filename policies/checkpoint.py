@@ -9,6 +9,7 @@ Layout (all keys required):
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pickle
 from pathlib import Path
@@ -22,6 +23,12 @@ REQUIRED = ("model", "model_config", "meppo_config", "run_config", "scenario", "
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and the problem."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """The sha256 of a checkpoint file's bytes: what cards, launches, experiment caches and
+    `run_config.init_from_sha256` name a policy by."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def save_checkpoint(path: str | Path, data: dict) -> None:

@@ -18,7 +18,6 @@ ingredient's configurations and records every ingredient under `averaged_from`.
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -26,12 +25,8 @@ from pathlib import Path
 
 import torch
 
-from policies.checkpoint import CheckpointError, load_checkpoint
+from policies.checkpoint import CheckpointError, file_sha256, load_checkpoint
 from policies.config import model_config_of
-
-
-def file_sha256(path: str | Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _model_config(path: Path, data: dict) -> dict:

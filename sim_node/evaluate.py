@@ -240,8 +240,7 @@ def _slow_near_obstacle(env: BatchedNavEnv, speed: np.ndarray) -> tuple[int, int
     acting = env.active & env.running[:, None]
     if not acting.any() or env.num_moving + env.num_static == 0:
         return 0, 0
-    opos, _, _ = env.obstacle_state()
-    d = np.linalg.norm(env.pos[:, :, None, :] - opos[:, None, :, :], axis=-1).min(axis=2)
+    d = _obstacle_distances(env)[0].min(axis=2)
     near = acting & (d < NEAR_OBSTACLE)
     commanded = np.clip(np.asarray(speed, dtype=np.float64), 0.0, env.config.v_pref)
     slow = near & (commanded < 0.5 * env.config.v_pref)
@@ -254,10 +253,15 @@ def _obstacle_gap(env: BatchedNavEnv, acting: np.ndarray) -> np.ndarray:
     simulator's collision test has it."""
     if env.num_moving + env.num_static == 0:
         return np.full(acting.shape, np.inf)
-    opos, _, orad = env.obstacle_state()
-    d = np.linalg.norm(env.pos[:, :, None, :] - opos[:, None, :, :], axis=-1)
+    d, orad = _obstacle_distances(env)
     gap = (d - orad[:, None, :]).min(axis=2) - env.config.robot_radius
     return np.where(acting, gap, np.inf)
+
+
+def _obstacle_distances(env: BatchedNavEnv) -> tuple[np.ndarray, np.ndarray]:
+    """(B, N, M) centre distances from every robot to every obstacle, and (B, M) radii."""
+    opos, _, orad = env.obstacle_state()
+    return np.linalg.norm(env.pos[:, :, None, :] - opos[:, None, :, :], axis=-1), orad
 
 
 def trajectory_record(env: BatchedNavEnv, frames: list[dict], b: int, steps: int) -> dict:

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from hrmr_nodes.experiments import report, runner, specs
+from policies.checkpoint import file_sha256
 
 
 def _metrics(success: float, extra: float | None = 1.0) -> dict:
@@ -158,7 +159,7 @@ def test_committed_results_seed_the_cache_only_where_they_still_hold(tmp_path, m
                {"header": "4", "scenario": {"num_robots": 4}}]  # written before `resolved`
     cell = {"success_rate": 0.5, "episodes": 10, "seed": 123}
     raw = {"episodes": 10, "seed": 123, "columns": columns, "missing": {},
-           "checkpoints": {"a.pt": runner.file_sha256(tmp_path / "a.pt"), "b.pt": "retrained"},
+           "checkpoints": {"a.pt": file_sha256(tmp_path / "a.pt"), "b.pt": "retrained"},
            "results": {"a": [cell, cell, cell], "b": [cell, cell, cell]}}
     # a's first column holds; its second was written under another default, its third
     # cannot tell; b was retrained

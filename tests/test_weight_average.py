@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from policies.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from policies.checkpoint import CheckpointError, file_sha256, load_checkpoint, save_checkpoint
 from policies.controller import load_model
-from policies.weight_average import average_checkpoints, file_sha256
+from policies.weight_average import average_checkpoints
 
 REPO = Path(__file__).parents[1]
 POLICY = REPO / "policies/checkpoints/hrmr-navi-v8.pt"
@@ -57,11 +57,11 @@ def test_what_cannot_be_averaged_is_refused_by_name(tmp_path):
         average_checkpoints([POLICY])
     with pytest.raises(CheckpointError, match="the same file as"):
         average_checkpoints([POLICY, POLICY])
+    data = load_checkpoint(POLICY)
+    data["model_config"] = {**data["model_config"], "hidden": 64}
+    data.pop("format"), data.pop("version")
+    save_checkpoint(tmp_path / "narrow.pt", data)
     with pytest.raises(CheckpointError, match="another model config.*hidden="):
-        data = load_checkpoint(POLICY)
-        data["model_config"] = {**data["model_config"], "hidden": 64}
-        data.pop("format"), data.pop("version")
-        save_checkpoint(tmp_path / "narrow.pt", data)
         average_checkpoints([POLICY, tmp_path / "narrow.pt"])
     data = load_checkpoint(POLICY)  # saved before clearance existed: it reads as "off"
     assert "clearance" not in data["model_config"]

@@ -16,7 +16,6 @@ evaluations given, each with the command that produced it.  Both are written ato
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -24,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from policies.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from policies.checkpoint import file_sha256, load_checkpoint, save_checkpoint  # noqa: E402
 
 
 def main() -> int:
@@ -76,7 +75,7 @@ def main() -> int:
                                 "scenario": column["scenario"], "result": metrics})
     card = {
         "policy": out.name,
-        "sha256": hashlib.sha256(out.read_bytes()).hexdigest(),
+        "sha256": file_sha256(out),
         "trained_with": args.command,
         **_training_figures(data),
         "machine": args.machine or _this_machine(data["run_config"]),

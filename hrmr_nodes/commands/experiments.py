@@ -119,11 +119,11 @@ def _table(name: str, args: argparse.Namespace) -> None:
     from hrmr_nodes.experiments.runner import (
         MissingCheckpointError,
         evaluate_cells,
-        file_sha256,
         resolved_scenario,
         seed_cache_from_committed,
     )
     from hrmr_nodes.experiments.specs import EVAL_SEED, METHODS, REPO, TABLES
+    from policies.checkpoint import file_sha256
 
     table = TABLES[name]
     if args.methods is not None:

@@ -347,6 +347,7 @@ def _handler(args: argparse.Namespace) -> int:
             if args.resume is not None:
                 raise CommandError("--init-from and --resume exclude each other")
             from policies.checkpoint import (
+                file_sha256,
                 load_checkpoint,
                 load_model_state,
                 regain_clearance_columns,
@@ -365,8 +366,6 @@ def _handler(args: argparse.Namespace) -> int:
                     state, source_clearance_gain(source), mc.clearance_gain)
             load_model_state(args.init_from, trainer.model, state)
             from dataclasses import replace
-
-            from policies.weight_average import file_sha256
 
             trainer.run_config = replace(trainer.run_config,
                                          init_from_sha256=file_sha256(args.init_from))

@@ -25,11 +25,9 @@ class MissingCheckpointError(Exception):
     """A method's checkpoint is not shipped (yet): its row says so instead of numbers."""
 
 
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def policy_id(method: Method) -> str:
+    from policies.checkpoint import file_sha256  # torch: not at `hrmr --help`
+
     if method.path is None:
         return method.policy
     if not method.path.is_file():
