@@ -98,6 +98,12 @@ class RewardConfig:
     every robot and obstacle moving on at this step's velocity (0: the gap now). The gap now
     says "too close" a step or two before a head-on hit, too late to turn away; the gap
     ahead says it while there is still room."""
+    turn_reversal: float = 0.0
+    """zeta in -zeta * max(0, -w_t * w_(t-1)) / max_turn^2: a heading change against the one
+    of the step before (0: off, the paper's reward). Why: robots that hit obstacles at 12-20
+    robots zig-zag before the hit twice as often as near obstacles in general (a turn of 50
+    degrees one way, then the other), and drive on at full speed; the deterministic policy,
+    which does not observe its last turn, swings between the two ways around."""
     progress: str = "team"
     """`team`: beta times the decrease of the team-mean goal distance (Eq. 11 as printed, a
     robot's own progress is worth beta / N); `own`: of the robot's own goal distance"""
@@ -331,6 +337,9 @@ class ScenarioConfig:
             raise ConfigError(
                 f"reward.discomfort_dist must be >= 0, got {self.reward.discomfort_dist}"
             )
+        if not (self.reward.turn_reversal >= 0 and math.isfinite(self.reward.turn_reversal)):
+            raise ConfigError(f"reward.turn_reversal must be a number >= 0, got "
+                              f"{self.reward.turn_reversal!r}")
         if not (self.reward.discomfort_horizon >= 0
                 and math.isfinite(self.reward.discomfort_horizon)):
             raise ConfigError(f"reward.discomfort_horizon must be a number >= 0 [s], got "

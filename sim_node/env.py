@@ -142,6 +142,8 @@ class BatchedNavEnv:
         """(B, N) the target each robot last commanded, -1 before its first command: what it
         announces to the robots that observe it"""
         self.arrival_step = np.full((B, N), -1, dtype=np.int64)
+        self.last_turn = np.zeros((B, N))
+        """(B, N) each robot's heading change of the step before [rad] (reward.turn_reversal)"""
         self.robot_return = np.zeros((B, N))
         self.ep_collision = np.zeros(B, dtype=bool)
         self.ep_collision_kinds = np.zeros((B, len(COLLISION_KINDS)), dtype=bool)
@@ -222,6 +224,7 @@ class BatchedNavEnv:
         self.selected[envs] = 0
         self.intent[envs] = -1
         self.arrival_step[envs] = -1
+        self.last_turn[envs] = 0.0
         self.robot_return[envs] = 0.0
         self.ep_collision[envs] = False
         self.ep_collision_kinds[envs] = False
@@ -391,6 +394,10 @@ class BatchedNavEnv:
                               rw.discomfort_coef * (gap - rw.discomfort_dist), 0.0)
         r_col = np.where(coll, rw.collision, discomfort)
         reward = np.where(act, r_env + r_col, 0.0)
+        if rw.turn_reversal > 0:
+            reversal = np.maximum(-turn * self.last_turn, 0.0) / cfg.max_turn**2
+            reward = reward - rw.turn_reversal * reversal * act
+        self.last_turn = np.where(act, turn, self.last_turn)
 
         # flags and episode ends
         self.arrival_step = np.where(new_arr, self.t[:, None], self.arrival_step)

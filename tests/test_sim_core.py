@@ -155,6 +155,28 @@ def test_discomfort_horizon_is_checked():
         ScenarioConfig.from_dict({"reward": {"discomfort_horizon": -1.0}})
 
 
+def test_turn_reversal_charges_a_heading_change_against_the_one_before():
+    """Two robots turn left, then one turns right and one left again: only the swing back is
+    charged, zeta * (w_t * w_(t-1)) / max_turn^2, and a robot's first turn never is."""
+    rewards = {}
+    for zeta in (0.0, 0.3):
+        env = hand_env(2, reward={"turn_reversal": zeta})
+        place(env, [[0.0, 0.0], [1.0, 1.0]], theta=[0.0, 0.0], targets=[[-1, -1], [-1.2, 1.2]])
+        m = env.config.max_turn
+        first = env.step(np.full((1, 2), 0.1), np.array([[m, m / 2]]), np.array([[0, 1]]))
+        second = env.step(np.full((1, 2), 0.1), np.array([[-m / 2, m]]), np.array([[0, 1]]))
+        rewards[zeta] = (first.reward[0].copy(), second.reward[0].copy())
+    (first0, second0), (first1, second1) = rewards[0.0], rewards[0.3]
+    np.testing.assert_allclose(first1, first0, atol=1e-12)
+    assert second1[0] - second0[0] == pytest.approx(-0.3 * 0.5, abs=1e-9)
+    assert second1[1] == pytest.approx(second0[1], abs=1e-12)
+
+
+def test_turn_reversal_is_checked():
+    with pytest.raises(ConfigError, match="reward.turn_reversal must be a number >= 0"):
+        ScenarioConfig.from_dict({"reward": {"turn_reversal": float("nan")}})
+
+
 def test_extra_time_on_a_hand_made_episode():
     env = hand_env(1)
     place(env, [[0.0, 0.0]], theta=[0.0], targets=[[1.02, 0.0]])

@@ -36,7 +36,8 @@ def policy_id(method: Method) -> str:
 
 
 ADDED_AT_OLD_BEHAVIOUR = {("reward", "target_switch"): "free",
-                          ("reward", "discomfort_horizon"): 0.0}
+                          ("reward", "discomfort_horizon"): 0.0,
+                          ("reward", "turn_reversal"): 0.0}
 """scenario parameters added after tables were recorded, with the value that reproduces what
 every run before them did: at that value they stay out of the key, so a new option does not
 throw away every recorded cell (set to anything else, they are in it)."""
