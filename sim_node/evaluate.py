@@ -89,7 +89,7 @@ def evaluate(
     batches = [np.arange(first, min(first + batch_size, episodes), dtype=np.int64)
                for first in range(0, episodes, batch_size)]
     records: list[dict] = []
-    counts = ObstacleCounts()
+    counts = StepCounts()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -123,6 +123,8 @@ def evaluate(
         obstacle_pass_within={
             f"{gap:g} m": n / counts.robot_episodes if counts.robot_episodes else None
             for gap, n in zip(NEAR_MISS_GAPS, counts.passes, strict=True)},
+        zigzag_share=(counts.zigzag_steps / counts.turning_steps
+                      if counts.turning_steps else None),
     )
     return EvalResult(metrics=metrics, records=records)
 
@@ -139,9 +141,23 @@ as many at 20 robots; over six policies the share followed their hits with a cor
 almost exactly that gap, so their share would hang on rounding.)"""
 
 
+ZIGZAG_TURN = math.radians(25.0)
+"""[rad] `zigzag_share` counts a robot-step whose executed heading change and the one of the
+step before are both larger than this and of opposite signs. Why: replayed obstacle hits of
+`hrmr-navi-scal-v9` show the robot swinging 40-60 degrees one way, then the other, at full
+speed, into an obstacle it saw coming (policies/training/README.md, "Runs G50-G51"); this
+share says how much a policy does that (25 degrees: well above the small corrections of a
+robot holding a course)."""
+
+
+def _zigzag(previous_turn: np.ndarray, turn: np.ndarray) -> np.ndarray:
+    return (np.abs(previous_turn) > ZIGZAG_TURN) & (np.abs(turn) > ZIGZAG_TURN) & (
+        previous_turn * turn < 0)
+
+
 @dataclass
-class ObstacleCounts:
-    """What a batch of episodes adds to the obstacle figures of `evaluate`'s metrics."""
+class StepCounts:
+    """What a batch of episodes adds to the step-counted figures of `evaluate`'s metrics."""
 
     near_steps: int = 0
     """robot-steps with an obstacle's centre within NEAR_OBSTACLE"""
@@ -150,18 +166,24 @@ class ObstacleCounts:
     robot_episodes: int = 0
     passes: list[int] = field(default_factory=lambda: [0] * len(NEAR_MISS_GAPS))
     """robot-episodes whose closest surface gap to an obstacle fell below each NEAR_MISS_GAPS"""
+    turning_steps: int = 0
+    """robot-steps of robots that acted in this step and in the one before"""
+    zigzag_steps: int = 0
+    """of those, the ones whose heading change swung against the one before (ZIGZAG_TURN)"""
 
-    def add(self, other: ObstacleCounts) -> None:
+    def add(self, other: StepCounts) -> None:
         self.near_steps += other.near_steps
         self.slow_steps += other.slow_steps
         self.robot_episodes += other.robot_episodes
         self.passes = [a + b for a, b in zip(self.passes, other.passes, strict=True)]
+        self.turning_steps += other.turning_steps
+        self.zigzag_steps += other.zigzag_steps
 
 
 def _run_batch(
     controller: Controller, config: ScenarioConfig, seed: int, ids: np.ndarray,
     record_trajectories: int, bar=None,
-) -> tuple[list[dict], ObstacleCounts]:
+) -> tuple[list[dict], StepCounts]:
     """The records and the obstacle counts of the episodes `ids`."""
     env = BatchedNavEnv(config, len(ids), seed, auto_reset=False)
     obs = env.reset(seed, episode_ids=ids)
@@ -169,7 +191,7 @@ def _run_batch(
     keep = ids < record_trajectories
     frames = [env.world_state()] if keep.any() else []
     batch_records: list[dict] = []
-    counts = ObstacleCounts(robot_episodes=env.pos.shape[0] * env.pos.shape[1])
+    counts = StepCounts(robot_episodes=env.pos.shape[0] * env.pos.shape[1])
     closest = np.full(env.pos.shape[:2], np.inf)
     while env.running.any():
         speed, turn, target = controller.act(env, obs)
@@ -177,8 +199,12 @@ def _run_batch(
         counts.near_steps += near
         counts.slow_steps += slow
         acting = env.active & env.running[:, None]
+        turned_before = acting & (env.t > 0)[:, None]
+        previous_turn = env.last_turn.copy()
         result = env.step(speed, turn, target)
         closest = np.minimum(closest, _obstacle_gap(env, acting))
+        counts.turning_steps += int(turned_before.sum())
+        counts.zigzag_steps += int((turned_before & _zigzag(previous_turn, env.last_turn)).sum())
         obs = result.obs
         batch_records.extend(result.records())
         if frames:
@@ -203,7 +229,7 @@ def _start_worker(make_controller: Callable[[], Controller]) -> None:
 
 
 def _worker_batch(config: ScenarioConfig, seed: int, ids: np.ndarray,
-                  record_trajectories: int) -> tuple[list[dict], ObstacleCounts]:
+                  record_trajectories: int) -> tuple[list[dict], StepCounts]:
     assert _WORKER_CONTROLLER is not None, "worker started without its controller"
     return _run_batch(_WORKER_CONTROLLER, config, seed, ids, record_trajectories)
 
@@ -211,7 +237,7 @@ def _worker_batch(config: ScenarioConfig, seed: int, ids: np.ndarray,
 def _batches_in_processes(
     make_controller: Callable[[], Controller], config: ScenarioConfig, seed: int,
     batches: list[np.ndarray], record_trajectories: int, workers: int,
-) -> Iterator[tuple[list[dict], ObstacleCounts]]:
+) -> Iterator[tuple[list[dict], StepCounts]]:
     """The batches' results in the order they finish (`evaluate` sorts the records)."""
     from concurrent.futures import as_completed
 
@@ -301,7 +327,7 @@ def format_table(metrics: dict, title: str = "") -> str:
     keys = ["scenario", "robots", "obstacles", "static_obstacles", "episodes", "seed",
             "success_rate", "collision_rate", "timeout_rate", "extra_time_mean",
             "extra_time_std", "mean_episode_reward", "mean_episode_steps",
-            "slow_near_obstacle_share", "obstacle_pass_within"]
+            "slow_near_obstacle_share", "obstacle_pass_within", "zigzag_share"]
     lines = [title] if title else []
     width = max(len(k) for k in keys)
     lines += [f"{k:<{width}}  {fmt(metrics.get(k))}" for k in keys if k in metrics]

@@ -518,3 +518,31 @@ def test_eval_workers_end_with_a_killed_parent():
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(_alive(w) for w in workers), "a worker outlived its parent"
+
+
+class _Swing:
+    """Slow driving with a fixed heading change, its sign flipped every `period` steps."""
+
+    def __init__(self, degrees: float, period: int):
+        self.turn, self.period = np.radians(degrees), period
+
+    def reset(self, env):
+        pass
+
+    def act(self, env, obs):
+        sign = np.where((env.t // self.period) % 2 == 0, 1.0, -1.0)[:, None]
+        speed = np.full(env.pos.shape[:2], 0.05)
+        return speed, np.broadcast_to(sign * self.turn, speed.shape).copy(), np.tile(
+            np.arange(env.num_robots), (env.num_envs, 1))
+
+
+@pytest.mark.parametrize("degrees, period, expected", [
+    (40.0, 1, 1.0),  # every step after the first swings back
+    (40.0, 2, 0.5),  # every second step does
+    (20.0, 1, 0.0),  # swinging, but below the 25 degree threshold
+    (40.0, 10**6, 0.0),  # always the same way round
+])
+def test_zigzag_share_counts_heading_changes_that_swing_back(degrees, period, expected):
+    cfg = ScenarioConfig.from_dict({"num_robots": 2, "num_obstacles": 0, "max_steps": 41})
+    m = evaluate(_Swing(degrees, period), cfg, episodes=3, seed=0).metrics
+    assert m["zigzag_share"] == pytest.approx(expected, abs=0.03)
