@@ -82,6 +82,13 @@ class ModelConfig:
     a way to give a slice of a layer its own step size.  At gain 1 the columns of runs G38
     and G39 reached a mean |w| of 0.0026 and 0.0077 in 32 updates, against 0.050 for the
     columns they sit beside (policies/training/README.md)."""
+    last_turn: bool = False
+    """read the robot's own heading change of the step before (the `last_turn` ego column).
+    Why: the observation turns with the robot, so a policy that cannot see its last turn sees
+    the scene swing by it and may answer with the opposite turn; replayed obstacle hits of
+    scal-v9 show robots swinging 40-60 degrees one way, then the other, into an obstacle they
+    saw coming (policies/training/README.md, "Runs G50-G52"); with it the policy can commit to
+    one way round."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""
@@ -307,7 +314,7 @@ class RunConfig:
 
 LEGACY_MODEL_FIELDS = {"max_observed": 0, "max_targets": 0, "obstacle_closing": False,
                        "intents": False, "own_intent": False, "speed_headroom": 1.0,
-                       "clearance": False, "clearance_gain": 1.0}
+                       "clearance": False, "clearance_gain": 1.0, "last_turn": False}
 """what a checkpoint saved before a ModelConfig field existed was trained with (so a new
 default never changes an old policy)"""
 

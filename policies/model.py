@@ -32,6 +32,7 @@ from policies.config import ModelConfig
 from policies.safety_filter import TURN_STEPS
 from sim_node.observation import (
     EGO_DIM,
+    EGO_DIM_BASE,
     OBST_DIM,
     ROBOT_DIM,
     ROBOT_DIM_BASE,
@@ -252,9 +253,9 @@ class HRMRNavi(nn.Module):
         self.config = config = config or ModelConfig()
         d = config.hidden
         if config.architecture == "lstm":
-            self.lstm = AgentRowsLSTM(EGO_DIM, d)
+            self.lstm = AgentRowsLSTM(ego_columns(config), d)
         else:
-            self.f_ego = _mlp([EGO_DIM, d])
+            self.f_ego = _mlp([ego_columns(config), d])
             self.f_r = _mlp([ROBOT_DIM if config.intents else ROBOT_DIM_BASE, d])
             self.f_o = _mlp([OBST_DIM + (CLOSING_DIM if config.obstacle_closing else 0), d])
             if config.architecture == "ta":
@@ -295,19 +296,42 @@ def target_columns(config) -> int:
     return TARGET_DIM if config.own_intent else TARGET_DIM_INTENTS
 
 
+def ego_columns(config: ModelConfig) -> int:
+    """How many leading ego columns a model of `config` reads."""
+    return EGO_DIM if config.last_turn else EGO_DIM_BASE
+
+
+LAST_TURN_GAIN = 8.0
+"""the `last_turn` column enters f_ego times this.  Why: a fine-tune widens f_ego with a zero
+column, and Adam moves a weight by about the step size per update whatever its input's
+scale, so the output moves with the input's scale: new columns at gain 1 reached a mean |w|
+of 0.003-0.008 in 32 updates against 0.05 for the columns beside them (runs G38-G39,
+policies/training/README.md); times 8, the last turn (in [-1, 1]) can weigh as much as the
+robot's own speed does after a fine-tune's worth of updates."""
+
+
+def _ego_input(model: HRMRNavi, ego: torch.Tensor) -> torch.Tensor:
+    """What f_ego (or the LSTM) reads of the model's ego columns."""
+    if not model.config.last_turn:
+        return ego
+    return torch.cat([ego[..., :EGO_DIM_BASE], ego[..., EGO_DIM_BASE:] * LAST_TURN_GAIN], -1)
+
+
 def model_columns(model: HRMRNavi, obs: TorchObs) -> TorchObs:
     """What this model reads of an observation: without `intents`, the robot and target
     columns as they were before intents existed (older checkpoints keep working), without
-    `own_intent` those before it; with `max_observed` k, only the first (nearest) k robot
-    and obstacle rows."""
+    `own_intent` those before it; without `last_turn` the ego columns before it; with
+    `max_observed` k, only the first (nearest) k robot and obstacle rows."""
     cfg = model.config
     k = cfg.max_observed or None
     target_cols = target_columns(cfg)
-    if (cfg.intents and target_cols == obs.targets.shape[-1]
+    ego_cols = ego_columns(cfg)
+    if (cfg.intents and target_cols == obs.targets.shape[-1] and ego_cols == obs.ego.shape[-1]
             and (k is None or (obs.robots.shape[-2] <= k and obs.obstacles.shape[-2] <= k))):
         return obs
     robot_cols = ROBOT_DIM if cfg.intents else ROBOT_DIM_BASE
-    return TorchObs(obs.ego, obs.robots[..., :k, :robot_cols], obs.robots_mask[..., :k],
+    return TorchObs(obs.ego[..., :ego_cols], obs.robots[..., :k, :robot_cols],
+                    obs.robots_mask[..., :k],
                     obs.obstacles[..., :k, :], obs.obstacles_mask[..., :k],
                     obs.targets[..., :target_cols], obs.targets_mask, obs.active, obs.comm_mask)
 
@@ -324,9 +348,9 @@ def local_encoding(model: HRMRNavi, obs: TorchObs, packed: bool = False) -> Robo
     if cfg.architecture == "lstm":
         rows, rows_mask = agent_rows(obs.robots, obs.robots_mask, obs.obstacles,
                                      obs.obstacles_mask)
-        h_hat = model.lstm(obs.ego, rows, rows_mask)
+        h_hat = model.lstm(_ego_input(model, obs.ego), rows, rows_mask)
         return _with_targets(model, obs, h_hat)
-    ego = model.f_ego(obs.ego)  # W_theta x_i, (..., D)
+    ego = model.f_ego(_ego_input(model, obs.ego))  # W_theta x_i, (..., D)
     if cfg.architecture == "hrmr" and cfg.hierarchical:
         h_hat, _ = _hierarchical(model, obs, ego, packed=packed)
         return _with_targets(model, obs, h_hat)
@@ -422,7 +446,7 @@ def group_attention(model: HRMRNavi, obs: TorchObs) -> torch.Tensor:
     if model.config.architecture != "hrmr" or not model.config.hierarchical:
         raise ValueError("group attention exists only in the hierarchical hrmr model")
     obs = model_columns(model, obs)
-    _, gamma = _hierarchical(model, obs, model.f_ego(obs.ego))
+    _, gamma = _hierarchical(model, obs, model.f_ego(_ego_input(model, obs.ego)))
     return gamma
 
 

@@ -303,6 +303,7 @@ class BatchedNavEnv:
             cfg.detection_range,
             cfg.comm_range,
             robot_intent=self.intent,
+            last_turn=self.last_turn / cfg.max_turn,
         )
 
     # ---- step ------------------------------------------------------------------------------

@@ -6,12 +6,14 @@ rotated by -theta.  Observed agents are sorted by distance (nearest first) and p
 end; masks say which rows are real.  Padded rows are zero.
 
 Feature layouts (columns):
-  ego        EGO_DIM    [vx, vy, radius, v_pref, t / t_limit, arrived]
+  ego        EGO_DIM    [vx, vy, radius, v_pref, t / t_limit, arrived, last_turn]
   robots     ROBOT_DIM  [dx, dy, vx, vy, radius, distance, arrived,
                          intent_dx, intent_dy, intent_distance, has_intent]
   obstacles  OBST_DIM   [dx, dy, vx, vy, radius, distance]
   targets    TARGET_DIM [dx, dy, distance, claimed, rival, rival_distance, own_intent]
-Units: m, m/s; distance is centre to centre; flags are 0/1.
+Units: m, m/s; distance is centre to centre; flags are 0/1; last_turn is the robot's own
+heading change of the step before over max_turn (in [-1, 1], 0 before its first step).
+Models without `last_turn` read the first EGO_DIM_BASE ego columns.
 
 Intents (for target deconfliction): an observed active robot's intent is the target it is
 heading for (its last command).  `intent_dx, intent_dy` locate that target from the
@@ -34,7 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-EGO_DIM = 6
+EGO_DIM_BASE = 6
+EGO_DIM = 7
 ROBOT_DIM_BASE = 7
 ROBOT_DIM = 11
 OBST_DIM = 6
@@ -97,6 +100,7 @@ def build_local_observation(
     comm_range: float,
     robot_intent: np.ndarray | None = None,
     rival_range: float | None = None,
+    last_turn: np.ndarray | None = None,
 ) -> LocalObservation:
     """Build every robot's LocalObservation from world-frame arrays (pure numpy, batched).
 
@@ -115,6 +119,8 @@ def build_local_observation(
         robot has an intent).  Only active robots' intents are used.
       rival_range: the rival columns come from robots within this range [m] (None: those
         observed, within detection_range; a wider one is tools/policy_whatif.py's what-if).
+      last_turn (B, N): each robot's own heading change of the step before / max_turn (None:
+        zeros).
 
     Only what a robot can see enters its row, so the robot node can call this on one robot's
     `hrmr_msgs/Observation` (B = 1, N = the robot plus the robots it detected).
@@ -145,6 +151,8 @@ def build_local_observation(
     ego[..., 3] = v_pref
     ego[..., 4] = np.broadcast_to(np.asarray(t_fraction, dtype=np.float64)[:, None], (B, N))
     ego[..., 5] = arrived
+    if last_turn is not None:
+        ego[..., 6] = last_turn
 
     # ---- other robots ----------------------------------------------------------------------
     rel = pos[:, None, :, :] - pos[:, :, None, :]  # (B, i, j, 2): j relative to i

@@ -399,9 +399,10 @@ def test_clearance_features_time_each_command_of_the_fan():
 @pytest.mark.parametrize("option, widened", [
     ("obstacle_closing", {"f_o": CLOSING_DIM}),
     ("clearance", {"actor": CLEARANCE_DIM, "critic": CLEARANCE_DIM}),
+    ("last_turn", {"f_ego": 1}),
 ])
 def test_new_input_columns_widened_from_an_older_policy_start_as_that_policy(option, widened):
-    """--init-from with --obstacle-closing or --clearance: the zero-padded first layers
+    """--init-from with --obstacle-closing, --clearance or --last-turn: the zero-padded first layers
     compute what the old ones did, and the new columns change the decision once their
     weights are not zero."""
     from policies.checkpoint import widen_input_columns

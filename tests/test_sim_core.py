@@ -20,6 +20,7 @@ from sim_node.episodes import (
     sample_episode,
     static_polygon,
 )
+from sim_node.observation import EGO_DIM
 
 
 def hand_env(num_robots=2, num_obstacles=0, **params) -> BatchedNavEnv:
@@ -342,7 +343,7 @@ def test_random_rollout_invariants():
         for b, t in zip(*np.nonzero(res.claimed_by >= 0), strict=True):
             assert (res.claimed_by[b] == res.claimed_by[b, t]).sum() == 1
         obs = res.obs
-    assert finished > 0 and obs.ego.shape == (8, 4, 6)
+    assert finished > 0 and obs.ego.shape == (8, 4, EGO_DIM)
 
 
 EPISODE_FIELDS = ("robot_start", "robot_theta", "targets", "obstacle_start", "obstacle_goals",

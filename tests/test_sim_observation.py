@@ -47,7 +47,22 @@ def test_shapes_dtypes_and_ego():
     assert o.robots.dtype == np.float32 and o.robots_mask.dtype == bool
     assert o.comm_mask.shape == (1, 4, 4) and o.robot_ids.dtype == np.int64
     # world velocity (0, 0.2) of a robot facing +y is (0.2, 0) in its frame
-    np.testing.assert_allclose(o.ego[0, 0], [0.2, 0.0, 0.1, 0.2, 0.25, 0.0], atol=1e-7)
+    np.testing.assert_allclose(o.ego[0, 0], [0.2, 0.0, 0.1, 0.2, 0.25, 0.0, 0.0], atol=1e-7)
+
+
+def test_last_turn_is_the_robots_own_heading_change_over_max_turn():
+    """env.observe() carries each robot's last heading change / max_turn in the last ego
+    column (0 on an episode's first step); a model without `last_turn` never reads it."""
+    from sim_node import ScenarioConfig
+    from sim_node.env import BatchedNavEnv
+
+    env = BatchedNavEnv(ScenarioConfig.from_dict({"num_robots": 2, "num_obstacles": 0}), 1,
+                        seed=0, auto_reset=False)
+    first = env.reset(0)
+    assert not first.ego[..., 6].any()
+    m = env.config.max_turn
+    obs = env.step(np.full((1, 2), 0.1), np.array([[m / 2, -2 * m]]), np.zeros((1, 2), int)).obs
+    np.testing.assert_allclose(obs.ego[0, :, 6], [0.5, -1.0], atol=1e-6)  # clipped to max_turn
 
 
 def test_robots_sorted_in_own_frame_with_padding():

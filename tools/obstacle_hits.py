@@ -14,6 +14,13 @@ heading and speed differences are printed, for obstacles ahead and closing and f
 by distance.  With --attention it prints the weight the hierarchical model's Eq. 10 gives
 the obstacle group (gamma; the robot group gets 1 - gamma), by the nearest obstacle's surface
 gap, over every active robot that observes both groups.
+
+It also says what came before each hit, over the 9 steps before it: whether the obstacle kept
+its course (no one-step change of its velocity above 0.05 m/s), turned by more than 90 degrees
+(an obstacle turns back like that when it reaches a goal and takes the next one, which no
+robot can see coming) or turned less (ORCA among the obstacles), with the robot's surface gap
+when it turned; and how many of the robot's last 8 heading changes swung back against the one
+before (`sim_node.evaluate`'s zig-zag test).
 """
 
 from __future__ import annotations
@@ -25,9 +32,15 @@ import torch
 from analysis_setup import policy_parser, scenario_and_controller
 
 from sim_node.env import BatchedNavEnv
+from sim_node.evaluate import _zigzag
 from sim_node.observation import nearest_obstacle_gap
 
 BATCH = 100
+LOOK_BACK = 9
+"""steps before a hit that `_before_the_hit` reads"""
+KEPT_COURSE = 0.05
+"""[m/s] an obstacle whose velocity changed by no more than this in each of those steps kept
+its course"""
 
 
 def main() -> int:
@@ -44,12 +57,13 @@ def main() -> int:
     if args.attention and not (controller.model.config.architecture == "hrmr"
                                and controller.model.config.hierarchical):
         parser.error("--attention: the checkpoint is not the hierarchical hrmr model")
-    hits, reactions, attention = [], [], []
+    hits, reactions, attention, before = [], [], [], []
     for first in range(0, args.episodes, BATCH):
         ids = np.arange(first, min(first + BATCH, args.episodes))
         env = BatchedNavEnv(cfg, len(ids), args.seed, auto_reset=False)
         obs = env.reset(args.seed, episode_ids=ids)
         controller.reset(env)
+        history: list[tuple] = []  # per step: (obstacle velocity, robot turn, robot-obstacle gap)
         while env.running.any():
             speed, turn, target = controller.act(env, obs)
             if args.reaction:
@@ -59,10 +73,13 @@ def main() -> int:
             was_active, pos, theta = env.active.copy(), env.pos.copy(), env.theta.copy()
             opos_before, ovel, _ = env.obstacle_state()
             obs = env.step(speed, turn, target).obs
-            opos, _, orad = env.obstacle_state()
+            opos, ovel_after, orad = env.obstacle_state()
             d_ro = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1)
+            gap = d_ro - cfg.robot_radius - orad[:, None]
+            history = (history + [(ovel_after, env.last_turn.copy(), gap)])[-LOOK_BACK - 1:]
             hit = was_active[:, :, None] & (d_ro < cfg.robot_radius + orad[:, None])
             for b, i, o in zip(*np.nonzero(hit), strict=True):
+                before.append(_before_the_hit(history, b, i, o))
                 goal = env.targets[b, env.selected[b, i]]
                 rel = opos[b, o] - pos[b, i]
                 heading = np.array([np.cos(theta[b, i]), np.sin(theta[b, i])])
@@ -83,11 +100,44 @@ def main() -> int:
     if len(h):
         print(f"  closing speed in the last step [m/s]: obstacle {h[:, 2].mean():.3f}, robot "
               f"{h[:, 3].mean():.3f}; the robot closed more in {int((h[:, 3] > h[:, 2]).sum())}")
+    if len(h):
+        _print_before(np.array(before).reshape(-1, 4))
     if args.reaction:
         _print_reactions(np.array(reactions).reshape(-1, 4))
     if args.attention:
         _print_attention(np.concatenate(attention) if attention else np.zeros((0, 2)))
     return 0
+
+
+def _before_the_hit(history: list[tuple], b: int, i: int, o: int) -> tuple:
+    """(largest one-step velocity change of obstacle o [m/s], its turn [deg], robot i's gap
+    to it when it turned [m], robot i's zig-zag steps) over the steps in `history`, whose
+    last entry is the step of the hit."""
+    vel = np.stack([v[b, o] for v, _, _ in history])
+    change = np.linalg.norm(np.diff(vel, axis=0), axis=1)
+    if len(change) == 0:
+        return 0.0, 0.0, np.nan, 0
+    k = int(np.argmax(change))
+    a, c = vel[k], vel[k + 1]
+    norms = np.linalg.norm(a) * np.linalg.norm(c)
+    angle = np.degrees(np.arccos(np.clip(a @ c / norms, -1.0, 1.0))) if norms > 1e-12 else 0.0
+    turns = np.array([t[b, i] for _, t, _ in history])[-LOOK_BACK:]
+    zigzags = int(_zigzag(turns[:-1], turns[1:]).sum())
+    return float(change[k]), float(angle), float(history[k][2][b, i, o]), zigzags
+
+
+def _print_before(before: np.ndarray) -> None:
+    change, angle, gap, zigzags = before.T
+    kept = change <= KEPT_COURSE
+    back = ~kept & (angle > 90)
+    print(f"  before the hit (last {LOOK_BACK} steps): the obstacle kept its course "
+          f"{int(kept.sum())}, turned back (> 90 deg, a new goal) {int(back.sum())}, turned "
+          f"less {int((~kept & ~back).sum())}")
+    if back.any():
+        print(f"    when it turned back the robot was {np.median(gap[back]):.2f} m from it "
+              f"(median; {gap[back].min():.2f}-{gap[back].max():.2f})")
+    print(f"  the robot's zig-zag steps among its last {LOOK_BACK - 1} heading changes: mean "
+          f"{zigzags.mean():.2f}; hits after 2 or more {int((zigzags >= 2).sum())}")
 
 
 def _obstacle_attention(model, obs, env) -> np.ndarray:

@@ -75,6 +75,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "first layers are widened with zero weights)",
     )
     g.add_argument(
+        "--last-turn", action="store_true",
+        help="the model reads the robot's own heading change of the step before, so it can "
+        "commit to one way round an obstacle instead of swinging between them (with "
+        "--init-from a checkpoint without it, the new column starts with zero weights)",
+    )
+    g.add_argument(
         "--own-intent", action="store_true",
         help="with --intents: the model also reads which target the robot itself headed for "
         "at its last command, so it can commit to a choice (with --init-from a checkpoint "
@@ -202,6 +208,7 @@ def _model_config(args: argparse.Namespace):
         clearance=args.clearance,
         clearance_gain=args.clearance_gain,
         own_intent=args.own_intent,
+        last_turn=args.last_turn,
         speed_headroom=args.speed_headroom,
         max_observed=args.max_observed,
         max_targets=args.max_targets,
@@ -358,7 +365,7 @@ def _handler(args: argparse.Namespace) -> int:
             source = load_checkpoint(args.init_from)
             state = source["model"]
             mc = trainer.model_config
-            if mc.intents or mc.obstacle_closing or mc.clearance:
+            if mc.intents or mc.obstacle_closing or mc.clearance or mc.last_turn:
                 # an older policy learns to read the new columns, starting from zero weights
                 state = widen_input_columns(state, trainer.model)
             if mc.clearance:
