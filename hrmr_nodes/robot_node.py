@@ -185,6 +185,8 @@ class RobotNode(Node):
         self._key: tuple[int, int] | None = None  # (episode, step) being decided
         self._last_target: tuple[int, int] | None = None  # (episode, target) last commanded
         self._own = -1  # the own_intent the decision in progress saw
+        self._last_turn: tuple[int, float] | None = None  # (episode, heading change) last sent
+        self._own_turn = 0.0  # the last turn [rad] the decision in progress saw
         self._hop = 0
         self._state: PolicyState | None = None
         self._obs: dict | None = None
@@ -269,7 +271,9 @@ class RobotNode(Node):
         self._forget_before(key)
         with torch.no_grad():
             self._own = self._own_intent(key[0])
-            self._state = local_encoding(self.model, local_observation(data, self._own))
+            self._own_turn = self._previous_turn(key[0])
+            self._state = local_encoding(self.model, local_observation(
+                data, self._own, self._own_turn / float(data["max_turn"])))
         self._start_hop()
 
     def _own_intent(self, episode: int) -> int:
@@ -278,6 +282,13 @@ class RobotNode(Node):
         if self._last_target is None or self._last_target[0] != episode:
             return -1
         return self._last_target[1]
+
+    def _previous_turn(self, episode: int) -> float:
+        """The heading change [rad] this robot last sent in `episode`, 0 before its first:
+        what the simulator's env.last_turn holds for it (the `last_turn` ego column)."""
+        if self._last_turn is None or self._last_turn[0] != episode:
+            return 0.0
+        return self._last_turn[1]
 
     def _start_hop(self) -> None:
         if self._hop >= self.hops:
@@ -452,6 +463,7 @@ class RobotNode(Node):
             command = self._filtered(*command)
         episode, step = self._key
         self._last_target = (episode, int(out.target.item()))
+        self._last_turn = (episode, command[1])
         self._send_command(self.auth.sign(to_msg(RobotCommand, {
             "stamp_ns": self._obs["stamp_ns"], "robot_id": self.robot_id, "episode": episode,
             "step": step, "speed": command[0], "heading_change": command[1],
@@ -556,6 +568,7 @@ class RobotNode(Node):
             self._publish_transition({"data": data, "raw": np.zeros(2, np.float32),
                                       "speed": 0.0, "turn": 0.0, "target": -1,
                                       "previous_target": self._own_intent(key[0]),
+                                      "previous_turn": self._previous_turn(key[0]),
                                       "log_prob": 0.0, "entropy": 0.0, "value": 0.0,
                                       "version": self.training.version}, data)
         return False
@@ -565,6 +578,7 @@ class RobotNode(Node):
             "key": self._key, "data": self._obs, "raw": out.raw.numpy().astype(np.float32),
             "speed": float(np.float32(speed.item())), "turn": float(np.float32(turn.item())),
             "target": int(out.target.item()), "previous_target": self._own,
+            "previous_turn": self._own_turn,
             "log_prob": float(out.log_prob.item()),
             "entropy": float(objective_entropy(out, self.speed_entropy_weight).item()),
             "value": float(out.value.item()),
@@ -579,6 +593,7 @@ class RobotNode(Node):
             "policy_version": step["version"], "observation": step["data"],
             "raw_action": step["raw"], "speed": step["speed"], "heading_change": step["turn"],
             "target_index": step["target"], "previous_target": step["previous_target"],
+            "previous_heading_change": step["previous_turn"],
             "log_prob": step["log_prob"],
             "entropy": step["entropy"], "value": step["value"],
             "reward": float(outcome["reward"]), "done": bool(outcome["done"]),
@@ -741,10 +756,11 @@ def _warm_up_observation() -> dict:
             "v_pref": 0.2, "step": 0, "step_limit": 1}
 
 
-def local_observation(data: dict, own_intent: int = -1) -> TorchObs:
+def local_observation(data: dict, own_intent: int = -1, last_turn: float = 0.0) -> TorchObs:
     """One robot's model input from its Observation plain data, through the same
     `build_local_observation` the batched core uses (ego as row 0, observed robots after);
-    `own_intent` is the target of the robot's own last command (-1: none yet)."""
+    `own_intent` is the target of the robot's own last command (-1: none yet), `last_turn`
+    that command's heading change over max_turn (0: none yet)."""
     ego = data["ego"]
     ego_row = np.array([[*ego["position"], *ego["velocity"], ego["heading"], ego["radius"]]])
     robot_states = np.concatenate([ego_row, data["robot_states"]], axis=0)[None]
@@ -763,6 +779,7 @@ def local_observation(data: dict, own_intent: int = -1) -> TorchObs:
         np.inf,  # the simulator sent only what is within detection range
         0.0,
         robot_intent=np.concatenate([[own_intent], data["robot_intents"]])[None],
+        last_turn=np.concatenate([[last_turn], np.zeros(len(data["robot_states"]))])[None],
     )
     return TorchObs.from_numpy(local).robot(0, 0)
 

@@ -492,7 +492,8 @@ def scene_tensors(scenes: list[Scene], n: int, r: int, o: int, t: int) -> TorchO
     for k, scene in enumerate(scenes):
         for i, data in scene.transitions.items():
             obs = data["observation"]
-            lo = local_observation(obs, int(data["previous_target"]))
+            lo = local_observation(obs, int(data["previous_target"]),
+                                   float(data["previous_heading_change"]) / float(obs["max_turn"]))
             ego[k, i] = lo.ego
             robots[k, i], robots_mask[k, i] = _pad(lo.robots, r), _pad(lo.robots_mask, r)
             obst[k, i], obst_mask[k, i] = _pad(lo.obstacles, o), _pad(lo.obstacles_mask, o)

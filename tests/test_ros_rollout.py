@@ -59,10 +59,12 @@ def test_ros_rollout_equals_in_process(tmp_path: Path, ros_domain: int, single_p
                                        intents: bool):
     """Intents travel on the Observation's `robot_intents` and must reach the model as the
     core computes them, and a robot's own last target (`own_intent`, which the robot node
-    remembers) as the core's env.intent; a model without intents reads the older columns
-    only.  The robot node squashes speed with the model's speed_headroom as the core does."""
+    remembers) as the core's env.intent, and its own last heading change (`last_turn`, also
+    remembered by the robot node) as the core's env.last_turn; a model without them reads the
+    older columns only.  The robot node squashes speed with the model's speed_headroom as the
+    core does."""
     check_rollout(tmp_path, ros_domain, single_process, hidden=32, intents=intents,
-                  own_intent=intents, speed_headroom=1.1 if intents else 1.0)
+                  own_intent=intents, last_turn=intents, speed_headroom=1.1 if intents else 1.0)
 
 
 @pytest.mark.parametrize("model", [{"architecture": "lstm", "hops": 0}, {"architecture": "ta"}],

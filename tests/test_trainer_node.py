@@ -397,8 +397,9 @@ def test_robots_report_the_entropy_of_their_policys_recipe(tmp_path, ros_domain)
 
 def test_trainer_rebuilds_the_own_intent_the_robots_saw():
     """The trainer rebuilds each robot's model input from its Transition: the own_intent
-    column comes from the Transition's previous_target (through the real message), and the
-    whole rebuilt observation equals the batched core's."""
+    column comes from the Transition's previous_target, the last_turn column from its
+    previous_heading_change (through the real message), and the whole rebuilt observation
+    equals the batched core's."""
     import numpy as np
 
     from hrmr_msgs_py.convert import from_msg, to_msg
@@ -411,7 +412,8 @@ def test_trainer_rebuilds_the_own_intent_the_robots_saw():
     config = ScenarioConfig.builtin("square_crossing").replace(num_robots=n, num_obstacles=2)
     env = BatchedNavEnv(config, 1, seed=5, auto_reset=False)
     env.reset(episode_ids=np.array([0]))
-    core = env.step(np.full((1, n), 0.1), np.zeros((1, n)), np.array([[2, 0, 2]])).obs
+    core = env.step(np.full((1, n), 0.1), np.array([[0.3, -0.2, 0.0]]),
+                    np.array([[2, 0, 2]])).obs
     assert core.targets[0, :, :, 6].tolist() == [[0, 0, 1], [1, 0, 0], [0, 0, 1]]
     frame = {k: np.asarray(v)[0] if np.ndim(v) else v for k, v in env.world_state().items()}
     observations = observation_data(frame, config, episode=0, step=1, stamp_ns=0)
@@ -420,12 +422,15 @@ def test_trainer_rebuilds_the_own_intent_the_robots_saw():
         msg = to_msg(message_class("Transition"), {
             "stamp_ns": 0, "robot_id": i, "policy_version": 0, "observation": obs,
             "raw_action": np.zeros(2, np.float32), "speed": 0.1, "heading_change": 0.0,
-            "target_index": 0, "previous_target": int(env.intent[0, i]), "log_prob": 0.0,
+            "target_index": 0, "previous_target": int(env.intent[0, i]),
+            "previous_heading_change": float(env.last_turn[0, i]), "log_prob": 0.0,
             "entropy": 0.0, "value": 0.0, "reward": 0.0, "done": False, "truncated": False})
         scene.transitions[i] = from_msg(msg)
     rebuilt = scene_tensors([scene], n, n - 1, 2, n)
     np.testing.assert_allclose(rebuilt.targets[0, 0].numpy(), core.targets[0], atol=1e-5)
     np.testing.assert_allclose(rebuilt.robots[0, 0].numpy(), core.robots[0], atol=1e-5)
+    np.testing.assert_allclose(rebuilt.ego[0, 0].numpy(), core.ego[0], atol=1e-5)
+    assert rebuilt.ego[0, 0, :, 6].abs().sum() > 0  # the last turns travelled
 
 
 def test_paced_share_of_an_update_per_group(tmp_path):

@@ -12,6 +12,8 @@ float64 heading_change          # executed heading change [rad]
 int32 target_index              # chosen target
 int32 previous_target           # target of this robot's previous command in this episode, -1 before
                                 # its first (the model's own_intent column of what it saw)
+float64 previous_heading_change # executed heading change of that previous command [rad], 0
+                                # before its first (the model's last_turn column, times max_turn)
 float32 log_prob                # log pi(a|s) of the whole action (motion + target)
 float32 entropy                 # entropy estimate of pi(.|s) [nats], for the MEPPO reward
 float32 value                   # critic estimate V(s)
