@@ -31,6 +31,20 @@ def test_obstacle_hits_prints_the_attention_on_obstacles():
     assert abs(shares - 100.0) < 0.5
 
 
+def test_obstacle_hits_says_what_came_before_each_hit():
+    """Every hit is one of: the obstacle kept its course, turned back, turned less."""
+    import re
+
+    done = _tool("orca", "--robots", "20", "--episodes", "10", "--scenario", "scalability")
+    assert done.returncode == 0, done.stderr
+    hits = int(re.search(r"(\d+) robot-obstacle hits", done.stdout).group(1))
+    kinds = re.search(r"kept its course (\d+), turned back \(> 90 deg, a new goal\) (\d+), "
+                      r"turned less (\d+)", done.stdout)
+    assert hits > 0 and kinds, done.stdout
+    assert sum(int(k) for k in kinds.groups()) == hits
+    assert "zig-zag steps among its last 8 heading changes" in done.stdout
+
+
 def test_obstacle_hits_attention_needs_a_checkpoint():
     done = _tool("orca", "--robots", "3", "--episodes", "1", "--attention")
     assert done.returncode == 2 and "need a checkpoint" in done.stderr
