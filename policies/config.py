@@ -88,7 +88,8 @@ class ModelConfig:
     the scene swing by it and may answer with the opposite turn; replayed obstacle hits of
     scal-v9 show robots swinging 40-60 degrees one way, then the other, into an obstacle they
     saw coming (policies/training/README.md, "Runs G50-G52"); with it the policy can commit to
-    one way round."""
+    one way round.  A 32-update fine-tune from scal-v9 (G52) did not learn to read it (the
+    column's weights stayed near 0)."""
     intents: bool = False
     """read the neighbours' intents (the target each observed robot heads for) on the robot
     and target rows; False: the columns of models trained before intents existed."""

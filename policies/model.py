@@ -306,8 +306,9 @@ LAST_TURN_GAIN = 8.0
 column, and Adam moves a weight by about the step size per update whatever its input's
 scale, so the output moves with the input's scale: new columns at gain 1 reached a mean |w|
 of 0.003-0.008 in 32 updates against 0.05 for the columns beside them (runs G38-G39,
-policies/training/README.md); times 8, the last turn (in [-1, 1]) can weigh as much as the
-robot's own speed does after a fine-tune's worth of updates."""
+policies/training/README.md).  Times 8 was not enough either: run G52's 32 updates left the
+column at a mean |w| of 0.0012 (0.01 with the gain) against 0.20-0.23 for the other ego
+columns."""
 
 
 def _ego_input(model: HRMRNavi, ego: torch.Tensor) -> torch.Tensor:

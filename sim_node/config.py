@@ -103,7 +103,8 @@ class RewardConfig:
     of the step before (0: off, the paper's reward). Why: robots that hit obstacles at 12-20
     robots zig-zag before the hit twice as often as near obstacles in general (a turn of 50
     degrees one way, then the other), and drive on at full speed; the deterministic policy,
-    which does not observe its last turn, swings between the two ways around."""
+    which does not observe its last turn, swings between the two ways around.  Measured
+    (run G51, zeta 0.2): half the zig-zags, the same success."""
     progress: str = "team"
     """`team`: beta times the decrease of the team-mean goal distance (Eq. 11 as printed, a
     robot's own progress is worth beta / N); `own`: of the robot's own goal distance"""

@@ -145,7 +145,7 @@ ZIGZAG_TURN = math.radians(25.0)
 """[rad] `zigzag_share` counts a robot-step whose executed heading change and the one of the
 step before are both larger than this and of opposite signs. Why: replayed obstacle hits of
 `hrmr-navi-scal-v9` show the robot swinging 40-60 degrees one way, then the other, at full
-speed, into an obstacle it saw coming (policies/training/README.md, "Runs G50-G51"); this
+speed, into an obstacle it saw coming (policies/training/README.md, "Runs G50-G52"); this
 share says how much a policy does that (25 degrees: well above the small corrections of a
 robot holding a course)."""
 
