@@ -143,7 +143,8 @@ class BatchedNavEnv:
         announces to the robots that observe it"""
         self.arrival_step = np.full((B, N), -1, dtype=np.int64)
         self.last_turn = np.zeros((B, N))
-        """(B, N) each robot's heading change of the step before [rad] (reward.turn_reversal)"""
+        """(B, N) each robot's heading change of the step before [rad]: the observation's
+        last_turn column (over max_turn) and reward.turn_reversal read it"""
         self.robot_return = np.zeros((B, N))
         self.ep_collision = np.zeros(B, dtype=bool)
         self.ep_collision_kinds = np.zeros((B, len(COLLISION_KINDS)), dtype=bool)
@@ -397,7 +398,7 @@ class BatchedNavEnv:
         reward = np.where(act, r_env + r_col, 0.0)
         if rw.turn_reversal > 0:
             reversal = np.maximum(-turn * self.last_turn, 0.0) / cfg.max_turn**2
-            reward = reward - rw.turn_reversal * reversal * act
+            reward = reward - rw.turn_reversal * reversal  # 0 where not acting: turn is 0
         self.last_turn = np.where(act, turn, self.last_turn)
 
         # flags and episode ends

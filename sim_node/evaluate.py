@@ -150,7 +150,9 @@ share says how much a policy does that (25 degrees: well above the small correct
 robot holding a course)."""
 
 
-def _zigzag(previous_turn: np.ndarray, turn: np.ndarray) -> np.ndarray:
+def zigzag(previous_turn: np.ndarray, turn: np.ndarray) -> np.ndarray:
+    """Which heading changes swing back against the one before (ZIGZAG_TURN); shared with
+    tools/obstacle_hits.py, so that its count before a hit is the same test."""
     return (np.abs(previous_turn) > ZIGZAG_TURN) & (np.abs(turn) > ZIGZAG_TURN) & (
         previous_turn * turn < 0)
 
@@ -184,7 +186,7 @@ def _run_batch(
     controller: Controller, config: ScenarioConfig, seed: int, ids: np.ndarray,
     record_trajectories: int, bar=None,
 ) -> tuple[list[dict], StepCounts]:
-    """The records and the obstacle counts of the episodes `ids`."""
+    """The records and the step counts of the episodes `ids`."""
     env = BatchedNavEnv(config, len(ids), seed, auto_reset=False)
     obs = env.reset(seed, episode_ids=ids)
     controller.reset(env)
@@ -204,7 +206,7 @@ def _run_batch(
         result = env.step(speed, turn, target)
         closest = np.minimum(closest, _obstacle_gap(env, acting))
         counts.turning_steps += int(turned_before.sum())
-        counts.zigzag_steps += int((turned_before & _zigzag(previous_turn, env.last_turn)).sum())
+        counts.zigzag_steps += int((turned_before & zigzag(previous_turn, env.last_turn)).sum())
         obs = result.obs
         batch_records.extend(result.records())
         if frames:

@@ -31,8 +31,33 @@ def test_obstacle_hits_prints_the_attention_on_obstacles():
     assert abs(shares - 100.0) < 0.5
 
 
+def test_before_the_hit_finds_the_turn_back_and_the_zigzags(monkeypatch):
+    """A hand-made history: an obstacle that reverses two steps before the hit, with the robot
+    0.15 m from it then, and a robot swinging 40 degrees each way for its last four turns."""
+    import numpy as np
+
+    monkeypatch.syspath_prepend(str(REPO / "tools"))
+    from obstacle_hits import LOOK_BACK, _before_the_hit
+
+    steps = LOOK_BACK + 1
+    vel = np.zeros((steps, 1, 1, 2))
+    vel[:, 0, 0, 0] = 0.2
+    vel[-2:, 0, 0, 0] = -0.2  # the last two steps driven backwards
+    turns = np.zeros((steps, 1, 1))
+    turns[-5:, 0, 0] = np.radians([40, -40, 40, -40, 40])
+    gaps = np.linspace(0.5, 0.0, steps).reshape(steps, 1, 1, 1)
+    history = [(vel[t], turns[t], gaps[t]) for t in range(steps)]
+    change, angle, gap, zigzags = _before_the_hit(history, 0, 0, 0)
+    assert change == pytest.approx(0.4) and angle == pytest.approx(180.0)
+    assert gap == pytest.approx(gaps[-3, 0, 0, 0])  # where it stood when it turned
+    assert zigzags == 4
+    vel[-2:, 0, 0, 0] = 0.2  # kept its course
+    kept = _before_the_hit([(vel[t], turns[t], gaps[t]) for t in range(steps)], 0, 0, 0)
+    assert kept[0] == pytest.approx(0.0)
+
+
 def test_obstacle_hits_says_what_came_before_each_hit():
-    """Every hit is one of: the obstacle kept its course, turned back, turned less."""
+    """The tool prints the breakdown, one kind per hit."""
     import re
 
     done = _tool("orca", "--robots", "20", "--episodes", "10", "--scenario", "scalability")

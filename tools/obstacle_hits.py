@@ -32,7 +32,7 @@ import torch
 from analysis_setup import policy_parser, scenario_and_controller
 
 from sim_node.env import BatchedNavEnv
-from sim_node.evaluate import _zigzag
+from sim_node.evaluate import zigzag
 from sim_node.observation import nearest_obstacle_gap
 
 BATCH = 100
@@ -77,7 +77,7 @@ def main() -> int:
             d_ro = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1)
             gap = d_ro - cfg.robot_radius - orad[:, None]
             history = (history + [(ovel_after, env.last_turn.copy(), gap)])[-LOOK_BACK - 1:]
-            hit = was_active[:, :, None] & (d_ro < cfg.robot_radius + orad[:, None])
+            hit = was_active[:, :, None] & (gap < 0)
             for b, i, o in zip(*np.nonzero(hit), strict=True):
                 before.append(_before_the_hit(history, b, i, o))
                 goal = env.targets[b, env.selected[b, i]]
@@ -122,7 +122,7 @@ def _before_the_hit(history: list[tuple], b: int, i: int, o: int) -> tuple:
     norms = np.linalg.norm(a) * np.linalg.norm(c)
     angle = np.degrees(np.arccos(np.clip(a @ c / norms, -1.0, 1.0))) if norms > 1e-12 else 0.0
     turns = np.array([t[b, i] for _, t, _ in history])[-LOOK_BACK:]
-    zigzags = int(_zigzag(turns[:-1], turns[1:]).sum())
+    zigzags = int(zigzag(turns[:-1], turns[1:]).sum())
     return float(change[k]), float(angle), float(history[k][2][b, i, o]), zigzags
 
 
