@@ -6,8 +6,9 @@ its parameters as ROS parameters.  Single-process mode: all nodes share one exec
 process (for many robots on a small machine).  Either way the simulator's episodes are the
 seeded episodes of `hrmr eval`, and the launcher reads every `EpisodeResult` over DDS.
 
-A robot process that dies does not stop the run (the simulator holds that robot still after
-its step deadline); the launcher reports it and exits non-zero after the run.  Ctrl-C,
+A robot process that dies once the run has begun does not stop it (the simulator holds that
+robot still after its step deadline); the launcher reports it and exits non-zero after the
+run.  One that fails before the first step stops the launch (it cannot run).  Ctrl-C,
 SIGTERM and SIGHUP all stop the run the same way: SIGINT to every child, which shuts down
 cleanly (the recorder closes its file).  Children run in their own process group (a
 terminal's Ctrl-C reaches only the launcher, which stops them in order), and every child's
@@ -104,7 +105,7 @@ class LaunchConfig:
             return Path(self.log_dir)
         if self.record is not None:
             return Path(self.record).with_name(Path(self.record).stem + "_logs")
-        return Path("runs") / "logs" / time.strftime("%Y%m%d-%H%M%S")
+        return fresh_log_dir(Path("runs") / "logs")
 
     def all_group_ids(self) -> list[int]:
         """-1 (no /env_<k> prefix) for one group, else 0..groups-1 (what the trainer reads)."""
@@ -474,7 +475,14 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
                   ["hrmr_nodes.node_main", "simulator", "--start-file", str(go)]
                   + _ros_args(cfg.simulator_parameters(group),
                               None if group < 0 else f"/env_{group}", cfg.params_file))
-        _wait_for_robots(Path(handshake.name), robot_names, children, listener)
+        failed = _wait_for_robots(Path(handshake.name), robot_names, children, listener)
+        if failed is not None:
+            code = children[failed].poll()
+            result.failures.append(f"{failed} exited with status {code} before the run began")
+            tail = "".join(f"\n  | {line}" for line in log_tail(log_dir / f"{failed}.log"))
+            listener.bar.write(f"launcher: {failed} failed before the run began (exit {code}); "
+                               f"stopping. Last lines of {log_dir / (failed + '.log')}:{tail}")
+            return result
         go.touch()
         while True:
             listener.spin(0.05)
@@ -530,19 +538,41 @@ def _role(name: str) -> str:
     return name.split("@")[0]
 
 
+def fresh_log_dir(parent: Path) -> Path:
+    """A new folder named after the time, created here so that two launches started in the
+    same second (parallel tests, two terminals) never share one: they once did, and one
+    launch's keyring replaced the other's, so a robot found no identity and the run hung."""
+    parent.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    for attempt in range(1000):
+        folder = parent / (stamp if attempt == 0 else f"{stamp}-{attempt}")
+        try:
+            folder.mkdir()
+        except FileExistsError:
+            continue
+        return folder
+    raise RuntimeError(f"no free log folder name under {parent} for {stamp}")
+
+
 def _wait_for_robots(folder: Path, names: list[str], children: dict[str, subprocess.Popen],
-                     listener: _ResultListener, timeout_s: float = 120.0) -> None:
+                     listener: _ResultListener, timeout_s: float = 120.0) -> str | None:
     """Until every robot process reports its writers matched (its ready file), one exits, or
-    `timeout_s` passes (then the run goes on, as the simulator's own start-up timeout does)."""
+    `timeout_s` passes (then the run goes on, as the simulator's own start-up timeout does).
+    Returns the name of a node that failed before the run began: a node that cannot start
+    (a bad parameter, a keyring without its identity) fails every run it is in, so the run
+    stops rather than step every robot through its deadline without it."""
     deadline = time.monotonic() + timeout_s
     while not all((folder / name).exists() for name in names):
-        if any(child.poll() is not None for child in children.values()):
-            return  # the main loop reports it
+        for name, child in children.items():
+            code = child.poll()
+            if code is not None:
+                return name if code != 0 else None  # a clean exit: the main loop sees it
         if time.monotonic() > deadline:
             listener.bar.write(f"launcher: robots not connected after {timeout_s:.0f} s; "
                                "starting anyway")
-            return
+            return None
         listener.spin(0.05)
+    return None
 
 
 _TERMINATION_SIGNALS = (signal.SIGTERM, signal.SIGHUP)

@@ -471,6 +471,39 @@ def test_termination_signal_stops_every_node_and_closes_the_bag(tmp_path, ros_do
         assert (logs / f"{name}.log").is_file(), name
 
 
+def test_launches_started_in_the_same_second_get_their_own_log_folders(tmp_path):
+    """Two parallel launches once shared runs/logs/TIME: the second's keyring replaced the
+    first's, one of its robots found no identity, and the run hung on its step deadlines."""
+    from hrmr_nodes.launcher import fresh_log_dir
+
+    folders = [fresh_log_dir(tmp_path / "logs") for _ in range(5)]
+    assert len(set(folders)) == 5 and all(f.is_dir() for f in folders)
+
+
+@pytest.mark.slow
+def test_robot_that_cannot_start_stops_the_launch(tmp_path, ros_domain):
+    """A robot whose key cannot be read fails at start-up, before the first step: the launch
+    stops at once with an error naming it, rather than stepping the others through its
+    deadline for the whole run (120 steps of 30 s here)."""
+    from hrmr_msgs_py.auth import create_keyring
+    from hrmr_nodes.launcher import keyring_identities
+
+    keyring = create_keyring(tmp_path / "keyring", keyring_identities(3))
+    (keyring / "robot_2.key").chmod(0o644)  # readable by others: the robot refuses it
+    start = time.monotonic()
+    out = subprocess.run(
+        HRMR + ["launch", "--policy", str(write_policy(tmp_path / "p.pt")), "--robots", "3",
+                "--obstacles", "1", "--scenario-file", str(_scenario_file(tmp_path / "s.yaml",
+                                                                           120)),
+                "--episodes", "1", "--keyring", str(keyring), "--step-deadline", "30",
+                "--domain-id", str(ros_domain), "--no-progress"],
+        capture_output=True, text=True, timeout=120)
+    text = out.stdout + out.stderr
+    assert out.returncode != 0, text
+    assert "robot_2 failed before the run began" in text and "readable by others" in text, text
+    assert time.monotonic() - start < 60, text
+
+
 @pytest.mark.slow
 def test_killed_robot_process_does_not_stop_the_run(tmp_path, ros_domain):
     policy = write_policy(tmp_path / "p.pt", hops=1)
