@@ -1,6 +1,6 @@
 """Where one MEPPO update epoch's time goes on this machine (issue 11's efficiency goal).
 
-    .venv/bin/python tools/update_profile.py [--robots 12 --obstacles 10] [--profile]
+    .venv/bin/python tools/update_profile.py [--robots 12 --obstacles 10] [--profile [--shapes]]
 
 Prints, with one torch thread and the trainer's allocator settings:
 - fp32 `torch.mm` GFLOP/s at the update's shapes ((M x k)(k x n) for the hidden width, the
@@ -45,6 +45,8 @@ def main() -> int:
     parser.add_argument("--rows", type=int, nargs="+", default=[480, 4096, 16384],
                         help="M of the matmul shapes")
     parser.add_argument("--profile", action="store_true", help="also torch.profiler's table")
+    parser.add_argument("--shapes", action="store_true",
+                        help="with --profile: one row per operator and input shapes")
     args = parser.parse_args()
     torch.set_num_threads(1)
     reuse_freed_blocks()
@@ -93,10 +95,11 @@ def main() -> int:
     if args.profile:
         from torch.profiler import ProfilerActivity, profile
 
-        with profile(activities=[ProfilerActivity.CPU]) as prof:
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=args.shapes) as prof:
             epoch()
-        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15,
-                                        max_name_column_width=32))
+        print(prof.key_averages(group_by_input_shape=args.shapes).table(
+            sort_by="self_cpu_time_total", row_limit=30 if args.shapes else 15,
+            max_name_column_width=32, max_shapes_column_width=60))
     return 0
 
 
