@@ -70,6 +70,26 @@ def test_obstacle_hits_says_what_came_before_each_hit():
     assert "zig-zag steps among its last 8 heading changes" in done.stdout
 
 
+def test_obstacle_hits_behind_the_safety_filter_counts_the_hits_it_leaves():
+    """The same seeded episodes with every command through the filter: ORCA at 20 robots
+    hits 3 obstacles in 10 episodes alone, fewer behind the filter, and the tool says which
+    it ran."""
+    import re
+
+    def hits(*extra: str) -> tuple[int, str]:
+        done = _tool("orca", "--robots", "20", "--episodes", "10", "--scenario", "scalability",
+                     *extra)
+        assert done.returncode == 0, done.stderr
+        return int(re.search(r"(\d+) robot-obstacle hits", done.stdout).group(1)), done.stdout
+
+    alone, _ = hits()
+    filtered, out = hits("--safety-filter", "8")
+    assert "orca behind the safety filter (8 steps, robots none)" in out, out
+    assert filtered < alone, (filtered, alone)
+    done = _tool(POLICY, "--robots", "3", "--episodes", "1", "--attention", "--safety-filter", "8")
+    assert done.returncode == 2 and "leave out --safety-filter" in done.stderr, done.stderr
+
+
 def test_obstacle_hits_attention_needs_a_checkpoint():
     done = _tool("orca", "--robots", "3", "--episodes", "1", "--attention")
     assert done.returncode == 2 and "need a checkpoint" in done.stderr

@@ -17,9 +17,12 @@ from sim_node.config import ConfigError, ScenarioConfig  # noqa: E402
 from sim_node.orca_baseline import OrcaController  # noqa: E402
 
 
-def policy_parser(doc: str, episodes: int | None) -> argparse.ArgumentParser:
+def policy_parser(doc: str, episodes: int | None,
+                  safety_filter: bool = False) -> argparse.ArgumentParser:
     """POLICY --robots N [--episodes] [--seed 777], described by the tool's docstring;
-    episodes=None: no --episodes (a tool that runs env steps, which argparse then refuses)."""
+    episodes=None: no --episodes (a tool that runs env steps, which argparse then refuses);
+    safety_filter: also --safety-filter and --filter-robots, for a tool that reads only what
+    the controller does (not its network)."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("policy", help="checkpoint, or `orca` for the ORCA baseline")
     parser.add_argument("--robots", type=int, required=True)
@@ -31,6 +34,14 @@ def policy_parser(doc: str, episodes: int | None) -> argparse.ArgumentParser:
     parser.add_argument("--obstacles", type=int, default=None,
                         help="moving obstacles (default: as many as robots on square_crossing, "
                         "else the scenario's)")
+    if not safety_filter:
+        return parser
+    parser.add_argument("--safety-filter", type=int, default=0, metavar="STEPS",
+                        help="the policy behind the safety filter looking this many steps "
+                        "ahead, as `hrmr eval --safety-filter` (0: the policy alone)")
+    parser.add_argument("--filter-robots", default="none",
+                        help="robots the safety filter avoids too, as `hrmr eval "
+                        "--filter-robots` (%(default)s)")
     return parser
 
 
@@ -45,6 +56,14 @@ def scenario_and_controller(args: argparse.Namespace):
     obstacles = args.obstacles if args.obstacles is not None else (
         args.robots if args.scenario == "square_crossing" else base.num_obstacles)
     cfg = base.replace(num_robots=args.robots, num_obstacles=obstacles)
-    if args.policy == "orca":
-        return cfg, OrcaController(cfg.robot_orca)
-    return cfg, load_controller(args.policy)
+    controller = (OrcaController(cfg.robot_orca) if args.policy == "orca"
+                  else load_controller(args.policy))
+    if getattr(args, "safety_filter", 0):
+        from policies.safety_filter import SafetyFilteredController
+
+        try:
+            controller = SafetyFilteredController(controller, args.safety_filter,
+                                                  robots=args.filter_robots)
+        except ValueError as err:
+            raise SystemExit(f"--safety-filter: {err}") from err
+    return cfg, controller

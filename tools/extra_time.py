@@ -113,7 +113,7 @@ def lost_races(sel: np.ndarray, switched: np.ndarray, pos: np.ndarray, targets: 
 
 
 def main() -> int:
-    args = policy_parser(__doc__, episodes=200).parse_args()
+    args = policy_parser(__doc__, episodes=200, safety_filter=True).parse_args()
     cfg, controller = scenario_and_controller(args)
     split = split_extra_time(controller, cfg, args.episodes, args.seed)
     ok, v = split["ok"], cfg.v_pref

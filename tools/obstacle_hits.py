@@ -1,7 +1,7 @@
 """Where a policy's robots hit moving obstacles (issue 10's failure analysis).
 
     .venv/bin/python tools/obstacle_hits.py POLICY.pt --robots N [--episodes 500] [--seed 777]
-        [--scenario scalability] [--obstacles M]
+        [--scenario scalability] [--obstacles M] [--safety-filter 8 --filter-robots all]
 
 For every robot-obstacle collision of the seeded evaluation episodes (deterministic actions,
 M = N obstacles on square_crossing unless --scenario / --obstacles): how far the robot was
@@ -20,7 +20,8 @@ its course (no one-step change of its velocity above 0.05 m/s), turned by more t
 (an obstacle turns back like that when it reaches a goal and takes the next one, which no
 robot can see coming) or turned less (ORCA among the obstacles), with the robot's surface gap
 when it turned; and how many of the robot's last 8 heading changes swung back against the one
-before (`sim_node.evaluate`'s zig-zag test).
+before (`sim_node.evaluate`'s zig-zag test).  With --safety-filter the robots act behind the
+filter (`hrmr eval --safety-filter`): which of these hits the filter leaves.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ its course"""
 
 
 def main() -> int:
-    parser = policy_parser(__doc__, episodes=500)
+    parser = policy_parser(__doc__, episodes=500, safety_filter=True)
     parser.add_argument("--reaction", action="store_true",
                         help="also compare each action near an obstacle with the obstacle masked")
     parser.add_argument("--attention", action="store_true",
@@ -53,6 +54,9 @@ def main() -> int:
     args = parser.parse_args()
     if (args.reaction or args.attention) and args.policy == "orca":
         parser.error("--reaction and --attention ask the policy's model: they need a checkpoint")
+    if (args.reaction or args.attention) and args.safety_filter:
+        parser.error("--reaction and --attention ask the policy's model, not the filter's "
+                     "commands: leave out --safety-filter")
     cfg, controller = scenario_and_controller(args)
     if args.attention and not (controller.model.config.architecture == "hrmr"
                                and controller.model.config.hierarchical):
@@ -90,8 +94,10 @@ def main() -> int:
                              rel @ heading / np.linalg.norm(rel),
                              -(ovel[b, o] @ towards), robot_vel @ towards))
     h = np.array(hits).reshape(-1, 4)
-    print(f"{args.policy}, {cfg.scenario} N = {args.robots}, M = {cfg.num_obstacles}: {len(h)} "
-          f"robot-obstacle hits in {args.episodes} episodes (seed {args.seed})")
+    behind = (f" behind the safety filter ({args.safety_filter} steps, robots "
+              f"{args.filter_robots})" if args.safety_filter else "")
+    print(f"{args.policy}{behind}, {cfg.scenario} N = {args.robots}, M = {cfg.num_obstacles}: "
+          f"{len(h)} robot-obstacle hits in {args.episodes} episodes (seed {args.seed})")
     d, front = h[:, 0], h[:, 1]
     print(f"  distance to the selected target: < 0.3 m {int((d < 0.3).sum())}, 0.3-0.6 m "
           f"{int(((d >= 0.3) & (d < 0.6)).sum())}, >= 0.6 m {int((d >= 0.6).sum())}")
