@@ -234,6 +234,21 @@ class MEPPOConfig:
     the deterministic policy's; the sampled envs visit states its noise leads to (DAgger
     labels the learner's own state distribution). 0 = every env is sampled."""
 
+    gap_weight: float = 0.0
+    """weight of the predicted-gap term (`policies.gap_loss`): per valid robot-step, how far
+    the deterministic command's predicted surface gap to each obstacle it sees (and to the
+    `gap_robots`) falls below `gap_margin` within `gap_horizon` steps, both held straight on.
+    Why: behind the safety filter scal-v9 loses no encounter with an obstacle that kept its
+    course (12 of its 25 hits alone at 20 robots); this is the gradient of that check's gap,
+    not a label from its grid.  0 = off (the paper has no such term)."""
+    gap_horizon: int = 12
+    """steps ahead the predicted-gap term looks (the teacher's 12 in scal-v9's recipe)"""
+    gap_margin: float = 0.05
+    """surface gap [m] below which the predicted-gap term charges a command"""
+    gap_robots: str = "parked"
+    """which other robots the predicted-gap term avoids besides the obstacles: none, parked
+    (standing still), or all (each straight on at its observed velocity)"""
+
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
             raise ValueError(f"algo must be 'meppo' or 'ppo2', not {self.algo!r}")
@@ -275,6 +290,16 @@ class MEPPOConfig:
         if self.teacher_envs and self.teacher_weight == 0.0:
             raise ValueError("teacher_envs needs teacher_weight > 0 (their only use is the "
                              "teacher's labels)")
+        if not (self.gap_weight >= 0.0 and math.isfinite(self.gap_weight)):
+            raise ValueError(f"gap_weight must be a number >= 0, got {self.gap_weight}")
+        if not 1 <= self.gap_horizon <= MAX_HORIZON:
+            raise ValueError(f"gap_horizon must be 1 to {MAX_HORIZON} steps, got "
+                             f"{self.gap_horizon}")
+        if not (self.gap_margin >= 0.0 and math.isfinite(self.gap_margin)):
+            raise ValueError(f"gap_margin must be a number >= 0 [m], got {self.gap_margin}")
+        if self.gap_robots not in ROBOT_CHOICES:
+            raise ValueError(f"gap_robots must be one of {ROBOT_CHOICES}, got "
+                             f"{self.gap_robots!r}")
 
 
 @dataclass

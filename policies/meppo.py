@@ -16,6 +16,7 @@ import torch
 
 from policies.config import MEPPOConfig
 from policies.distributed import Workers
+from policies.gap_loss import GapKinematics, gap_loss
 from policies.model import HRMRNavi, TorchObs, batched_forward
 from sim_node.observation import nearest_obstacle_gap
 
@@ -217,6 +218,7 @@ def update(
     generator: torch.Generator,
     chunk: int = 0,
     workers: Workers = SINGLE,
+    kinematics: GapKinematics | None = None,
 ) -> dict[str, float]:
     """GAE on the (augmented) rewards, then `cfg.epochs` x `cfg.minibatches` Adam steps.
 
@@ -251,6 +253,9 @@ def update(
         b_teacher, b_taught = flat(rollout.teacher_raw), flat(rollout.teacher_mask)
         t_valid = rollout.valid if rollout.teacher_valid is None else rollout.teacher_valid
         b_teacher_valid = flat(t_valid)
+    gap = cfg.gap_weight > 0.0
+    if gap and kinematics is None:
+        raise ValueError("gap_weight > 0 needs the scenario's kinematics (dt, max_turn)")
     total = t_len * b
     mb_size = max(1, total // cfg.minibatches)
     step = chunk if chunk > 0 else mb_size
@@ -275,8 +280,9 @@ def update(
                 weight = float(c_weight.sum()) / mb_count
                 if weight == 0.0:
                     continue
-                out = batched_forward(model, b_obs.map(lambda x, i=cidx: x[i]),
-                                      action=(b_raw[cidx], b_target[cidx]), packed=True)
+                c_obs = b_obs.map(lambda x, i=cidx: x[i])
+                out = batched_forward(model, c_obs, action=(b_raw[cidx], b_target[cidx]),
+                                      packed=True)
                 parts = ppo_loss(
                     out.log_prob,
                     b_logp[cidx],
@@ -293,6 +299,10 @@ def update(
                     parts["teacher"] = teacher_loss(out.mean, b_teacher[cidx], b_taught[cidx],
                                                     b_teacher_valid[cidx], cfg.teacher_space)
                     parts["loss"] = parts["loss"] + cfg.teacher_weight * parts["teacher"]
+                if gap:
+                    parts["gap"] = gap_loss(out.mean, c_obs, b_valid[cidx], kinematics,
+                                            cfg.gap_horizon, cfg.gap_margin, cfg.gap_robots)
+                    parts["loss"] = parts["loss"] + cfg.gap_weight * parts["gap"]
                 (parts["loss"] * weight).backward()
                 for k, v in parts.items():
                     mb_parts[k] = mb_parts.get(k, 0.0) + weight * float(v.detach())
@@ -316,4 +326,4 @@ def update(
     return stats
 
 
-_PARTS = ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl", "teacher")
+_PARTS = ("loss", "policy", "value", "entropy", "clip_frac", "approx_kl", "teacher", "gap")

@@ -24,6 +24,7 @@ from policies.allocator import reuse_freed_blocks
 from policies.checkpoint import CheckpointError, load_checkpoint, load_model_state, save_checkpoint
 from policies.config import MEPPOConfig, ModelConfig, RunConfig, from_dict, model_config_of, to_dict
 from policies.distributed import Workers
+from policies.gap_loss import GapKinematics
 from policies.meppo import (
     SINGLE,
     Rollout,
@@ -57,6 +58,7 @@ CSV_FIELDS = (
     "alpha",
     "teacher",
     "taught",
+    "gap",
 )
 
 
@@ -375,8 +377,11 @@ class Trainer:
         alpha = math.exp(self.log_alpha)
         for group in self.optimizer.param_groups:  # not the step size a loaded Adam state holds
             group["lr"] = self.learning_rate_at(self.global_step)
+        kinematics = GapKinematics(self.scenario.dt, self.scenario.max_turn,
+                                   self.model.config.speed_headroom)
         parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator,
-                       chunk=self.run_config.update_chunk, workers=self.workers)
+                       chunk=self.run_config.update_chunk, workers=self.workers,
+                       kinematics=kinematics)
         if cfg.auto_alpha:
             self.log_alpha = update_log_alpha(
                 self.log_alpha, parts["rollout_entropy"], cfg.target_entropy, cfg.alpha_lr

@@ -149,6 +149,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="with --teacher-weight: K of each worker's envs run the deterministic "
                    "policy, the one that is executed, and give only the teacher's labels of "
                    "the states it visits, not PPO samples (default 0)")
+    g.add_argument("--gap-weight", type=float, default=0.0, metavar="W",
+                   help="predicted-gap term: where the deterministic command, held straight "
+                   "on, would come within --gap-margin of an obstacle the robot sees (held "
+                   "at its velocity) within --gap-horizon steps, push the policy's mean "
+                   "along the gradient of that gap, with this weight (policies.gap_loss; "
+                   "default 0: off)")
+    g.add_argument("--gap-horizon", type=int, default=12, metavar="STEPS",
+                   help="steps the predicted-gap term looks ahead (1-32) (default: %(default)s)")
+    g.add_argument("--gap-margin", type=float, default=0.05, metavar="M",
+                   help="surface gap [m] below which the predicted-gap term charges a command "
+                   "(default: %(default)s)")
+    g.add_argument("--gap-robots", choices=ROBOT_CHOICES, default="parked",
+                   help="other robots the predicted-gap term avoids besides the obstacles "
+                   "(default: %(default)s)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -330,6 +344,10 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_margin=args.teacher_margin,
                     teacher_prediction=args.teacher_prediction,
                     teacher_space=args.teacher_space,
+                    gap_weight=args.gap_weight,
+                    gap_horizon=args.gap_horizon,
+                    gap_margin=args.gap_margin,
+                    gap_robots=args.gap_robots,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,

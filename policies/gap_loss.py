@@ -1,0 +1,107 @@
+"""The predicted-gap term: a differentiable penalty on a deterministic command that would
+bring the robot within a margin of what it sees, if both kept their velocities.
+
+Why (issue 11): behind the safety filter scal-v9 hits 8 obstacles in 500 episodes at 20
+robots, against 25 alone (`tools/obstacle_hits.py --safety-filter 8 --filter-robots all`,
+seed 777), and none of the 8 is an obstacle that kept its course, against 12 of the 25. So the
+network loses encounters that a constant-velocity check of its own command, on its own
+observation, wins.  The safety teacher (`MEPPOConfig.teacher_weight`) hands the network the
+filter's choice from a grid of 45 commands: a label that jumps between grid cells, which the
+network fits on the states it was trained on and not on new ones (`tools/teacher_error.py`).
+This term instead takes the gradient of the predicted gap itself: it moves the Gaussian's mean
+away from a predicted contact along the direction that opens the gap, by as little as it
+takes, with no grid and no label.
+
+All from the local observation (`sim_node.observation`), in the robot's own frame: the robot
+at the origin, heading along x, its command (speed, heading change) held as a straight line
+(the safety filter's model of it, `policies.safety_filter`); each obstacle, and with
+`robots` the parked or all other robots, straight on at its observed velocity.  The smallest
+surface gap over 1..horizon steps has a closed form (the closest approach of two straight
+lines), so the term costs a few elementwise passes over the observed rows.  ROS-free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from policies.model import TorchObs
+
+_EGO_RADIUS, _EGO_V_PREF = 2, 3
+_ROW_ARRIVED = 6
+"""robot rows: [dx, dy, vx, vy, radius, distance, arrived, ...]"""
+
+
+@dataclass(frozen=True)
+class GapKinematics:
+    """What the term needs of the scenario and the model: the step, the heading-change limit
+    and the model's speed headroom (`policies.model.to_env_action`)."""
+
+    dt: float
+    max_turn: float
+    speed_headroom: float = 1.0
+
+
+def command_velocity(mean: torch.Tensor, v_pref: torch.Tensor,
+                     kin: GapKinematics) -> torch.Tensor:
+    """(..., 2) the velocity in the robot's frame of the deterministic command `mean` (the
+    Gaussian's pre-squash mean), as `to_env_action` executes it.  With a speed headroom the
+    command is clipped at v_pref; its gradient is taken through the unclipped speed (straight
+    through), or a robot driving at v_pref could not be taught to slow down."""
+    a = torch.tanh(mean)
+    share = (a[..., 0] + 1.0) * 0.5 * kin.speed_headroom
+    clipped = share.clamp(max=1.0)
+    speed = (share + (clipped - share).detach()) * v_pref
+    turn = a[..., 1] * kin.max_turn
+    return torch.stack([speed * torch.cos(turn), speed * torch.sin(turn)], dim=-1)
+
+
+def _rows(obs: TorchObs, robots: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                                torch.Tensor]:
+    """Positions (..., R, 2), velocities (..., R, 2), radii (..., R) and mask (..., R) of the
+    rows the term avoids: every observed obstacle, then the chosen robots (a parked robot
+    stands still whatever its row says)."""
+    pos, vel = [obs.obstacles[..., 0:2]], [obs.obstacles[..., 2:4]]
+    rad, mask = [obs.obstacles[..., 4]], [obs.obstacles_mask]
+    if robots != "none" and obs.robots.shape[-2]:
+        parked = obs.robots[..., _ROW_ARRIVED] > 0.5
+        chosen = obs.robots_mask & (parked if robots == "parked" else torch.ones_like(parked))
+        pos.append(obs.robots[..., 0:2])
+        vel.append(obs.robots[..., 2:4] * (~parked).unsqueeze(-1).to(obs.robots.dtype))
+        rad.append(obs.robots[..., 4])
+        mask.append(chosen)
+    return (torch.cat(pos, -2), torch.cat(vel, -2), torch.cat(rad, -1), torch.cat(mask, -1))
+
+
+def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizon: int,
+                   robots: str = "parked") -> tuple[torch.Tensor, torch.Tensor]:
+    """(..., R) the smallest surface gap to each avoided row over steps 1..horizon if the
+    robot holds its command and the row its velocity, and the (..., R) mask of real rows.
+
+    The closest approach of p + w t (p the row's position, w its velocity less the robot's) is
+    at t* = -p.w / |w|^2, clipped to [dt, horizon dt].  t* is held fixed in the gradient: at an
+    inner minimum the gap's derivative in t is 0, so the gradient is the same."""
+    pos, vel, rad, mask = _rows(obs, robots)
+    own = command_velocity(mean, obs.ego[..., _EGO_V_PREF], kin).unsqueeze(-2)
+    rel = vel - own
+    with torch.no_grad():
+        speed_sq = (rel * rel).sum(-1).clamp(min=1e-12)
+        t_star = (-(pos * rel).sum(-1) / speed_sq).clamp(kin.dt, horizon * kin.dt)
+    closest = pos + rel * t_star.unsqueeze(-1)
+    distance = torch.sqrt((closest * closest).sum(-1) + 1e-12)
+    gap = distance - obs.ego[..., _EGO_RADIUS].unsqueeze(-1) - rad
+    return gap, mask
+
+
+def gap_loss(mean: torch.Tensor, obs: TorchObs, valid: torch.Tensor, kin: GapKinematics,
+             horizon: int, margin: float, robots: str = "parked") -> torch.Tensor:
+    """Sum over the valid robot-steps of how far each predicted gap falls below `margin`
+    (summed over the rows), over the valid robot-steps: like the teacher's term, its size is
+    the share of dangerous robot-steps times the shortfall, so it never outweighs the
+    surrogate on the many safe steps.  A hinge, not a square: a predicted contact 1 cm deep
+    is pushed as hard as one 10 cm deep, the direction being what the term is for."""
+    gap, mask = predicted_gaps(mean, obs, kin, horizon, robots)
+    short = torch.relu(margin - gap) * mask.to(gap.dtype)
+    w = valid.to(gap.dtype)
+    return (short.sum(-1) * w).sum() / w.sum().clamp(min=1.0)

@@ -1,0 +1,155 @@
+"""The predicted-gap term (`policies.gap_loss`): its gap is the straight lines' closest
+approach, its command the one the robot executes, and its gradient opens the gap."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from policies.config import MEPPOConfig
+from policies.gap_loss import GapKinematics, command_velocity, gap_loss, predicted_gaps
+from policies.model import TorchObs, to_env_action
+from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM
+
+KIN = GapKinematics(dt=0.25, max_turn=math.pi / 4, speed_headroom=1.2)
+RADIUS, V_PREF = 0.05, 0.2
+
+
+def _obs(obstacles: list[list[float]], robots: list[list[float]] | None = None) -> TorchObs:
+    """One robot (B = N = 1) seeing these obstacle rows [dx, dy, vx, vy, radius] and robot
+    rows [dx, dy, vx, vy, radius, arrived], in its own frame."""
+    ego = torch.zeros(1, 1, EGO_DIM)
+    ego[..., 2], ego[..., 3] = RADIUS, V_PREF
+    obst = torch.zeros(1, 1, len(obstacles), OBST_DIM)
+    for j, row in enumerate(obstacles):
+        obst[0, 0, j, :5] = torch.tensor(row)
+        obst[0, 0, j, 5] = math.hypot(row[0], row[1])
+    robots = robots or []
+    rob = torch.zeros(1, 1, len(robots), ROBOT_DIM)
+    for j, row in enumerate(robots):
+        rob[0, 0, j, :5] = torch.tensor(row[:5])
+        rob[0, 0, j, 6] = row[5]
+    return TorchObs(ego=ego, robots=rob, robots_mask=torch.ones(1, 1, len(robots), dtype=bool),
+                    obstacles=obst, obstacles_mask=torch.ones(1, 1, len(obstacles), dtype=bool),
+                    targets=torch.zeros(1, 1, 1, TARGET_DIM),
+                    targets_mask=torch.ones(1, 1, 1, dtype=bool),
+                    comm_mask=torch.zeros(1, 1, 1, dtype=bool),
+                    active=torch.ones(1, 1, dtype=bool))
+
+
+def test_command_velocity_is_the_executed_command():
+    mean = torch.tensor([[0.3, -0.7], [2.5, 0.4], [-1.0, 1.5]])
+    speed, turn = to_env_action(mean, torch.full((3,), V_PREF), KIN.max_turn, KIN.speed_headroom)
+    vel = command_velocity(mean, torch.full((3,), V_PREF), KIN)
+    torch.testing.assert_close(vel, torch.stack([speed * torch.cos(turn),
+                                                 speed * torch.sin(turn)], -1))
+
+
+def test_the_gap_is_the_closest_approach_of_the_two_straight_lines():
+    """Against the gap sampled densely along both lines, over steps 1..horizon."""
+    obs = _obs([[0.6, 0.1, -0.15, 0.0, 0.1], [0.3, -0.4, 0.0, 0.2, 0.08],
+                [-0.5, 0.0, -0.1, 0.0, 0.1]])  # head-on; crossing; moving away behind
+    mean = torch.tensor([[[0.8, 0.2]]])
+    gap, mask = predicted_gaps(mean, obs, KIN, horizon=12)
+    own = command_velocity(mean, obs.ego[..., 3], KIN)[0, 0]
+    t = torch.linspace(KIN.dt, 12 * KIN.dt, 20001)
+    for j in range(3):
+        p, v, r = obs.obstacles[0, 0, j, :2], obs.obstacles[0, 0, j, 2:4], obs.obstacles[0, 0, j, 4]
+        sampled = (p + (v - own) * t[:, None]).norm(dim=-1).min() - RADIUS - r
+        assert float(gap[0, 0, j]) == pytest.approx(float(sampled), abs=1e-4)
+    assert bool(mask.all())
+    # the one behind, moving away, is nearest at the first step, as far as it ever gets
+    assert float(gap[0, 0, 2]) > 0.25
+
+
+def test_its_gradient_opens_a_predicted_contact_and_spares_a_safe_command():
+    """Head-on with an obstacle 0.5 m ahead: charged, and a step against the gradient
+    (turning away, slowing) opens the gap; the same obstacle behind the robot is free."""
+    mean = torch.tensor([[[1.0, 0.0]]], requires_grad=True)
+    ahead = _obs([[0.5, 0.02, -0.1, 0.0, 0.05]])
+    loss = gap_loss(mean, ahead, ahead.active, KIN, horizon=12, margin=0.05)
+    assert float(loss.detach()) > 0.1
+    loss.backward()
+    stepped = (mean - 2.0 * mean.grad).detach()
+    before = float(predicted_gaps(mean.detach(), ahead, KIN, 12)[0][0, 0, 0])
+    after = float(predicted_gaps(stepped, ahead, KIN, 12)[0][0, 0, 0])
+    assert after > before
+    assert float(gap_loss(stepped, ahead, ahead.active, KIN, 12, 0.05)) < float(loss.detach())
+    mean = mean.detach()
+    behind = _obs([[-0.5, 0.02, -0.1, 0.0, 0.05]])
+    assert float(gap_loss(mean, behind, behind.active, KIN, 12, 0.05)) == 0.0
+    idle = _obs([[0.5, 0.02, -0.1, 0.0, 0.05]])
+    idle.active[:] = False  # only valid robot-steps are charged
+    assert float(gap_loss(mean, idle, idle.active, KIN, 12, 0.05)) == 0.0
+
+
+def test_robots_it_avoids_are_the_ones_asked_for():
+    """A parked robot 0.3 m ahead (its row's velocity ignored: it stands) and a moving one
+    coming head-on: none avoids neither, parked the first, all both."""
+    mean = torch.tensor([[[1.0, 0.0]]])
+    obs = _obs([], robots=[[0.3, 0.0, 0.5, 0.0, 0.05, 1.0], [0.6, 0.05, -0.2, 0.0, 0.05, 0.0]])
+    gaps = {}
+    for robots in ("none", "parked", "all"):
+        gap, mask = predicted_gaps(mean, obs, KIN, 12, robots)
+        gaps[robots] = (gap[0, 0][mask[0, 0]] < 0.05).tolist()
+    assert gaps == {"none": [], "parked": [True], "all": [True, True]}
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("gap_weight", -1.0, "gap_weight must be a number >= 0"),
+    ("gap_weight", math.nan, "gap_weight must be a number >= 0"),
+    ("gap_horizon", 0, "gap_horizon must be 1 to 32 steps"),
+    ("gap_margin", math.inf, "gap_margin must be a number >= 0"),
+    ("gap_robots", "some", "gap_robots must be one of"),
+])
+def test_its_settings_are_checked(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        MEPPOConfig(**{field: value})
+
+
+def _rollout(gap_weight: float):
+    """A small model's rollout among moving obstacles (5 robots, 5 obstacles)."""
+    from policies.config import ModelConfig, RunConfig
+    from policies.trainer import Trainer, collect_rollout
+    from sim_node import ScenarioConfig
+
+    torch.manual_seed(0)
+    scenario = ScenarioConfig.builtin("square_crossing").replace(num_robots=5, num_obstacles=5)
+    cfg = MEPPOConfig(epochs=4, minibatches=1, gap_weight=gap_weight)
+    trainer = Trainer(scenario, ModelConfig(hidden=16), cfg,
+                      RunConfig(num_envs=4, steps_per_update=40, seed=3, threads=1))
+    env = trainer._env_for(trainer.counts_at(0))
+    rollout = collect_rollout(env, trainer.model, env.reset(seed=3), 40, scenario.max_turn,
+                              trainer.generator, cfg.gamma)[0]
+    kin = GapKinematics(scenario.dt, scenario.max_turn, trainer.model.config.speed_headroom)
+    return trainer, rollout, kin
+
+
+def test_the_update_with_the_term_opens_the_predicted_gaps():
+    """Six MEPPO updates on one rollout, with the term weighted 100 and without it: with it
+    the term over the rollout's own observations falls (by a fifth here; a network of 16
+    units moves its commands slowly), without it it does not; the update reports it."""
+    from policies.meppo import update
+    from policies.model import batched_forward
+
+    terms, stats = {}, {}
+    for weight in (0.0, 100.0):
+        trainer, rollout, kin = _rollout(weight)
+        for group in trainer.optimizer.param_groups:
+            group["lr"] = 1e-2
+        flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
+        valid = rollout.valid.reshape(-1, *rollout.valid.shape[2:])
+        for _ in range(6):
+            stats[weight] = update(trainer.model, trainer.optimizer, rollout,
+                                   trainer.meppo_config, 0.01, torch.Generator().manual_seed(0),
+                                   kinematics=kin)
+        with torch.no_grad():
+            mean = batched_forward(trainer.model, flat).mean
+        terms[weight] = float(gap_loss(mean, flat, valid, kin, 12, 0.05))
+    assert terms[100.0] < 0.9 * terms[0.0], terms
+    assert stats[100.0]["gap"] > 0.0 and stats[0.0]["gap"] == 0.0
+    with pytest.raises(ValueError, match="needs the scenario's kinematics"):
+        update(trainer.model, trainer.optimizer, rollout, trainer.meppo_config, 0.01,
+               torch.Generator().manual_seed(0))
