@@ -14,10 +14,16 @@ before every DDS endpoint a step needs is matched:
   (`count_subscribers`) does not mean that.
 - `simulator --start-file F`: the simulator imports everything, then waits for F before it
   creates its node (the launcher creates F once every robot is ready).
+
+A node started with a handshake option was started by the launcher, and it stops when the
+launcher is gone (its parent process changes): a launcher killed outright (SIGKILL, a test's
+timeout) cannot stop its nodes, which run in sessions of their own, and they once ran on for
+an hour.
 """
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import time
@@ -47,10 +53,14 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv)
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
+    orphaned = _launcher_watch(kind, handshake, stop)
     try:
         _import_node_class(kind)
         if "start_file" in handshake:
-            _wait_for_file(handshake["start_file"], stop)
+            _wait_for_file(handshake["start_file"], stop, orphaned=orphaned)
+            if stop:  # the launcher is gone, or SIGTERM, before the run began
+                rclpy.try_shutdown()
+                return 0
         node = _make_node(kind)
     except (ValueError, OSError) as err:  # ConfigError, CheckpointError are ValueErrors
         print(f"{kind}: error: {err}", file=sys.stderr)
@@ -65,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.05)
             if ready is not None:
                 ready = ready()
+            orphaned()
         if getattr(node, "finished", False):  # let the last EpisodeResult reach its readers
             node.pub_result.wait_for_all_acked(Duration(seconds=5))
             end = time.monotonic() + 0.5
@@ -101,13 +112,33 @@ def _handshake_options(argv: list[str]) -> tuple[list[str], dict]:
     return rest + argv[end:], options
 
 
-def _wait_for_file(path: str, stop: list, timeout_s: float = 300.0) -> None:
+def _wait_for_file(path: str, stop: list, timeout_s: float = 300.0,
+                   orphaned=lambda: None) -> None:
     """Until the launcher creates `path` (bounded: a launcher that died is not waited for)."""
-    import os
-
     end = time.monotonic() + timeout_s
     while not stop and not os.path.exists(path) and time.monotonic() < end:
         time.sleep(0.02)
+        orphaned()
+
+
+def _launcher_watch(kind: str, handshake: dict, stop: list):
+    """A check to call while waiting or spinning: once the process that started this one is
+    gone (this process is re-parented), it says so and asks the loop to stop.  Only for a
+    node the launcher started (a handshake option); checked at most once a second."""
+    if not handshake:
+        return lambda: None
+    parent, next_check = os.getppid(), [time.monotonic() + 1.0]
+
+    def check() -> None:
+        now = time.monotonic()
+        if now < next_check[0] or stop:
+            return
+        next_check[0] = now + 1.0
+        if os.getppid() != parent:
+            print(f"{kind}: the launcher (pid {parent}) is gone; stopping", flush=True)
+            stop.append(1)
+
+    return check
 
 
 def _readiness(node, handshake: dict):

@@ -491,17 +491,70 @@ def test_robot_that_cannot_start_stops_the_launch(tmp_path, ros_domain):
     keyring = create_keyring(tmp_path / "keyring", keyring_identities(3))
     (keyring / "robot_2.key").chmod(0o644)  # readable by others: the robot refuses it
     start = time.monotonic()
-    out = subprocess.run(
+    launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(write_policy(tmp_path / "p.pt")), "--robots", "3",
                 "--obstacles", "1", "--scenario-file", str(_scenario_file(tmp_path / "s.yaml",
                                                                            120)),
                 "--episodes", "1", "--keyring", str(keyring), "--step-deadline", "30",
                 "--domain-id", str(ros_domain), "--no-progress"],
-        capture_output=True, text=True, timeout=120)
-    text = out.stdout + out.stderr
-    assert out.returncode != 0, text
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        text, _ = launcher.communicate(timeout=120)
+    finally:
+        _end(launcher)
+    assert launcher.returncode != 0, text
     assert "robot_2 failed before the run began" in text and "readable by others" in text, text
     assert time.monotonic() - start < 60, text
+
+
+@pytest.mark.slow
+def test_nodes_stop_when_their_launcher_is_killed_outright(tmp_path, ros_domain):
+    """SIGKILL to the launcher alone (as a test's timeout gives it): its nodes run in sessions
+    of their own, so nothing signals them; they see their parent gone and stop by
+    themselves, each saying why."""
+    launcher = subprocess.Popen(
+        HRMR + ["launch", "--policy", str(write_policy(tmp_path / "p.pt")), "--robots", "2",
+                "--obstacles", "1", "--scenario-file", str(_scenario_file(tmp_path / "s.yaml",
+                                                                           4000)),
+                "--episodes", "1", "--domain-id", str(ros_domain), "--no-progress"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        cwd=tmp_path)  # its node logs: runs/logs/TIME/ there
+    nodes: list[int] = []
+    try:
+        end = time.monotonic() + 120
+        while len(nodes) < 3:  # two robots and the simulator, started
+            assert time.monotonic() < end and launcher.poll() is None, "nodes did not start"
+            nodes = [p for p in _descendants(launcher.pid)
+                     if "hrmr_nodes.node_main" in _cmdline(p)]
+            time.sleep(0.2)
+        simulator = next(_cmdline(p) for p in nodes if "simulator" in _cmdline(p))
+        start_file = Path(simulator[simulator.index("--start-file") + 1])
+        while not start_file.exists():  # every robot ready: the run begins
+            assert time.monotonic() < end and launcher.poll() is None, "the run did not begin"
+            time.sleep(0.2)
+        time.sleep(1.0)
+        launcher.kill()
+        launcher.wait(timeout=10)
+        end = time.monotonic() + 60
+        while any(Path(f"/proc/{pid}").exists() and _state(pid) != "Z" for pid in nodes):
+            assert time.monotonic() < end, [(p, _cmdline(p)) for p in nodes]
+            time.sleep(0.2)
+    finally:
+        for pid in nodes:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    logs = {p.name: p.read_text() for p in tmp_path.glob("runs/logs/*/*.log")}
+    for name in ("robot_0.log", "robot_1.log", "simulator.log"):
+        assert "the launcher (pid" in logs[name] and "is gone; stopping" in logs[name], logs
+
+
+def _state(pid: int) -> str:
+    """The process state letter from /proc (Z: a zombie, already ended)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return "Z"
+    return stat[stat.rindex(")") + 2:].split()[0]
 
 
 @pytest.mark.slow
