@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import json
+import os
 import secrets
 import signal
 import subprocess
@@ -35,6 +36,7 @@ import numpy as np
 from rclpy.executors import ExternalShutdownException
 
 from hrmr_nodes.domains import pick_domain_id, ros_environment
+from hrmr_nodes.launcher_watch import LAUNCHER_PID_ENV
 
 OUTCOME_NAMES = {0: "success", 1: "collision", 2: "timeout"}
 
@@ -414,7 +416,8 @@ def _launch_processes(cfg: LaunchConfig, comm_range: float, n: int) -> LaunchRes
 
     domain_id = cfg.domain_id if cfg.domain_id is not None else pick_domain_id()
     env = ros_environment(domain_id)
-    env = {**env, "PYTHONUNBUFFERED": "1"}  # log lines reach the file as they are written
+    env = {**env, "PYTHONUNBUFFERED": "1",  # log lines reach the file as they are written
+           LAUNCHER_PID_ENV: str(os.getpid())}  # the children stop once we are gone
     log_dir = cfg.resolved_log_dir()
     log_dir.mkdir(parents=True, exist_ok=True)
     result = LaunchResult(domain_id=domain_id, log_dir=log_dir)

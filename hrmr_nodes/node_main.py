@@ -15,10 +15,8 @@ before every DDS endpoint a step needs is matched:
 - `simulator --start-file F`: the simulator imports everything, then waits for F before it
   creates its node (the launcher creates F once every robot is ready).
 
-A node started with a handshake option was started by the launcher, and it stops when the
-launcher is gone (its parent process changes): a launcher killed outright (SIGKILL, a test's
-timeout) cannot stop its nodes, which run in sessions of their own, and they once ran on for
-an hour.
+A node the launcher started stops by itself once the launcher is gone
+(`hrmr_nodes.launcher_watch`).
 """
 
 from __future__ import annotations
@@ -28,6 +26,7 @@ import signal
 import sys
 import time
 
+from hrmr_nodes.launcher_watch import launcher_watch
 from hrmr_nodes.teardown import bounded_teardown, exit_process
 
 
@@ -53,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv)
     stop: list[int] = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(1))
-    orphaned = _launcher_watch(kind, handshake, stop)
+    orphaned = launcher_watch(kind, stop)
     try:
         _import_node_class(kind)
         if "start_file" in handshake:
@@ -119,26 +118,6 @@ def _wait_for_file(path: str, stop: list, timeout_s: float = 300.0,
     while not stop and not os.path.exists(path) and time.monotonic() < end:
         time.sleep(0.02)
         orphaned()
-
-
-def _launcher_watch(kind: str, handshake: dict, stop: list):
-    """A check to call while waiting or spinning: once the process that started this one is
-    gone (this process is re-parented), it says so and asks the loop to stop.  Only for a
-    node the launcher started (a handshake option); checked at most once a second."""
-    if not handshake:
-        return lambda: None
-    parent, next_check = os.getppid(), [time.monotonic() + 1.0]
-
-    def check() -> None:
-        now = time.monotonic()
-        if now < next_check[0] or stop:
-            return
-        next_check[0] = now + 1.0
-        if os.getppid() != parent:
-            print(f"{kind}: the launcher (pid {parent}) is gone; stopping", flush=True)
-            stop.append(1)
-
-    return check
 
 
 def _readiness(node, handshake: dict):

@@ -24,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from hrmr_msgs_py.convert import message_class
 from hrmr_msgs_py.qos import rosbag2_qos_yaml
 from hrmr_nodes.bag_writer import BagWriter
+from hrmr_nodes.launcher_watch import launcher_watch
 from hrmr_nodes.teardown import bounded_teardown
 
 IGNORED_TOPICS = frozenset({"/parameter_events"})
@@ -151,9 +152,11 @@ def spin_until_stopped(node: TopicTap, report) -> None:
     print `report()` and shut down."""
     stop = []
     signal.signal(signal.SIGTERM, lambda *_: stop.append(True))
+    orphaned = launcher_watch(node.get_name(), stop)
     try:
         while rclpy.ok() and not stop:
             rclpy.spin_once(node, timeout_sec=0.1)
+            orphaned()
     except (KeyboardInterrupt, rclpy.executors.ExternalShutdownException):
         pass
     finally:

@@ -45,6 +45,7 @@ from hrmr_msgs_py import topics
 from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.qos import EXPERIENCE_QOS, POLICY_QOS
+from hrmr_nodes.launcher_watch import launcher_watch
 from hrmr_nodes.robot_node import local_observation
 from hrmr_nodes.teardown import bounded_teardown
 from policies.meppo import Rollout
@@ -582,9 +583,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    orphaned = launcher_watch("trainer", stop)
     try:
         while rclpy.ok() and not stop:
             executor.spin_once(timeout_sec=0.05)
+            orphaned()
     except ExternalShutdownException:
         pass
     finally:

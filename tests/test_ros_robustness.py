@@ -509,23 +509,23 @@ def test_robot_that_cannot_start_stops_the_launch(tmp_path, ros_domain):
 
 @pytest.mark.slow
 def test_nodes_stop_when_their_launcher_is_killed_outright(tmp_path, ros_domain):
-    """SIGKILL to the launcher alone (as a test's timeout gives it): its nodes run in sessions
-    of their own, so nothing signals them; they see their parent gone and stop by
-    themselves, each saying why."""
+    """SIGKILL to the launcher alone (as a test's timeout gives it): its nodes and recorder
+    run in sessions of their own, so nothing signals them; they see their parent gone and
+    stop by themselves, each saying why."""
     launcher = subprocess.Popen(
         HRMR + ["launch", "--policy", str(write_policy(tmp_path / "p.pt")), "--robots", "2",
                 "--obstacles", "1", "--scenario-file", str(_scenario_file(tmp_path / "s.yaml",
                                                                            4000)),
-                "--episodes", "1", "--domain-id", str(ros_domain), "--no-progress"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
-        cwd=tmp_path)  # its node logs: runs/logs/TIME/ there
+                "--episodes", "1", "--domain-id", str(ros_domain), "--no-progress",
+                "--record", str(tmp_path / "run.mcap")],  # node logs in run_logs/
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     nodes: list[int] = []
     try:
         end = time.monotonic() + 120
-        while len(nodes) < 3:  # two robots and the simulator, started
+        while len(nodes) < 4:  # the recorder, two robots and the simulator, started
             assert time.monotonic() < end and launcher.poll() is None, "nodes did not start"
             nodes = [p for p in _descendants(launcher.pid)
-                     if "hrmr_nodes.node_main" in _cmdline(p)]
+                     if {"hrmr_nodes.node_main", "hrmr_nodes.recorder"} & set(_cmdline(p))]
             time.sleep(0.2)
         simulator = next(_cmdline(p) for p in nodes if "simulator" in _cmdline(p))
         start_file = Path(simulator[simulator.index("--start-file") + 1])
@@ -543,8 +543,8 @@ def test_nodes_stop_when_their_launcher_is_killed_outright(tmp_path, ros_domain)
         for pid in nodes:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
-    logs = {p.name: p.read_text() for p in tmp_path.glob("runs/logs/*/*.log")}
-    for name in ("robot_0.log", "robot_1.log", "simulator.log"):
+    logs = {p.name: p.read_text() for p in (tmp_path / "run_logs").glob("*.log")}
+    for name in ("robot_0.log", "robot_1.log", "simulator.log", "recorder.log"):
         assert "the launcher (pid" in logs[name] and "is gone; stopping" in logs[name], logs
 
 
