@@ -561,9 +561,14 @@ def snapshot_path(out: str | Path, update: int) -> Path:
 
 def _truncate_csv(path: Path, updates: int) -> None:
     """Keep the header and the rows of the first `updates` updates (drop rows a resumed run
-    will redo)."""
+    will redo).  A header written before columns were added at its end (`gap`, say) is
+    brought up to `CSV_FIELDS`, so the resumed rows sit under their names; the old rows
+    leave the new columns empty."""
     with open(path, newline="") as f:
         lines = f.readlines()
+    header = lines[0].rstrip("\r\n").split(",")
+    if len(header) < len(CSV_FIELDS) and tuple(header) == CSV_FIELDS[:len(header)]:
+        lines[0] = ",".join(CSV_FIELDS) + "\r\n"
     keep = [lines[0]] + [
         ln
         for ln in lines[1:]

@@ -237,3 +237,28 @@ def test_hrmr_train_resume_without_total_steps_keeps_the_runs_budget(tmp_path):
     state = torch.load(out, weights_only=True)
     assert state["run_config"]["total_steps"] == 72
     assert state["counters"]["global_step"] == 72
+
+
+def test_a_resumed_log_with_an_older_header_gets_the_new_columns(tmp_path):
+    """A run logged before `gap` existed and resumed now: the header gains the column, the
+    old rows are kept (without it) and the rows of updates to be redone are dropped."""
+    import csv
+
+    from policies.trainer import CSV_FIELDS, _truncate_csv
+
+    old = list(CSV_FIELDS[:-1])
+    log = tmp_path / "run.csv"
+    with open(log, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(old)
+        for update in (1, 2, 3):
+            writer.writerow([update] + [0.5] * (len(old) - 1))
+    _truncate_csv(log, 2)
+    with open(log, "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=CSV_FIELDS).writerow(
+            {k: 3 if k == "update" else 0.25 for k in CSV_FIELDS})
+    with open(log, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["update"] for r in rows] == ["1", "2", "3"]
+    assert rows[0]["gap"] is None and rows[2]["gap"] == "0.25"
+    assert list(rows[0]) == list(CSV_FIELDS)
