@@ -9,12 +9,16 @@ through `bounded_teardown`, so none of them can hang a finished run that way.
 
 from __future__ import annotations
 
+import faulthandler
 import os
 import sys
 import threading
 
 TEARDOWN_S = 5.0
 """how long a finished process waits for its ROS teardown before it exits anyway"""
+WATCHDOG_GRACE_S = 1.5
+"""beyond TEARDOWN_S, when faulthandler's watchdog ends a process whose teardown wait never
+returned: still within the launcher's 10 s stop deadline"""
 
 
 def bounded_teardown(name: str, node, timeout_s: float | None = None,
@@ -24,6 +28,12 @@ def bounded_teardown(name: str, node, timeout_s: float | None = None,
     process with status 0."""
     limit = TEARDOWN_S if timeout_s is None else timeout_s
     done = threading.Event()
+    # A bound that needs no Python thread to run: a robot that had printed its report was
+    # still there 10 s after SIGINT (README multihost example, CI under load), past this
+    # function's own os._exit, so its main thread never woke from the wait below (a C call
+    # of the teardown holding the GIL, say).  faulthandler's watchdog is a C thread: it
+    # writes every thread's traceback to the log, for the next time, and ends the process.
+    faulthandler.dump_traceback_later(limit + WATCHDOG_GRACE_S, exit=True)
 
     def work() -> None:
         import rclpy
@@ -42,6 +52,7 @@ def bounded_teardown(name: str, node, timeout_s: float | None = None,
               file=sys.stderr, flush=True)
         sys.stdout.flush()
         os._exit(0)
+    faulthandler.cancel_dump_traceback_later()
 
 
 def exit_process(code: int) -> None:

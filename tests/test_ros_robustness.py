@@ -1081,6 +1081,22 @@ def test_a_hung_ros_teardown_does_not_keep_a_finished_node_alive():
     assert "robot: ROS teardown did not finish within 1 s" in done.stderr
 
 
+def test_a_teardown_that_holds_the_gil_is_ended_by_the_watchdog():
+    """A teardown stuck in one C call that never releases the GIL (here a regular expression
+    that backtracks for hours): the main thread cannot wake to exit, so faulthandler's C
+    watchdog ends the process, after writing where every thread was."""
+    code = (
+        "import re, types\n"
+        "from hrmr_nodes.teardown import bounded_teardown\n"
+        "node = types.SimpleNamespace(destroy_node=lambda: re.match(r'(a+)+$', 'a' * 64 + 'b'))\n"
+        "bounded_teardown('robot', node, timeout_s=1.0)\n"
+        "print('not reached')\n"
+    )
+    done = _ends_soon(code)
+    assert done.returncode != 0 and "not reached" not in done.stdout
+    assert "Timeout" in done.stderr and "in work" in done.stderr, done.stderr  # its thread
+
+
 def test_a_finished_node_process_ends_without_the_interpreters_finalisation():
     """`exit_process` (the end of every node_main process) keeps what was printed and the
     status, and no finaliser runs: one that hangs (as rclpy's and Fast DDS's object deletion
