@@ -4,7 +4,9 @@ Why bounded: once a process has printed its report it owes the run nothing, but 
 that had printed its report hung once in its participant deletion (one full `make test`),
 while every peer of the run was being deleted too; the launcher's stop deadline then killed
 it and failed the run.  The simulator, robots, trainer, recorder and Foxglove view all end
-through `bounded_teardown`, so none of them can hang a finished run that way.
+through `bounded_teardown`, so none of them can hang a finished run that way.  Its bound is
+kept twice: by a Python wait that ends the process, and by faulthandler's C watchdog for when
+that wait cannot wake (a robot outlived it once, under load).
 """
 
 from __future__ import annotations
