@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
-from policies.model import TorchObs
+from policies.model import TorchObs, to_env_action
 
 _EGO_RADIUS, _EGO_V_PREF = 2, 3
 _ROW_ARRIVED = 6
@@ -46,14 +46,11 @@ class GapKinematics:
 def command_velocity(mean: torch.Tensor, v_pref: torch.Tensor,
                      kin: GapKinematics) -> torch.Tensor:
     """(..., 2) the velocity in the robot's frame of the deterministic command `mean` (the
-    Gaussian's pre-squash mean), as `to_env_action` executes it.  With a speed headroom the
-    command is clipped at v_pref; its gradient is taken through the unclipped speed (straight
-    through), or a robot driving at v_pref could not be taught to slow down."""
-    a = torch.tanh(mean)
-    share = (a[..., 0] + 1.0) * 0.5 * kin.speed_headroom
-    clipped = share.clamp(max=1.0)
-    speed = (share + (clipped - share).detach()) * v_pref
-    turn = a[..., 1] * kin.max_turn
+    Gaussian's pre-squash mean), as `to_env_action` executes it, the clip at v_pref passed
+    straight through in the gradient, or a robot driving at v_pref could not be taught to
+    slow down."""
+    speed, turn = to_env_action(mean, v_pref, kin.max_turn, kin.speed_headroom,
+                                straight_through=True)
     return torch.stack([speed * torch.cos(turn), speed * torch.sin(turn)], dim=-1)
 
 

@@ -809,7 +809,8 @@ def batched_forward(
 
 
 def to_env_action(
-    raw: torch.Tensor, v_pref: torch.Tensor, max_turn: float, speed_headroom: float = 1.0
+    raw: torch.Tensor, v_pref: torch.Tensor, max_turn: float, speed_headroom: float = 1.0,
+    straight_through: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Squash u: speed = min((tanh u0 + 1)/2 * speed_headroom, 1) * v_pref [m/s], heading =
     tanh u1 * max_turn [rad].
@@ -818,11 +819,16 @@ def to_env_action(
     u0 -> infinity and its slope vanishes on the way, so PPO leaves the speed mean where the
     gradient fades (measured: `hrmr-navi-v6` at u0 about 1.6, 0.96 v_pref in free space);
     with headroom > 1, v_pref is reached at a finite u0 and held above it.
+    straight_through: the clipped speed's gradient is the unclipped one's, for a loss that
+    must be able to slow a robot driving at v_pref (`policies.gap_loss`).
     """
     a = torch.tanh(raw)
     share = (a[..., 0] + 1.0) * 0.5
     if speed_headroom != 1.0:
-        share = (share * speed_headroom).clamp(max=1.0)
+        unclipped = share * speed_headroom
+        share = unclipped.clamp(max=1.0)
+        if straight_through:
+            share = unclipped + (share - unclipped).detach()
     return share * v_pref, a[..., 1] * max_turn
 
 

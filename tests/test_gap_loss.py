@@ -47,6 +47,20 @@ def test_command_velocity_is_the_executed_command():
                                                  speed * torch.sin(turn)], -1))
 
 
+def test_the_clip_at_v_pref_passes_the_gradient_straight_through():
+    """At u0 = 2.5 the speed is clipped at v_pref: its gradient is 0, unless straight through
+    (what lets the gap term slow a robot at full speed); the value is the clipped one."""
+    grads = {}
+    for straight in (False, True):
+        raw = torch.tensor([[2.5, 0.0]], requires_grad=True)
+        speed, _ = to_env_action(raw, torch.tensor([V_PREF]), KIN.max_turn, KIN.speed_headroom,
+                                 straight_through=straight)
+        assert float(speed) == pytest.approx(V_PREF)
+        speed.sum().backward()
+        grads[straight] = float(raw.grad[0, 0])
+    assert grads[False] == 0.0 and grads[True] > 0.0
+
+
 def test_the_gap_is_the_closest_approach_of_the_two_straight_lines():
     """Against the gap sampled densely along both lines, over steps 1..horizon."""
     obs = _obs([[0.6, 0.1, -0.15, 0.0, 0.1], [0.3, -0.4, 0.0, 0.2, 0.08],
