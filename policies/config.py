@@ -137,6 +137,8 @@ class ModelConfig:
 
 TEACHER_SPACES = ("raw", "command")
 """where the safety teacher's squared distance is taken (`MEPPOConfig.teacher_space`)"""
+GAP_UNTIL = ("horizon", "arrival")
+"""how far the predicted-gap term holds a command's line (MEPPOConfig.gap_until)"""
 
 
 @dataclass
@@ -248,6 +250,11 @@ class MEPPOConfig:
     gap_robots: str = "parked"
     """which other robots the predicted-gap term avoids besides the obstacles: none, parked
     (standing still), or all (each straight on at its observed velocity)"""
+    gap_until: str = "horizon"
+    """how far the predicted-gap term holds the command's line: the whole horizon, or until
+    the line first brings the robot onto a free target ("arrival"), where it claims it and
+    stands.  Why: G55 and G58 (`horizon`) timed out at 18-20 robots; a robot heading for a
+    target with an obstacle's path beyond it was charged for a stretch it never drives."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
@@ -297,6 +304,8 @@ class MEPPOConfig:
                              f"{self.gap_horizon}")
         if not (self.gap_margin >= 0.0 and math.isfinite(self.gap_margin)):
             raise ValueError(f"gap_margin must be a number >= 0 [m], got {self.gap_margin}")
+        if self.gap_until not in GAP_UNTIL:
+            raise ValueError(f"gap_until must be one of {GAP_UNTIL}, got {self.gap_until!r}")
         if self.gap_robots not in ROBOT_CHOICES:
             raise ValueError(f"gap_robots must be one of {ROBOT_CHOICES}, got "
                              f"{self.gap_robots!r}")

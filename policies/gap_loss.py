@@ -31,6 +31,8 @@ from policies.model import TorchObs, to_env_action
 _EGO_RADIUS, _EGO_V_PREF = 2, 3
 _ROW_ARRIVED = 6
 """robot rows: [dx, dy, vx, vy, radius, distance, arrived, ...]"""
+_TARGET_CLAIMED = 3
+"""target rows: [dx, dy, distance, claimed, ...]"""
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,9 @@ class GapKinematics:
     dt: float
     max_turn: float
     speed_headroom: float = 1.0
+    goal_distance: float = 0.0
+    """d_min: a robot that comes this close to a free target claims it and stops; 0 = the
+    line is held over the whole horizon whatever it passes (`until_arrival` needs > 0)"""
 
 
 def command_velocity(mean: torch.Tensor, v_pref: torch.Tensor,
@@ -71,20 +76,56 @@ def _rows(obs: TorchObs, robots: str) -> tuple[torch.Tensor, torch.Tensor, torch
     return (torch.cat(pos, -2), torch.cat(vel, -2), torch.cat(rad, -1), torch.cat(mask, -1))
 
 
+def arrival_time(own: torch.Tensor, obs: TorchObs, kin: GapKinematics,
+                 horizon: int) -> torch.Tensor:
+    """(...) the first step time t in [dt, horizon dt] at which the robot, driving at `own`
+    (..., 2), is within goal_distance of a free target (it then claims it and stands, out of
+    reach of the obstacles: the env counts hits of active robots only); horizon dt where it
+    reaches none.  Steps are discrete: the robot is tested after each dt, so the entry time
+    into the disc is rounded up to the next step, unless it leaves the disc within that step."""
+    q = obs.targets[..., 0:2]
+    free = obs.targets_mask & (obs.targets[..., _TARGET_CLAIMED] < 0.5)
+    v = own.unsqueeze(-2)
+    vv = (v * v).sum(-1).clamp(min=1e-12)
+    qv = (q * v).sum(-1)
+    disc = qv * qv - vv * ((q * q).sum(-1) - kin.goal_distance ** 2)
+    root = torch.sqrt(disc.clamp(min=0.0))
+    enter, leave = (qv - root) / vv, (qv + root) / vv
+    step = torch.ceil(enter.clamp(min=kin.dt * 1e-3) / kin.dt - 1e-6) * kin.dt
+    hit = free & (disc > 0) & (step <= leave) & (step <= horizon * kin.dt)
+    end = torch.where(hit, step, torch.full_like(step, horizon * kin.dt))
+    if end.shape[-1] == 0:
+        return torch.full(own.shape[:-1], horizon * kin.dt, dtype=own.dtype)
+    return end.min(-1).values.clamp(min=kin.dt)
+
+
 def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizon: int,
-                   robots: str = "parked") -> tuple[torch.Tensor, torch.Tensor]:
+                   robots: str = "parked", until_arrival: bool = False,
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
     """(..., R) the smallest surface gap to each avoided row over steps 1..horizon if the
     robot holds its command and the row its velocity, and the (..., R) mask of real rows.
+    until_arrival: only up to the step at which the command brings the robot onto a free
+    target (`arrival_time`): a robot that parks there cannot hit what passes later, so
+    a command that ends on a target beside an obstacle's path is not charged for the part of
+    the line beyond it (which the robot never drives).
 
     The closest approach of p + w t (p the row's position, w its velocity less the robot's) is
     at t* = -p.w / |w|^2, clipped to [dt, horizon dt].  t* is held fixed in the gradient: at an
-    inner minimum the gap's derivative in t is 0, so the gradient is the same."""
+    inner minimum the gap's derivative in t is 0, so the gradient is the same; so is the
+    arrival time."""
     pos, vel, rad, mask = _rows(obs, robots)
     own = command_velocity(mean, obs.ego[..., _EGO_V_PREF], kin).unsqueeze(-2)
     rel = vel - own
     with torch.no_grad():
         speed_sq = (rel * rel).sum(-1).clamp(min=1e-12)
-        t_star = (-(pos * rel).sum(-1) / speed_sq).clamp(kin.dt, horizon * kin.dt)
+        t_end = torch.full_like(speed_sq, horizon * kin.dt)
+        if until_arrival:
+            if kin.goal_distance <= 0.0:
+                raise ValueError("until_arrival needs GapKinematics.goal_distance > 0")
+            t_end = arrival_time(own.squeeze(-2), obs, kin, horizon).unsqueeze(-1).expand_as(
+                speed_sq)
+        t_star = torch.minimum(torch.maximum(-(pos * rel).sum(-1) / speed_sq,
+                                             torch.full_like(speed_sq, kin.dt)), t_end)
     closest = pos + rel * t_star.unsqueeze(-1)
     distance = torch.sqrt((closest * closest).sum(-1) + 1e-12)
     gap = distance - obs.ego[..., _EGO_RADIUS].unsqueeze(-1) - rad
@@ -92,13 +133,14 @@ def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizo
 
 
 def gap_loss(mean: torch.Tensor, obs: TorchObs, valid: torch.Tensor, kin: GapKinematics,
-             horizon: int, margin: float, robots: str = "parked") -> torch.Tensor:
+             horizon: int, margin: float, robots: str = "parked",
+             until_arrival: bool = False) -> torch.Tensor:
     """Sum over the valid robot-steps of how far each predicted gap falls below `margin`
     (summed over the rows), over the valid robot-steps: like the teacher's term, its size is
     the share of dangerous robot-steps times the shortfall, so it never outweighs the
     surrogate on the many safe steps.  A hinge, not a square: a predicted contact 1 cm deep
     is pushed as hard as one 10 cm deep, the direction being what the term is for."""
-    gap, mask = predicted_gaps(mean, obs, kin, horizon, robots)
+    gap, mask = predicted_gaps(mean, obs, kin, horizon, robots, until_arrival)
     short = torch.relu(margin - gap) * mask.to(gap.dtype)
     w = valid.to(gap.dtype)
     return (short.sum(-1) * w).sum() / w.sum().clamp(min=1.0)

@@ -378,7 +378,7 @@ class Trainer:
         for group in self.optimizer.param_groups:  # not the step size a loaded Adam state holds
             group["lr"] = self.learning_rate_at(self.global_step)
         kinematics = GapKinematics(self.scenario.dt, self.scenario.max_turn,
-                                   self.model.config.speed_headroom)
+                                   self.model.config.speed_headroom, self.scenario.d_min)
         parts = update(self.model, self.optimizer, rollout, cfg, alpha, self.generator,
                        chunk=self.run_config.update_chunk, workers=self.workers,
                        kinematics=kinematics)

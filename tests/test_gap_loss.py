@@ -9,7 +9,13 @@ import pytest
 import torch
 
 from policies.config import MEPPOConfig
-from policies.gap_loss import GapKinematics, command_velocity, gap_loss, predicted_gaps
+from policies.gap_loss import (
+    GapKinematics,
+    arrival_time,
+    command_velocity,
+    gap_loss,
+    predicted_gaps,
+)
 from policies.model import TorchObs, to_env_action
 from sim_node.observation import EGO_DIM, OBST_DIM, ROBOT_DIM, TARGET_DIM
 
@@ -17,9 +23,11 @@ KIN = GapKinematics(dt=0.25, max_turn=math.pi / 4, speed_headroom=1.2)
 RADIUS, V_PREF = 0.05, 0.2
 
 
-def _obs(obstacles: list[list[float]], robots: list[list[float]] | None = None) -> TorchObs:
-    """One robot (B = N = 1) seeing these obstacle rows [dx, dy, vx, vy, radius] and robot
-    rows [dx, dy, vx, vy, radius, arrived], in its own frame."""
+def _obs(obstacles: list[list[float]], robots: list[list[float]] | None = None,
+         targets: list[list[float]] | None = None) -> TorchObs:
+    """One robot (B = N = 1) seeing these obstacle rows [dx, dy, vx, vy, radius], robot
+    rows [dx, dy, vx, vy, radius, arrived] and target rows [dx, dy, claimed], in its own
+    frame (one target far behind it if none are given)."""
     ego = torch.zeros(1, 1, EGO_DIM)
     ego[..., 2], ego[..., 3] = RADIUS, V_PREF
     obst = torch.zeros(1, 1, len(obstacles), OBST_DIM)
@@ -31,10 +39,13 @@ def _obs(obstacles: list[list[float]], robots: list[list[float]] | None = None) 
     for j, row in enumerate(robots):
         rob[0, 0, j, :5] = torch.tensor(row[:5])
         rob[0, 0, j, 6] = row[5]
+    targets = targets or [[-5.0, 0.0, 0.0]]
+    tgt = torch.zeros(1, 1, len(targets), TARGET_DIM)
+    for j, (dx, dy, claimed) in enumerate(targets):
+        tgt[0, 0, j, :4] = torch.tensor([dx, dy, math.hypot(dx, dy), claimed])
     return TorchObs(ego=ego, robots=rob, robots_mask=torch.ones(1, 1, len(robots), dtype=bool),
                     obstacles=obst, obstacles_mask=torch.ones(1, 1, len(obstacles), dtype=bool),
-                    targets=torch.zeros(1, 1, 1, TARGET_DIM),
-                    targets_mask=torch.ones(1, 1, 1, dtype=bool),
+                    targets=tgt, targets_mask=torch.ones(1, 1, len(targets), dtype=bool),
                     comm_mask=torch.zeros(1, 1, 1, dtype=bool),
                     active=torch.ones(1, 1, dtype=bool))
 
@@ -167,3 +178,50 @@ def test_the_update_with_the_term_opens_the_predicted_gaps():
     with pytest.raises(ValueError, match="needs the scenario's kinematics"):
         update(trainer.model, trainer.optimizer, rollout, trainer.meppo_config, 0.01,
                torch.Generator().manual_seed(0))
+
+
+KIN_ARRIVAL = GapKinematics(dt=KIN.dt, max_turn=KIN.max_turn, speed_headroom=KIN.speed_headroom,
+                            goal_distance=0.1)
+
+
+@pytest.mark.parametrize("target", [[0.5, 0.05], [0.3, -0.09], [0.33, 0.098], [0.4, 0.128],
+                                    [0.42, 0.132], [1.2, 0.0], [0.2, 0.3], [-0.4, 0.0]])
+def test_the_arrival_time_is_the_first_step_the_env_would_find_the_robot_on_the_target(target):
+    """The env claims a free target for a robot within d_min of it after a step
+    (`BatchedNavEnv.step`): stepping the held command in dt and testing each step gives the same
+    step, or the horizon where none comes: (0.42, 0.132) is a chord of the disc between two
+    steps, entered at 2.07 s and left at 2.22 s, so never found on it."""
+    obs = _obs([], targets=[[target[0], target[1], 0.0]])
+    mean = torch.tensor([[[1.0, 0.1]]])
+    own = command_velocity(mean, obs.ego[..., 3], KIN_ARRIVAL)
+    got = float(arrival_time(own, obs, KIN_ARRIVAL, horizon=12)[0, 0])
+    expected = 12 * KIN.dt
+    for k in range(1, 13):
+        if float((torch.tensor(target) - own[0, 0] * k * KIN.dt).norm()) < 0.1:
+            expected = k * KIN.dt
+            break
+    assert got == pytest.approx(expected)
+
+
+def test_until_arrival_spares_the_line_beyond_a_free_target_only():
+    """An obstacle crossing the line 0.15 m beyond a target the command drives onto: charged
+    over the whole horizon, not until arrival.  With the target claimed (a robot parked
+    there), or the obstacle before the target, both charge it alike."""
+    crossing = [[0.5, -0.375, 0.0, 0.15, 0.05]]  # at (0.5, 0) after 2.5 s, as the robot is
+    mean = torch.tensor([[[2.5, 0.0]]])  # straight on at v_pref, 0.05 m a step: on the target
+    # (0.35, 0) after 6 steps (1.5 s)
+
+    def charged(targets, obstacles, until):
+        obs = _obs(obstacles, targets=targets)
+        gap, _ = predicted_gaps(mean, obs, KIN_ARRIVAL, 12, "none", until_arrival=until)
+        return float(gap.min())
+    free = [[0.35, 0.0, 0.0]]
+    assert charged(free, crossing, False) < 0.0
+    assert charged(free, crossing, True) > 0.05
+    assert charged([[0.35, 0.0, 1.0]], crossing, True) == pytest.approx(
+        charged([[0.35, 0.0, 1.0]], crossing, False))
+    before = [[0.2, -0.2, 0.0, 0.2, 0.05]]  # at (0.2, 0) after 1 s, as the robot is
+    assert charged(free, before, True) == pytest.approx(charged(free, before, False))
+    assert charged(free, before, True) < 0.0
+    with pytest.raises(ValueError, match="goal_distance"):
+        predicted_gaps(mean, _obs(crossing, targets=free), KIN, 12, "none", until_arrival=True)

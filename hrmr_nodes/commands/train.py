@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
-    from policies.config import TEACHER_SPACES
+    from policies.config import GAP_UNTIL, TEACHER_SPACES
     from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
@@ -163,6 +163,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--gap-robots", choices=ROBOT_CHOICES, default="parked",
                    help="other robots the predicted-gap term avoids besides the obstacles "
                    "(default: %(default)s)")
+    g.add_argument("--gap-until", choices=GAP_UNTIL, default="horizon",
+                   help="the predicted-gap term holds the command's line for the whole "
+                   "horizon, or only until it brings the robot onto a free target, where it "
+                   "parks out of the obstacles' reach (default: %(default)s)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -348,6 +352,7 @@ def _handler(args: argparse.Namespace) -> int:
                     gap_horizon=args.gap_horizon,
                     gap_margin=args.gap_margin,
                     gap_robots=args.gap_robots,
+                    gap_until=args.gap_until,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
