@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).parents[1]
@@ -228,3 +229,54 @@ def test_paired_outcomes_counts_the_episodes_one_policy_fixes_and_the_other_brea
     refused = tool(reference, tmp_path / "other_seed.json")
     assert refused.returncode != 0 and "other episodes than" in refused.stderr
     assert "seed 6 (not 5)" in refused.stderr
+
+
+class _FixedCommand:
+    """A controller driving every robot with one command: the kinds `tools/timeouts.py`
+    names must come out of the real env's own traces."""
+
+    def __init__(self, speed: float, turn: float):
+        self.speed, self.turn = speed, turn
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, env, obs):
+        import numpy as np
+
+        shape = env.pos.shape[:2]
+        return (np.full(shape, self.speed), np.full(shape, self.turn),
+                np.zeros(shape, dtype=np.int64))
+
+
+@pytest.mark.parametrize("speed, turn, kind", [(0.0, 0.0, "stalled"), (1.0, 0.5, "circling")])
+def test_timeouts_tells_a_circling_robot_from_a_stalled_one(monkeypatch, speed, turn, kind):
+    """Robots that hold still, or turn on the spot's circle at v_pref, time the episode out
+    and are all of that kind, with what they drove over the last steps."""
+    monkeypatch.syspath_prepend(str(REPO / "tools"))
+    from timeouts import kinds, record, timed_out_robots
+
+    from sim_node.config import ScenarioConfig
+
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=3, num_obstacles=0,
+                                                         max_steps=60)
+    trace = record(_FixedCommand(speed * cfg.v_pref, turn), cfg, episodes=4, seed=3)
+    assert (trace.outcome == 3).all()
+    rows = timed_out_robots(trace, last=40)
+    assert len(rows["path"]) == 12
+    assert kinds(rows)[kind].all()
+    expected_path = 39 * speed * cfg.v_pref * cfg.dt
+    assert rows["path"] == pytest.approx(np.full(12, expected_path), abs=1e-6)
+    assert (rows["obstacle_gap_min"] == np.inf).all() and (rows["robot_gap_min"] > 0).all()
+
+
+def test_timeouts_prints_the_kinds_of_a_policys_timed_out_robots():
+    done = subprocess.run([sys.executable, "tools/timeouts.py", POLICY, "--robots", "3",
+                           "--episodes", "4", "--last", "1"], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 2 and "--last must be >= 2 steps" in done.stderr
+    done = subprocess.run([sys.executable, "tools/timeouts.py", POLICY, "--robots", "3",
+                           "--episodes", "4"], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "of 4 episodes timed out" in done.stdout

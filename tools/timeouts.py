@@ -1,0 +1,147 @@
+"""What the robots that time an episode out are doing (issue 11: G55's predicted-gap term
+turned collisions into timeouts at 18-20 robots, and why was not measured).
+
+    .venv/bin/python tools/timeouts.py POLICY.pt --robots N --scenario scalability \\
+        [--episodes 500] [--seed 777] [--last 100] [--safety-filter STEPS]
+
+Over the seeded evaluation episodes (deterministic actions, as `hrmr eval`), for every robot
+still driving when its episode hits the step limit, over its last `--last` steps:
+- how far it drove and how far that took it (net), and its mean speed;
+- how many of those steps it spent near its selected target (within 0.3 m) and near any
+  free target, and how many target switches it made;
+- the surface gap to its nearest obstacle (the mean and the smallest) and to the nearest
+  robot (parked ones included).
+Each such robot is put in one of three kinds: `circling` (drove >= 1 m, net < 30% of it),
+`stalled` (drove < 0.5 m), `going` (the rest: still on its way when the time ran out).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from analysis_setup import policy_parser, scenario_and_controller
+
+from sim_node.env import BatchedNavEnv
+
+NEAR_TARGET = 0.3
+"""m: a robot this close to a target is about to arrive, whatever holds it"""
+
+
+@dataclass
+class Trace:
+    """(steps, B, N, ...) of a seeded batch of episodes, recorded before each step."""
+
+    pos: np.ndarray
+    active: np.ndarray
+    selected: np.ndarray
+    free: np.ndarray  # (steps, B, T) target unclaimed
+    obstacle_gap: np.ndarray  # (steps, B, N) surface gap to the nearest obstacle
+    robot_gap: np.ndarray  # (steps, B, N) surface gap to the nearest other robot in the arena
+    targets: np.ndarray  # (B, T, 2)
+    outcome: np.ndarray  # (B,)
+    dt: float
+    v_pref: float
+
+
+def record(controller, cfg, episodes: int, seed: int) -> Trace:
+    env = BatchedNavEnv(cfg, episodes, seed, auto_reset=False)
+    obs = env.reset(seed, episode_ids=np.arange(episodes))
+    controller.reset(env)
+    logs: dict[str, list[np.ndarray]] = {k: [] for k in
+                                         ("pos", "active", "selected", "free", "og", "rg")}
+    r = cfg.robot_radius
+    while env.running.any():
+        opos, _, orad = env.obstacle_state()
+        d_ro = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1) - r - orad[:, None]
+        d_rr = np.linalg.norm(env.pos[:, :, None] - env.pos[:, None], axis=-1) - 2 * r
+        present = env.active | (env.arrived & env.parked_visible)
+        d_rr = np.where(present[:, None, :] & ~np.eye(cfg.num_robots, dtype=bool)[None],
+                        d_rr, np.inf)
+        logs["pos"].append(env.pos.copy())
+        logs["active"].append(env.active & env.running[:, None])
+        logs["free"].append(env.claimed_by < 0)
+        logs["og"].append(d_ro.min(axis=-1, initial=np.inf))
+        logs["rg"].append(d_rr.min(axis=-1, initial=np.inf))
+        speed, turn, target = controller.act(env, obs)
+        obs = env.step(speed, turn, target).obs
+        logs["selected"].append(env.selected.copy())
+    s = {k: np.stack(v) for k, v in logs.items()}
+    return Trace(s["pos"], s["active"], s["selected"], s["free"], s["og"], s["rg"],
+                 env.targets.copy(), env.outcome.copy(), cfg.dt, cfg.v_pref)
+
+
+def timed_out_robots(trace: Trace, last: int) -> dict[str, np.ndarray]:
+    """One entry per robot still active at the end of a timed-out episode (outcome 3)."""
+    rows: dict[str, list[float]] = {k: [] for k in (
+        "path", "net", "speed", "near_selected", "near_free", "switches", "obstacle_gap_mean",
+        "obstacle_gap_min", "robot_gap_min")}
+    for b in np.nonzero(trace.outcome == 3)[0]:
+        steps = np.nonzero(trace.active[:, b].any(axis=1))[0]
+        end = int(steps[-1]) + 1
+        start = max(0, end - last)
+        for i in np.nonzero(trace.active[end - 1, b])[0]:
+            pos = trace.pos[start:end, b, i]
+            path = float(np.linalg.norm(np.diff(pos, axis=0), axis=-1).sum())
+            sel = trace.selected[start:end, b, i]
+            sel_pos = trace.targets[b, sel]
+            d_free = np.linalg.norm(trace.targets[b][None] - pos[:, None], axis=-1)
+            d_free = np.where(trace.free[start:end, b], d_free, np.inf).min(axis=1)
+            rows["path"].append(path)
+            rows["net"].append(float(np.linalg.norm(pos[-1] - pos[0])))
+            rows["speed"].append(path / max(len(pos) - 1, 1) / trace.dt / trace.v_pref)
+            rows["near_selected"].append(float(
+                (np.linalg.norm(pos - sel_pos, axis=-1) < NEAR_TARGET).sum()))
+            rows["near_free"].append(float((d_free < NEAR_TARGET).sum()))
+            rows["switches"].append(float((sel[1:] != sel[:-1]).sum()))
+            og = trace.obstacle_gap[start:end, b, i]
+            rows["obstacle_gap_mean"].append(float(og.mean()))
+            rows["obstacle_gap_min"].append(float(og.min()))
+            rows["robot_gap_min"].append(float(trace.robot_gap[start:end, b, i].min()))
+    return {k: np.asarray(v) for k, v in rows.items()}
+
+
+def kinds(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    circling = (rows["path"] >= 1.0) & (rows["net"] < 0.3 * rows["path"])
+    stalled = rows["path"] < 0.5
+    return {"circling": circling, "stalled": stalled, "going": ~circling & ~stalled}
+
+
+def main() -> int:
+    parser = policy_parser(__doc__, episodes=500, safety_filter=True)
+    parser.add_argument("--last", type=int, default=100,
+                        help="steps before the end that are summarised (%(default)s)")
+    args = parser.parse_args()
+    if args.last < 2:
+        parser.error(f"--last must be >= 2 steps, got {args.last}")
+    cfg, controller = scenario_and_controller(args)
+    trace = record(controller, cfg, args.episodes, args.seed)
+    out = trace.outcome
+    print(f"{args.policy}, {args.scenario}, N = {args.robots}, seed {args.seed}: "
+          f"{int((out == 3).sum())} of {args.episodes} episodes timed out "
+          f"(success {int((out == 1).sum())}, collision {int((out == 2).sum())})")
+    rows = timed_out_robots(trace, args.last)
+    if not len(rows["path"]):
+        return 0
+    print(f"  {len(rows['path'])} robots still driving at the end; over their last "
+          f"{args.last} steps (mean, with the median in brackets):")
+    for name, where in kinds(rows).items():
+        if not where.any():
+            print(f"  {name:9s} 0")
+            continue
+        r = {k: v[where] for k, v in rows.items()}
+
+        def m(k: str, digits: int = 2, r: dict[str, np.ndarray] = r) -> str:
+            return f"{r[k].mean():.{digits}f} ({np.median(r[k]):.{digits}f})"
+
+        print(f"  {name:9s} {int(where.sum()):3d}: drove {m('path')} m, net {m('net')} m, "
+              f"speed {m('speed')} v_pref; steps within {NEAR_TARGET} m of its selected target "
+              f"{m('near_selected', 0)}, of a free one {m('near_free', 0)}; switches "
+              f"{m('switches', 1)}; nearest obstacle gap mean {m('obstacle_gap_mean')} m, "
+              f"smallest {m('obstacle_gap_min')} m; nearest robot smallest "
+              f"{m('robot_gap_min')} m")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
