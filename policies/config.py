@@ -137,8 +137,9 @@ class ModelConfig:
 
 TEACHER_SPACES = ("raw", "command")
 """where the safety teacher's squared distance is taken (`MEPPOConfig.teacher_space`)"""
-GAP_UNTIL = ("horizon", "arrival")
-"""how far the predicted-gap term holds a command's line (MEPPOConfig.gap_until)"""
+UNTIL_CHOICES = ("horizon", "arrival")
+"""how far the predicted-gap term and the safety teacher hold a command's line
+(MEPPOConfig.gap_until, teacher_until)"""
 
 
 @dataclass
@@ -222,6 +223,10 @@ class MEPPOConfig:
     relations to each other (the inter-agent GCN) and can learn that an obstacle will swerve
     around another one; a constant-velocity teacher labels as if it never did.  The labels
     are the only privileged thing: the network still sees only its observation."""
+    teacher_until: str = "horizon"
+    """how far the safety teacher holds each command's line: the whole horizon, or until it
+    brings the robot onto a free target ("arrival", as `gap_until`), so that it does not
+    turn a robot away from its target for what passes beyond it."""
     teacher_space: str = "raw"
     """where the teacher's squared distance is taken: "raw" (the Gaussian's pre-squash u) or
     "command" (tanh u, the command's share of its range).  Why "command": the filter's grid
@@ -304,8 +309,11 @@ class MEPPOConfig:
                              f"{self.gap_horizon}")
         if not (self.gap_margin >= 0.0 and math.isfinite(self.gap_margin)):
             raise ValueError(f"gap_margin must be a number >= 0 [m], got {self.gap_margin}")
-        if self.gap_until not in GAP_UNTIL:
-            raise ValueError(f"gap_until must be one of {GAP_UNTIL}, got {self.gap_until!r}")
+        if self.teacher_until not in UNTIL_CHOICES:
+            raise ValueError(f"teacher_until must be one of {UNTIL_CHOICES}, got "
+                             f"{self.teacher_until!r}")
+        if self.gap_until not in UNTIL_CHOICES:
+            raise ValueError(f"gap_until must be one of {UNTIL_CHOICES}, got {self.gap_until!r}")
         if self.gap_robots not in ROBOT_CHOICES:
             raise ValueError(f"gap_robots must be one of {ROBOT_CHOICES}, got "
                              f"{self.gap_robots!r}")

@@ -56,11 +56,13 @@ class Kinematics:
     max_turn: float
     dt: float
     detection_range: float
+    goal_distance: float = 0.0
+    """d_min: a robot this close to a free target claims it and stands (`until_arrival`)"""
 
     @classmethod
     def of(cls, config) -> Kinematics:
         return cls(config.robot_radius, config.v_pref, config.max_turn, config.dt,
-                   config.detection_range)
+                   config.detection_range, config.d_min)
 
 
 def constant_velocity_paths(opos: np.ndarray, ovel: np.ndarray, dt: float,
@@ -97,6 +99,20 @@ def _gaps(pos: np.ndarray, vel: np.ndarray, paths: np.ndarray, orad: np.ndarray,
             - robot_radius - orad[:, None, None, None])
 
 
+def beyond_arrival(pos: np.ndarray, vel: np.ndarray, horizon: int, dt: float,
+                   targets: np.ndarray, free: np.ndarray, goal_distance: float) -> np.ndarray:
+    """(B, N, C, H): the steps 1..H after the first one that finds a robot at pos (B, N, 2)
+    moving at vel (B, N, C, 2) within goal_distance of a free (B, T) target (B, T, 2): there
+    the env parks it, and hits of parked robots by obstacles do not count, so what its line
+    would meet later is never met."""
+    steps = np.arange(1, horizon + 1) * dt
+    robot = pos[:, :, None, None] + vel[:, :, :, None] * steps[None, None, None, :, None]
+    d = np.linalg.norm(robot[..., None, :] - targets[:, None, None, None], axis=-1)
+    on = ((d < goal_distance) & free[:, None, None, None]).any(axis=-1)  # (B, N, C, H)
+    first = np.where(on.any(axis=-1), on.argmax(axis=-1), horizon)
+    return np.arange(horizon) > first[..., None]
+
+
 def _first_below(gap: np.ndarray, seen: np.ndarray, margin: float) -> np.ndarray:
     horizon = gap.shape[3]
     touch = ((gap < margin) & seen[:, :, None, None, :]).any(axis=-1)  # (B, N, C, H)
@@ -106,6 +122,7 @@ def _first_below(gap: np.ndarray, seen: np.ndarray, margin: float) -> np.ndarray
 def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed: np.ndarray,
                    turn: np.ndarray, opos: np.ndarray, paths: np.ndarray, orad: np.ndarray,
                    kin: Kinematics, margin: float = 0.0, considered: np.ndarray | None = None,
+                   targets: tuple[np.ndarray, np.ndarray] | None = None,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The commands (speed, turn: (B, N)) with each active robot's unsafe one replaced.
 
@@ -116,7 +133,9 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     (B, N) mask of replaced commands.  A command is only replaced by one that stays clear for
     longer, so a robot that cannot do better keeps its own.  margin: a command that comes
     within it of an obstacle is unsafe too, and among the commands that avoid contact equally
-    long the one that keeps the margin longest is taken.
+    long the one that keeps the margin longest is taken.  targets: (positions (B, T, 2), free
+    (B, T)) to hold each line only until it brings the robot onto a free target
+    (`beyond_arrival`), None to hold it over the whole horizon.
     """
     speed = np.clip(np.asarray(speed, dtype=np.float64), 0.0, kin.v_pref)
     turn = np.clip(np.asarray(turn, dtype=np.float64), -kin.max_turn, kin.max_turn)
@@ -129,18 +148,24 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
         seen &= considered
     own_vel = _velocities(theta, speed, turn)[..., None, :]  # (B, N, 1, 2)
 
-    def clear_for(p, vel, paths_, orad_, seen_):
+    def clear_for(p, vel, paths_, orad_, seen_, rows):
         # how long a command stays clear: first of contact, then (a tie-break among the
         # equally long) of the margin; so a margin never gives up a command that avoids
         # contact longer, in the tight spots where every candidate enters the margin at once
         gap = _gaps(p, vel, paths_, orad_, kin.robot_radius, kin.dt)
+        if targets is not None:
+            gap = np.where(beyond_arrival(p, vel, horizon, kin.dt, targets[0][rows],
+                                          targets[1][rows], kin.goal_distance)[..., None],
+                           np.inf, gap)
         touch = _first_below(gap, seen_, 0.0)
         if margin == 0.0:
             return touch, touch
         near = _first_below(gap, seen_, margin)
         return touch * (horizon + 2) + near, near
 
-    own_clear, own_near = clear_for(pos, own_vel, paths, orad, seen)
+    if targets is not None and kin.goal_distance <= 0.0:
+        raise ValueError("holding the lines until arrival needs Kinematics.goal_distance > 0")
+    own_clear, own_near = clear_for(pos, own_vel, paths, orad, seen, slice(None))
     own_clear, own_near = own_clear[..., 0], own_near[..., 0]
     unsafe = active & (own_near <= horizon)
     if not unsafe.any():
@@ -150,7 +175,7 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     grid_speed, grid_turn = candidate_grid(kin)
     grid_vel = _velocities(theta[b, n, None], grid_speed, grid_turn)  # (K, C, 2)
     grid_first = clear_for(pos[b, n, None], grid_vel[:, None], paths[b], orad[b],
-                           seen[b, n, None])[0][:, 0]
+                           seen[b, n, None], b)[0][:, 0]
     longest = grid_first.max(axis=-1)
     deviation = np.linalg.norm(grid_vel - own_vel[b, n], axis=-1)
     choice = np.argmin(np.where(grid_first == longest[:, None], deviation, np.inf), axis=-1)
@@ -169,6 +194,7 @@ def _velocities(theta: np.ndarray, speed: np.ndarray, turn: np.ndarray) -> np.nd
 
 def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
                         margin: float = 0.0, true_paths: bool = False, robots: str = "none",
+                        until_arrival: bool = False,
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`safer_commands` on a `sim_node.env.BatchedNavEnv`'s current state.
 
@@ -177,6 +203,8 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
     prediction could add, not something a robot could do.  robots: which other robots are
     avoided too (`ROBOT_CHOICES`), only those a robot could observe: the parked ones where
     the scenario keeps them as obstacles, the moving ones at their current velocity.
+    until_arrival: each line ends where it brings the robot onto a free target
+    (`beyond_arrival`).
     """
     check_robots(robots)
     kin = Kinematics.of(env.config)
@@ -195,8 +223,9 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
     if robots != "none":
         opos, paths, orad, considered = _with_robots(env, active, opos, paths, orad, kin.dt,
                                                      robots == "all")
+    targets = (env.targets, env.claimed_by < 0) if until_arrival else None
     return safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin,
-                          margin, considered)
+                          margin, considered, targets)
 
 
 def _with_robots(env, active: np.ndarray, opos: np.ndarray, paths: np.ndarray,

@@ -128,6 +128,7 @@ def test_robots_it_avoids_are_the_ones_asked_for():
     ("gap_horizon", 0, "gap_horizon must be 1 to 32 steps"),
     ("gap_margin", math.inf, "gap_margin must be a number >= 0"),
     ("gap_robots", "some", "gap_robots must be one of"),
+    ("gap_until", "never", "gap_until must be one of"),
 ])
 def test_its_settings_are_checked(field, value, message):
     with pytest.raises(ValueError, match=message):

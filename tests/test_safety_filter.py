@@ -265,18 +265,44 @@ def test_the_teachers_margin_and_true_paths_reach_its_labels(monkeypatch):
     from policies.config import RunConfig
     seen_settings = []
 
-    def recording(env, speed, turn, horizon, margin=0.0, true_paths=False, robots="none"):
-        seen_settings.append((horizon, margin, true_paths, robots))
-        return filter_env_commands(env, speed, turn, horizon, margin, true_paths, robots)
+    def recording(env, speed, turn, horizon, margin=0.0, true_paths=False, robots="none",
+                  until_arrival=False):
+        seen_settings.append((horizon, margin, true_paths, robots, until_arrival))
+        return filter_env_commands(env, speed, turn, horizon, margin, true_paths, robots,
+                                   until_arrival)
 
     monkeypatch.setattr(trainer_module, "filter_env_commands", recording)
     trainer = trainer_module.Trainer(
         cfg, ModelConfig(hidden=16),
         MEPPOConfig(teacher_weight=1.0, teacher_horizon=12, teacher_margin=0.05,
-                    teacher_prediction="true", teacher_robots="parked"),
+                    teacher_prediction="true", teacher_robots="parked",
+                    teacher_until="arrival"),
         RunConfig(num_envs=2, steps_per_update=8, total_steps=16, seed=0))
     trainer.train_update()
-    assert set(seen_settings) == {(12, 0.05, True, "parked")}
+    assert set(seen_settings) == {(12, 0.05, True, "parked", True)}
+
+
+def test_until_arrival_keeps_a_command_onto_a_free_target_before_an_obstacles_path():
+    """A robot 2 steps from a free target, an obstacle crossing its line 0.2 m beyond it 6
+    steps on: over the whole horizon the filter turns the robot away from its target; held
+    until arrival it keeps the command, since the env parks the robot first.  A claimed
+    target does not park it, so there the command is replaced either way."""
+    import dataclasses
+
+    pos, theta, active = np.zeros((1, 1, 2)), np.zeros((1, 1)), np.ones((1, 1), bool)
+    opos, ovel = np.array([[[0.35, -0.3]]]), np.array([[[0.0, 0.2]]])
+    paths = constant_velocity_paths(opos, ovel, KIN.dt, 8)
+    kin = dataclasses.replace(KIN, goal_distance=0.1)
+    args = (pos, theta, active, np.full((1, 1), 0.2), np.zeros((1, 1)), opos, paths,
+            np.full((1, 1), 0.05), kin)
+    target = np.array([[[0.15, 0.0]]])
+    replaced = {
+        name: bool(safer_commands(*args, targets=where)[2][0, 0])
+        for name, where in (("horizon", None), ("free", (target, np.array([[True]]))),
+                            ("claimed", (target, np.array([[False]]))))}
+    assert replaced == {"horizon": True, "free": False, "claimed": True}
+    with pytest.raises(ValueError, match="goal_distance"):
+        safer_commands(*args[:-1], KIN, targets=(target, np.array([[True]])))
 
 
 def test_teacher_envs_run_the_deterministic_policy_and_leave_the_sampled_envs_as_they_were():
@@ -347,7 +373,7 @@ def test_teacher_envs_need_the_teacher_and_a_sampled_env():
                                     {"teacher_robots": "some"}, {"teacher_envs": -1},
                                     {"teacher_margin": -0.01}, {"teacher_margin": math.inf},
                                     {"teacher_prediction": "linear"},
-                                    {"teacher_space": "tanh"}])
+                                    {"teacher_space": "tanh"}, {"teacher_until": "never"}])
 def test_bad_teacher_settings_are_refused(kwargs):
     with pytest.raises(ValueError, match="teacher_"):
         MEPPOConfig(**kwargs)

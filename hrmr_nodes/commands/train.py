@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
-    from policies.config import GAP_UNTIL, TEACHER_SPACES
+    from policies.config import TEACHER_SPACES, UNTIL_CHOICES
     from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
@@ -141,6 +141,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="how the safety teacher predicts the obstacles: straight on at their "
                    "current velocity, or their true future (privileged labels; the network "
                    "still sees only its observation) (default: %(default)s)")
+    g.add_argument("--teacher-until", choices=UNTIL_CHOICES, default="horizon",
+                   help="the safety teacher holds each command's line for the whole horizon, "
+                   "or only until it brings the robot onto a free target (default: "
+                   "%(default)s)")
     g.add_argument("--teacher-space", choices=TEACHER_SPACES, default="raw",
                    help="where the teacher's squared distance is taken: raw (pre-squash u) "
                    "or command (tanh u: a label on the squash's edge, such as full speed, "
@@ -163,7 +167,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--gap-robots", choices=ROBOT_CHOICES, default="parked",
                    help="other robots the predicted-gap term avoids besides the obstacles "
                    "(default: %(default)s)")
-    g.add_argument("--gap-until", choices=GAP_UNTIL, default="horizon",
+    g.add_argument("--gap-until", choices=UNTIL_CHOICES, default="horizon",
                    help="the predicted-gap term holds the command's line for the whole "
                    "horizon, or only until it brings the robot onto a free target, where it "
                    "parks out of the obstacles' reach (default: %(default)s)")
@@ -348,6 +352,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_margin=args.teacher_margin,
                     teacher_prediction=args.teacher_prediction,
                     teacher_space=args.teacher_space,
+                    teacher_until=args.teacher_until,
                     gap_weight=args.gap_weight,
                     gap_horizon=args.gap_horizon,
                     gap_margin=args.gap_margin,
