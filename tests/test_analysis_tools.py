@@ -280,3 +280,19 @@ def test_timeouts_prints_the_kinds_of_a_policys_timed_out_robots():
                           timeout=300)
     assert done.returncode == 0, done.stderr
     assert "of 4 episodes timed out" in done.stdout
+
+
+def test_line_until_counts_the_labels_and_charges_both_ways():
+    done = subprocess.run([sys.executable, "tools/line_until.py",
+                           "policies/checkpoints/hrmr-navi-scal-v9.pt", "--robots", "6",
+                           "--envs", "1", "--steps", "60"], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    found = {}
+    for what in ("teacher labels", "gap-term charges"):
+        line = next(x for x in done.stdout.splitlines() if x.strip().startswith(what))
+        found[what] = (int(line.split(": ")[1].split(" over")[0]),
+                       int(line.split("horizon, ")[1].split(" until")[0]))
+    # a line ended early is checked over fewer steps: its smallest gap can only grow
+    whole, until = found["gap-term charges"]
+    assert 0 <= until <= whole and whole > 0, done.stdout
