@@ -296,3 +296,21 @@ def test_line_until_counts_the_labels_and_charges_both_ways():
     # a line ended early is checked over fewer steps: its smallest gap can only grow
     whole, until = found["gap-term charges"]
     assert 0 <= until <= whole and whole > 0, done.stdout
+
+
+def test_timeouts_counts_the_steps_outside_the_arena_apart_for_the_last_robot(monkeypatch):
+    """A hand-made trace of one 3.5 m arena: robot 0 drives alone at x = 2.1 m (0.35 m
+    beyond the edge) once robot 1 has stopped; 2.0 m (0.25 m beyond) is not yet outside."""
+    monkeypatch.syspath_prepend(str(REPO / "tools"))
+    from timeouts import Trace, outside_shares
+
+    pos = np.array([[[[2.0, 0.0], [0.0, 0.0]]], [[[2.1, 0.0], [0.0, 0.0]]],
+                    [[[2.1, 0.0], [0.0, 0.0]]], [[[0.0, 1.0], [0.0, 0.0]]]])  # (4, 1, 2, 2)
+    active = np.array([[[True, True]], [[True, True]], [[True, False]], [[True, False]]])
+    trace = Trace(pos=pos, active=active, selected=np.zeros((4, 1, 2), int),
+                  free=np.ones((4, 1, 1), bool), obstacle_gap=np.ones((4, 1, 2)),
+                  robot_gap=np.ones((4, 1, 2)), targets=np.zeros((1, 1, 2)),
+                  outcome=np.array([3]), dt=0.25, v_pref=0.2, half_arena=1.75)
+    alone, crowd = outside_shares(trace)
+    assert alone == pytest.approx(0.5)  # steps 2 and 3 alone, outside at step 2
+    assert crowd == pytest.approx(0.25)  # steps 0 and 1, two robots each: robot 0 at step 1

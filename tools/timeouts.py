@@ -10,7 +10,11 @@ still driving when its episode hits the step limit, over its last `--last` steps
 - how many of those steps it spent near its selected target (within 0.3 m) and near any
   free target, and how many target switches it made;
 - the surface gap to its nearest obstacle (the mean and the smallest) and to the nearest
-  robot (parked ones included).
+  robot (parked ones included);
+- how many of those steps it spent outside the arena (more than 0.25 m beyond its edge, where
+  no target, start or obstacle goal lies).
+And for the whole batch: the share of the robot-steps with no other robot still driving (the
+last robot of its episode) that were outside the arena, and the same for all the others.
 Each such robot is put in one of three kinds: `circling` (drove >= 1 m, net < 30% of it),
 `stalled` (drove < 0.5 m), `going` (the rest: still on its way when the time ran out).
 """
@@ -26,6 +30,8 @@ from sim_node.env import BatchedNavEnv
 
 NEAR_TARGET = 0.3
 """m: a robot this close to a target is about to arrive, whatever holds it"""
+OUTSIDE = 0.25
+"""m beyond the arena's edge: a robot there has left where every episode is laid out"""
 
 
 @dataclass
@@ -42,6 +48,11 @@ class Trace:
     outcome: np.ndarray  # (B,)
     dt: float
     v_pref: float
+    half_arena: float
+
+    def outside(self) -> np.ndarray:
+        """(steps, B, N): the robot is more than OUTSIDE beyond the arena's edge."""
+        return (np.abs(self.pos) > self.half_arena + OUTSIDE).any(axis=-1)
 
 
 def record(controller, cfg, episodes: int, seed: int) -> Trace:
@@ -68,14 +79,16 @@ def record(controller, cfg, episodes: int, seed: int) -> Trace:
         logs["selected"].append(env.selected.copy())
     s = {k: np.stack(v) for k, v in logs.items()}
     return Trace(s["pos"], s["active"], s["selected"], s["free"], s["og"], s["rg"],
-                 env.targets.copy(), env.outcome.copy(), cfg.dt, cfg.v_pref)
+                 env.targets.copy(), env.outcome.copy(), cfg.dt, cfg.v_pref,
+                 cfg.arena_size / 2)
 
 
 def timed_out_robots(trace: Trace, last: int) -> dict[str, np.ndarray]:
     """One entry per robot still active at the end of a timed-out episode (outcome 3)."""
     rows: dict[str, list[float]] = {k: [] for k in (
         "path", "net", "speed", "near_selected", "near_free", "switches", "obstacle_gap_mean",
-        "obstacle_gap_min", "robot_gap_min")}
+        "obstacle_gap_min", "robot_gap_min", "outside")}
+    outside = trace.outside()
     for b in np.nonzero(trace.outcome == 3)[0]:
         steps = np.nonzero(trace.active[:, b].any(axis=1))[0]
         end = int(steps[-1]) + 1
@@ -98,7 +111,19 @@ def timed_out_robots(trace: Trace, last: int) -> dict[str, np.ndarray]:
             rows["obstacle_gap_mean"].append(float(og.mean()))
             rows["obstacle_gap_min"].append(float(og.min()))
             rows["robot_gap_min"].append(float(trace.robot_gap[start:end, b, i].min()))
+            rows["outside"].append(float(outside[start:end, b, i].sum()))
     return {k: np.asarray(v) for k, v in rows.items()}
+
+
+def outside_shares(trace: Trace) -> tuple[float, float]:
+    """The share of the driving robot-steps outside the arena for the last robot still
+    driving in its episode, and for the robot-steps with others driving too."""
+    driving = trace.active
+    alone = driving & (driving.sum(axis=-1, keepdims=True) == 1)
+    crowd = driving & ~alone
+    out = trace.outside()
+    return (float(out[alone].mean()) if alone.any() else 0.0,
+            float(out[crowd].mean()) if crowd.any() else 0.0)
 
 
 def kinds(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -120,6 +145,9 @@ def main() -> int:
     print(f"{args.policy}, {args.scenario}, N = {args.robots}, seed {args.seed}: "
           f"{int((out == 3).sum())} of {args.episodes} episodes timed out "
           f"(success {int((out == 1).sum())}, collision {int((out == 2).sum())})")
+    alone, crowd = outside_shares(trace)
+    print(f"  robot-steps outside the arena (> {OUTSIDE} m beyond its edge): {alone:.1%} of the "
+          f"last robots' (no other robot driving), {crowd:.1%} of the others'")
     rows = timed_out_robots(trace, args.last)
     if not len(rows["path"]):
         return 0
@@ -139,7 +167,7 @@ def main() -> int:
               f"{m('near_selected', 0)}, of a free one {m('near_free', 0)}; switches "
               f"{m('switches', 1)}; nearest obstacle gap mean {m('obstacle_gap_mean')} m, "
               f"smallest {m('obstacle_gap_min')} m; nearest robot smallest "
-              f"{m('robot_gap_min')} m")
+              f"{m('robot_gap_min')} m; outside the arena {m('outside', 0)} steps")
     return 0
 
 
