@@ -254,7 +254,7 @@ def test_timeouts_tells_a_circling_robot_from_a_stalled_one(monkeypatch, speed, 
     """Robots that hold still, or turn on the spot's circle at v_pref, time the episode out
     and are all of that kind, with what they drove over the last steps."""
     monkeypatch.syspath_prepend(str(REPO / "tools"))
-    from timeouts import kinds, record, timed_out_robots
+    from timeouts import kinds, record, timed_out_robots, trace_lines
 
     from sim_node.config import ScenarioConfig
 
@@ -268,6 +268,11 @@ def test_timeouts_tells_a_circling_robot_from_a_stalled_one(monkeypatch, speed, 
     expected_path = 39 * speed * cfg.v_pref * cfg.dt
     assert rows["path"] == pytest.approx(np.full(12, expected_path), abs=1e-6)
     assert (rows["obstacle_gap_min"] == np.inf).all() and (rows["robot_gap_min"] > 0).all()
+    if kind == "circling":  # the trace gives the command back: v_pref, 0.5 rad a step
+        lines = trace_lines(trace, episode=0, every=20)
+        assert lines[0].startswith("  episode 0, robot ") and len(lines) == 4
+        assert all("speed 1.00 v_pref, turn +29 deg; 0 obstacles in view" in x
+                   for x in lines[1:]), lines
 
 
 def test_timeouts_prints_the_kinds_of_a_policys_timed_out_robots():
@@ -309,7 +314,8 @@ def test_timeouts_counts_the_steps_outside_the_arena_apart_for_the_last_robot(mo
     active = np.array([[[True, True]], [[True, True]], [[True, False]], [[True, False]]])
     trace = Trace(pos=pos, active=active, selected=np.zeros((4, 1, 2), int),
                   free=np.ones((4, 1, 1), bool), obstacle_gap=np.ones((4, 1, 2)),
-                  robot_gap=np.ones((4, 1, 2)), targets=np.zeros((1, 1, 2)),
+                  robot_gap=np.ones((4, 1, 2)), obstacles_seen=np.zeros((4, 1, 2), int),
+                  targets=np.zeros((1, 1, 2)),
                   outcome=np.array([3]), dt=0.25, v_pref=0.2, half_arena=1.75)
     alone, crowd = outside_shares(trace)
     assert alone == pytest.approx(0.5)  # steps 2 and 3 alone, outside at step 2

@@ -14,13 +14,11 @@ the gap term (12 steps, margin 0.05 m, parked robots) charges the policy's mean,
 from __future__ import annotations
 
 import torch
-from analysis_setup import policy_parser
+from analysis_setup import policy_parser, scenario_and_controller
 
-from policies.controller import load_model
 from policies.gap_loss import GapKinematics, predicted_gaps
 from policies.model import batched_forward
 from policies.trainer import collect_rollout
-from sim_node.config import ConfigError, ScenarioConfig
 from sim_node.env import BatchedNavEnv
 
 HORIZON, MARGIN = 12, 0.05
@@ -64,17 +62,11 @@ def main() -> int:
     args = parser.parse_args()
     if args.envs < 1 or args.steps < 1:
         parser.error("--envs and --steps must be >= 1")
-    torch.set_num_threads(1)
-    try:
-        base = ScenarioConfig.builtin(args.scenario)
-    except ConfigError as err:
-        raise SystemExit(f"--scenario: {err}") from err
-    cfg = base.replace(num_robots=args.robots,
-                       num_obstacles=base.num_obstacles if args.obstacles is None
-                       else args.obstacles)
-    model, _ = load_model(args.policy)
-    model.eval()
-    c = counts(model, cfg, args.envs, args.steps, args.seed)
+    if args.policy == "orca":
+        parser.error("the teacher labels and the gap term read the policy's network: it needs "
+                     "a checkpoint")
+    cfg, controller = scenario_and_controller(args)
+    c = counts(controller.model, cfg, args.envs, args.steps, args.seed)
     print(f"{args.policy}, {args.scenario}, N = {args.robots}: {c['valid']} valid robot-steps "
           f"({args.envs} envs x {args.steps} steps, seed {args.seed})")
     for what, key in (("teacher labels", "labels"), ("gap-term charges", "charged")):

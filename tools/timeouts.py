@@ -2,7 +2,7 @@
 turned collisions into timeouts at 18-20 robots, and why was not measured).
 
     .venv/bin/python tools/timeouts.py POLICY.pt --robots N --scenario scalability \\
-        [--episodes 500] [--seed 777] [--last 100] [--safety-filter STEPS]
+        [--episodes 500] [--seed 777] [--last 100] [--safety-filter STEPS] [--trace EPISODE]
 
 Over the seeded evaluation episodes (deterministic actions, as `hrmr eval`), for every robot
 still driving when its episode hits the step limit, over its last `--last` steps:
@@ -15,6 +15,8 @@ still driving when its episode hits the step limit, over its last `--last` steps
   no target, start or obstacle goal lies).
 And for the whole batch: the share of the robot-steps with no other robot still driving (the
 last robot of its episode) that were outside the arena, and the same for all the others.
+`--trace EPISODE` also prints, every `--every` steps, where that episode's last robot was, how
+far its selected target, its speed and heading change, and the obstacles in its view.
 Each such robot is put in one of three kinds: `circling` (drove >= 1 m, net < 30% of it),
 `stalled` (drove < 0.5 m), `going` (the rest: still on its way when the time ran out).
 """
@@ -44,6 +46,7 @@ class Trace:
     free: np.ndarray  # (steps, B, T) target unclaimed
     obstacle_gap: np.ndarray  # (steps, B, N) surface gap to the nearest obstacle
     robot_gap: np.ndarray  # (steps, B, N) surface gap to the nearest other robot in the arena
+    obstacles_seen: np.ndarray  # (steps, B, N) obstacles within the detection range
     targets: np.ndarray  # (B, T, 2)
     outcome: np.ndarray  # (B,)
     dt: float
@@ -60,11 +63,13 @@ def record(controller, cfg, episodes: int, seed: int) -> Trace:
     obs = env.reset(seed, episode_ids=np.arange(episodes))
     controller.reset(env)
     logs: dict[str, list[np.ndarray]] = {k: [] for k in
-                                         ("pos", "active", "selected", "free", "og", "rg")}
+                                         ("pos", "active", "selected", "free", "og", "rg",
+                                          "seen")}
     r = cfg.robot_radius
     while env.running.any():
         opos, _, orad = env.obstacle_state()
-        d_ro = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1) - r - orad[:, None]
+        centre = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1)
+        d_ro = centre - r - orad[:, None]
         d_rr = np.linalg.norm(env.pos[:, :, None] - env.pos[:, None], axis=-1) - 2 * r
         present = env.active | (env.arrived & env.parked_visible)
         d_rr = np.where(present[:, None, :] & ~np.eye(cfg.num_robots, dtype=bool)[None],
@@ -74,11 +79,12 @@ def record(controller, cfg, episodes: int, seed: int) -> Trace:
         logs["free"].append(env.claimed_by < 0)
         logs["og"].append(d_ro.min(axis=-1, initial=np.inf))
         logs["rg"].append(d_rr.min(axis=-1, initial=np.inf))
+        logs["seen"].append((centre < cfg.detection_range).sum(axis=-1))
         speed, turn, target = controller.act(env, obs)
         obs = env.step(speed, turn, target).obs
         logs["selected"].append(env.selected.copy())
     s = {k: np.stack(v) for k, v in logs.items()}
-    return Trace(s["pos"], s["active"], s["selected"], s["free"], s["og"], s["rg"],
+    return Trace(s["pos"], s["active"], s["selected"], s["free"], s["og"], s["rg"], s["seen"],
                  env.targets.copy(), env.outcome.copy(), cfg.dt, cfg.v_pref,
                  cfg.arena_size / 2)
 
@@ -126,6 +132,34 @@ def outside_shares(trace: Trace) -> tuple[float, float]:
             float(out[crowd].mean()) if crowd.any() else 0.0)
 
 
+def trace_lines(trace: Trace, episode: int, every: int) -> list[str]:
+    """The last robot still driving in `episode`, every `every` steps: step, position,
+    outside the arena or not, selected target and its distance, speed and heading change (of
+    the step it then drove) and the obstacles in view with the nearest one's gap."""
+    driving = np.nonzero(trace.active[:, episode].any(axis=1))[0]
+    end = int(driving[-1]) + 1
+    i = int(np.nonzero(trace.active[end - 1, episode])[0][0])
+    pos = trace.pos[:end, episode, i]
+    step = np.diff(pos, axis=0)
+    heading = np.arctan2(step[:, 1], step[:, 0])
+    turn = np.degrees(np.angle(np.exp(1j * np.diff(heading))))
+    outside = trace.outside()[:end, episode, i]
+    lines = [f"  episode {episode}, robot {i}: driving until step {end}; outside the arena "
+             f"{int(outside.sum())} steps, first at step "
+             f"{int(np.argmax(outside)) if outside.any() else '-'}"]
+    for t in range(0, end - 2, every):
+        sel = trace.selected[t, episode, i]
+        d = np.linalg.norm(pos[t] - trace.targets[episode, sel])
+        where = " outside" if outside[t] else ""
+        lines.append(
+            f"  step {t:3d}: at ({pos[t, 0]:+.2f}, {pos[t, 1]:+.2f}){where}"
+            f"; target {sel} {d:.2f} m off; speed "
+            f"{np.linalg.norm(step[t]) / trace.dt / trace.v_pref:.2f} v_pref, turn "
+            f"{turn[t]:+.0f} deg; {int(trace.obstacles_seen[t, episode, i])} obstacles in view, "
+            f"nearest gap {trace.obstacle_gap[t, episode, i]:.2f} m")
+    return lines
+
+
 def kinds(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     circling = (rows["path"] >= 1.0) & (rows["net"] < 0.3 * rows["path"])
     stalled = rows["path"] < 0.5
@@ -136,15 +170,26 @@ def main() -> int:
     parser = policy_parser(__doc__, episodes=500, safety_filter=True)
     parser.add_argument("--last", type=int, default=100,
                         help="steps before the end that are summarised (%(default)s)")
+    parser.add_argument("--trace", type=int, default=None, metavar="EPISODE",
+                        help="also print that episode's last robot, step by step")
+    parser.add_argument("--every", type=int, default=25,
+                        help="steps between two lines of --trace (%(default)s)")
     args = parser.parse_args()
     if args.last < 2:
         parser.error(f"--last must be >= 2 steps, got {args.last}")
+    if args.trace is not None and not 0 <= args.trace < args.episodes:
+        parser.error(f"--trace must be an episode index in 0..{args.episodes - 1}, "
+                     f"got {args.trace}")
+    if args.every < 1:
+        parser.error(f"--every must be >= 1 step, got {args.every}")
     cfg, controller = scenario_and_controller(args)
     trace = record(controller, cfg, args.episodes, args.seed)
     out = trace.outcome
     print(f"{args.policy}, {args.scenario}, N = {args.robots}, seed {args.seed}: "
           f"{int((out == 3).sum())} of {args.episodes} episodes timed out "
           f"(success {int((out == 1).sum())}, collision {int((out == 2).sum())})")
+    if args.trace is not None:
+        print("\n".join(trace_lines(trace, args.trace, args.every)))
     alone, crowd = outside_shares(trace)
     print(f"  robot-steps outside the arena (> {OUTSIDE} m beyond its edge): {alone:.1%} of the "
           f"last robots' (no other robot driving), {crowd:.1%} of the others'")
