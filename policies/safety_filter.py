@@ -285,16 +285,19 @@ class SafetyFilteredController:
     """Any controller (`act(env, obs)` -> speed, turn, target) with its speeds and heading
     changes passed through `filter_env_commands`; its target choices are kept.
 
-    Counts the active robot decisions it saw and replaced (`decisions`, `replaced`)."""
+    until_arrival: each line ends where it brings the robot onto a free target, as the
+    trainer's teacher does with `--teacher-until arrival`.  Counts the active robot decisions
+    it saw and replaced (`decisions`, `replaced`)."""
 
     def __init__(self, inner, horizon: int, margin: float = 0.0, true_paths: bool = False,
-                 robots: str = "none"):
+                 robots: str = "none", until_arrival: bool = False):
         if not 1 <= horizon <= MAX_HORIZON:
             raise ValueError(f"safety filter horizon must be 1 to {MAX_HORIZON} steps, got "
                              f"{horizon}")
         check_robots(robots)
         self.inner, self.horizon, self.margin, self.true_paths, self.robots = (
             inner, horizon, margin, true_paths, robots)
+        self.until_arrival = until_arrival
         self.decisions = self.replaced = 0
 
     def reset(self, env) -> None:
@@ -303,7 +306,8 @@ class SafetyFilteredController:
     def act(self, env, obs):
         speed, turn, target = self.inner.act(env, obs)
         new_speed, new_turn, replaced = filter_env_commands(
-            env, speed, turn, self.horizon, self.margin, self.true_paths, self.robots)
+            env, speed, turn, self.horizon, self.margin, self.true_paths, self.robots,
+            self.until_arrival)
         self.decisions += int((env.active & env.running[:, None]).sum())
         self.replaced += int(replaced.sum())
         return (np.where(replaced, new_speed, speed).astype(np.asarray(speed).dtype),

@@ -521,3 +521,33 @@ def test_the_grid_for_the_unsafe_robots_only_gives_what_the_grid_for_every_robot
         replaced_total += int(want.sum())
         env.step(speed, turn, np.zeros((8, 20), np.int64))
     assert replaced_total > 0
+
+
+def test_the_filtered_controller_holds_its_lines_until_arrival_when_asked():
+    """Robot 0 one step from a free target, robot 1 parked 0.3 m beyond it: the filter over
+    the whole horizon turns robot 0 off its target; held until arrival it lets it drive on,
+    since the env parks it on the target before the parked robot is reached."""
+    from policies.safety_filter import SafetyFilteredController
+
+    class Straight:
+        def reset(self, env):
+            pass
+
+        def act(self, env, obs):
+            return (np.full((1, 2), env.config.v_pref), np.zeros((1, 2)),
+                    np.zeros((1, 2), np.int64))
+
+    replaced = {}
+    for until_arrival in (False, True):
+        env = _two_robots()
+        env.active[0, 1], env.arrived[0, 1] = False, True
+        env.targets[0] = [[0.1, 0.0], [0.4, 0.0]]
+        env.claimed_by[0] = [-1, 1]
+        shield = SafetyFilteredController(Straight(), 8, robots="parked",
+                                          until_arrival=until_arrival)
+        speed, turn, _ = shield.act(env, None)
+        replaced[until_arrival] = shield.replaced
+        assert shield.decisions == 1
+        if until_arrival:
+            assert speed[0, 0] == env.config.v_pref and turn[0, 0] == 0.0
+    assert replaced == {False: 1, True: 0}

@@ -3,6 +3,7 @@ episodes? (issue 11: are the obstacle hits of scal-v7 avoidable at all?)
 
     .venv/bin/python tools/reactive_shield.py POLICY.pt --robots N --scenario scalability
         [--episodes 500] [--seed 777] [--horizon 8] [--margin 0.0] [--prediction constant]
+        [--until horizon|arrival|both]
 
 A reactive filter sits after the policy.  At every step each active robot's action is checked:
 the robot is moved straight on at the action's new heading and speed for `--horizon` steps,
@@ -13,6 +14,9 @@ has it in advance).  If that line touches an obstacle (gap below `--margin`), th
 replaced by the one of a grid of speeds and heading changes that touches nothing for the
 longest (contact first; among equals, the margin), nearest the policy's velocity among
 those.  The policy still chooses the targets.
+
+`--until arrival` ends each line where it brings the robot onto a free target (there the env
+parks it, and what the line would meet beyond is never met); `both` prints a row for each.
 
 The episodes are the same with and without the filter (seeded evaluation), so the printed
 rows compare outcome by outcome: if the filter removes most obstacle hits, they were avoidable
@@ -37,7 +41,8 @@ def _summary(metrics: dict) -> dict[str, float]:
     """The evaluation's rates, with its collision shares by kind."""
     kinds = metrics["collision_with"]
     return {"success": metrics["success_rate"], "timeout": metrics["timeout_rate"],
-            **{k: kinds.get(k, 0.0) for k in ("obstacle", "robot", "parked robot")}}
+            **{k: kinds.get(k, 0.0) for k in ("obstacle", "robot", "parked robot")},
+            "extra time [s]": metrics["extra_time_mean"]}
 
 
 def main() -> int:
@@ -51,24 +56,34 @@ def main() -> int:
     parser.add_argument("--filter-robots", choices=ROBOT_CHOICES, default="none",
                         help="other robots the filter avoids too: none, those parked on their "
                         "targets, or all (moving ones at current velocity) (%(default)s)")
+    parser.add_argument("--until", choices=("horizon", "arrival", "both"), default="horizon",
+                        help="hold each line over the whole horizon, or only until it brings "
+                        "the robot onto a free target, or a row for each (%(default)s)")
     args = parser.parse_args()
     if not 1 <= args.horizon <= MAX_HORIZON:
         parser.error(f"--horizon must be 1 to {MAX_HORIZON} steps (the simulator's obstacle "
                      f"rows ahead), got {args.horizon}")
     cfg, controller = scenario_and_controller(args)
     plain = evaluate(controller, cfg, args.episodes, args.seed).metrics
-    shield = SafetyFilteredController(controller, args.horizon, args.margin,
-                                      true_paths=args.prediction == "true",
-                                      robots=args.filter_robots)
-    shielded = evaluate(shield, cfg, args.episodes, args.seed).metrics
+    untils = ("horizon", "arrival") if args.until == "both" else (args.until,)
+    rows, shields = [("policy", plain)], {}
+    for until in untils:
+        shield = SafetyFilteredController(controller, args.horizon, args.margin,
+                                          true_paths=args.prediction == "true",
+                                          robots=args.filter_robots,
+                                          until_arrival=until == "arrival")
+        name = "policy + filter" + (" (until arrival)" if until == "arrival" else "")
+        rows.append((name, evaluate(shield, cfg, args.episodes, args.seed).metrics))
+        shields[name] = shield
     print(f"{args.policy} on {args.scenario}, N = {cfg.num_robots}, M = {cfg.n_obstacles}, "
           f"seed {args.seed}, {args.episodes} episodes; filter: {args.prediction} velocity, "
           f"{args.horizon} steps, margin {args.margin} m, other robots: {args.filter_robots}")
-    print(f"{'':<22}" + "".join(f"{k:>14}" for k in _summary(plain)))
-    for name, metrics in (("policy", plain), ("policy + filter", shielded)):
-        print(f"{name:<22}" + "".join(f"{v:>14.3f}" for v in _summary(metrics).values()))
-    print(f"the filter replaced {shield.replaced} of {shield.decisions} robot decisions "
-          f"({shield.replaced / max(shield.decisions, 1):.4f})")
+    print(f"{'':<32}" + "".join(f"{k:>15}" for k in _summary(plain)))
+    for name, metrics in rows:
+        print(f"{name:<32}" + "".join(f"{v:>15.3f}" for v in _summary(metrics).values()))
+    for name, shield in shields.items():
+        print(f"{name}: replaced {shield.replaced} of {shield.decisions} robot decisions "
+              f"({shield.replaced / max(shield.decisions, 1):.4f})")
     return 0
 
 
