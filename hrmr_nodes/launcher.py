@@ -70,6 +70,9 @@ class LaunchConfig:
     """steps the robots' safety filter looks ahead (`policies.safety_filter`; 0: off)"""
     filter_robots: str = "none"
     """robots the safety filter avoids too (`policies.safety_filter.ROBOT_CHOICES`)"""
+    filter_until: str = "horizon"
+    """the safety filter's lines: over its whole look-ahead, or until a free target
+    ("arrival")"""
     timeout_s: float = 3600.0
     quiet: bool = False
     train: bool = False
@@ -215,7 +218,10 @@ class LaunchConfig:
             "run_id": self.run_id,
             "safety_filter": self.safety_filter,
             "filter_robots": self.filter_robots,
+            "filter_until": self.filter_until,
             "step_dt": float(self.resolved_scenario().dt) if self.safety_filter else 0.0,
+            "goal_distance": (float(self.resolved_scenario().d_min)
+                              if self.safety_filter and self.filter_until == "arrival" else 0.0),
         }
 
     def trainer_parameters(self, robots: int) -> dict:

@@ -79,8 +79,13 @@ PARAMETERS: dict[str, tuple[object, str]] = {
                          "one whose straight line meets an observed obstacle (or robot, see "
                          "filter_robots) is replaced by a safer one (0: off; not in training)"),
     "filter_robots": ("none", "robots the safety filter avoids too: none, parked, all"),
+    "filter_until": ("horizon", "the safety filter's lines: over the whole look-ahead "
+                                "(horizon), or until they bring the robot onto a free target "
+                                "(arrival; needs goal_distance)"),
     "step_dt": (0.0, "the simulator's step [s], which the safety filter's straight lines "
                      "need (the launcher sets it)"),
+    "goal_distance": (0.0, "the scenario's d_min [m]: a robot this close to a free target is "
+                           "parked there (filter_until arrival; the launcher sets it)"),
     "update_dir": ("", "training: file:// policy updates are read only from under this folder "
                        "(the trainer's output folder; empty: any folder)"),
 }
@@ -220,6 +225,8 @@ class RobotNode(Node):
         self.safety_filter = int(self.get_parameter("safety_filter").value)
         self.filter_robots = str(self.get_parameter("filter_robots").value)
         self.step_dt = float(self.get_parameter("step_dt").value)
+        self.filter_until = str(self.get_parameter("filter_until").value)
+        self.goal_distance = float(self.get_parameter("goal_distance").value)
         if not 0 <= self.safety_filter <= MAX_HORIZON:
             raise ValueError(f"safety_filter must be 0 (off) or 1 to {MAX_HORIZON} steps, got "
                              f"{self.safety_filter}")
@@ -229,6 +236,13 @@ class RobotNode(Node):
         if self.safety_filter and not (self.step_dt > 0 and np.isfinite(self.step_dt)):
             raise ValueError(f"safety_filter needs step_dt, the simulator's step [s] > 0, got "
                              f"{self.step_dt}")
+        if self.filter_until not in ("horizon", "arrival"):
+            raise ValueError(f"filter_until must be horizon or arrival, got "
+                             f"{self.filter_until!r}")
+        if self.safety_filter and self.filter_until == "arrival" and not (
+                self.goal_distance > 0 and np.isfinite(self.goal_distance)):
+            raise ValueError(f"filter_until arrival needs goal_distance, the scenario's d_min "
+                             f"[m] > 0, got {self.goal_distance}")
         if self.safety_filter and bool(self.get_parameter("train").value):
             raise ValueError("safety_filter is not for training: a Transition must carry the "
                              "command the robot sampled")
@@ -479,12 +493,15 @@ class RobotNode(Node):
         simulator sent only what is within detection range)."""
         data = self._obs
         kin = Kinematics(float(data["ego"]["radius"]), float(data["v_pref"]),
-                         float(data["max_turn"]), self.step_dt, np.inf)
+                         float(data["max_turn"]), self.step_dt, np.inf, self.goal_distance)
         status = np.asarray(data["robot_status"])
+        targets = None
+        if self.filter_until == "arrival":
+            targets = (data["target_positions"], np.asarray(data["target_claimed_by"]) < 0)
         speed, turn, replaced = filter_observed_command(
             speed, turn, data["ego"], kin, data["obstacle_states"], data["robot_states"],
             status == RobotState.STATUS_ARRIVED, status == RobotState.STATUS_ACTIVE,
-            self.safety_filter, self.filter_robots)
+            self.safety_filter, self.filter_robots, targets)
         self.stats.commands_filtered += int(replaced)
         return float(np.float32(speed)), float(np.float32(turn))
 

@@ -252,14 +252,20 @@ def _with_robots(env, active: np.ndarray, opos: np.ndarray, paths: np.ndarray,
 def filter_observed_command(speed: float, turn: float, ego: dict, kin: Kinematics,
                             obstacles: np.ndarray, robots: np.ndarray, parked: np.ndarray,
                             moving: np.ndarray, horizon: int, robots_choice: str = "none",
+                            targets: tuple[np.ndarray, np.ndarray] | None = None,
                             ) -> tuple[float, float, bool]:
     """One robot's command through `safer_commands`, from what its own observation carries
     (the ROS robot node's path; the simulator sent only what is within detection range).
 
     ego: position (2,), heading; obstacles (n_o, 5) rows [px, py, vx, vy, radius]; robots
     (n_r, 6) rows [px, py, vx, vy, heading, radius] with (n_r,) masks of the parked and the
-    moving ones.  Returns the speed, the turn and whether the command was replaced."""
+    moving ones; targets: (positions (n_t, 2), free (n_t,)) to hold the lines only until a
+    free target (`kin.goal_distance` > 0), None for the whole horizon.  Returns the speed,
+    the turn and whether the command was replaced."""
     check_robots(robots_choice)
+    if targets is not None:
+        targets = (np.asarray(targets[0], dtype=np.float64).reshape(1, -1, 2),
+                   np.asarray(targets[1], dtype=bool).reshape(1, -1))
     obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 5)
     robots = np.asarray(robots, dtype=np.float64).reshape(-1, 6)
     keep = np.zeros(len(robots), dtype=bool)
@@ -275,7 +281,7 @@ def filter_observed_command(speed: float, turn: float, ego: dict, kin: Kinematic
         np.asarray(ego["position"], dtype=np.float64).reshape(1, 1, 2),
         np.array([[float(ego["heading"])]]), np.ones((1, 1), dtype=bool),
         np.array([[speed]]), np.array([[turn]]), opos,
-        constant_velocity_paths(opos, ovel, kin.dt, horizon), orad, kin)
+        constant_velocity_paths(opos, ovel, kin.dt, horizon), orad, kin, targets=targets)
     if not replaced[0, 0]:
         return speed, turn, False
     return float(new_speed[0, 0]), float(new_turn[0, 0]), True

@@ -102,10 +102,13 @@ def check_rollout(tmp_path: Path, ros_domain: int, single_process: bool, **model
     check_bag_decodes(model.get("hops", 2) > 0, bag, result.records)
 
 
-def test_the_robot_nodes_safety_filter_equals_the_in_process_one(tmp_path: Path, ros_domain: int):
-    """`hrmr launch --safety-filter 8 --filter-robots all`: each robot node filters its own
-    command from its Observation (`filter_observed_command`); the trajectories equal the
-    in-process rollout behind `SafetyFilteredController`, which reads the whole env."""
+@pytest.mark.parametrize("until", ["horizon", "arrival"])
+def test_the_robot_nodes_safety_filter_equals_the_in_process_one(tmp_path: Path, ros_domain: int,
+                                                                 until: str):
+    """`hrmr launch --safety-filter 8 --filter-robots all [--filter-until arrival]`: each robot
+    node filters its own command from its Observation (`filter_observed_command`); the
+    trajectories equal the in-process rollout behind `SafetyFilteredController`, which reads
+    the whole env."""
     from policies.safety_filter import SafetyFilteredController
 
     policy = write_policy(tmp_path / "policy.pt", hidden=32)
@@ -113,14 +116,15 @@ def test_the_robot_nodes_safety_filter_equals_the_in_process_one(tmp_path: Path,
     result = launch(LaunchConfig(
         policy=policy, robots=ROBOTS, episodes=1, seed=SEED, record=bag, domain_id=ros_domain,
         single_process=True, quiet=True, timeout_s=240, step_deadline=30.0, hop_deadline=10.0,
-        safety_filter=8, filter_robots="all",
+        safety_filter=8, filter_robots="all", filter_until=until,
     ))
     assert result.exit_code == 0, result.failures
     config = ScenarioConfig.builtin("square_crossing").replace(num_robots=ROBOTS)
     shields = []
 
     def shielded(controller):
-        shields.append(SafetyFilteredController(controller, 8, robots="all"))
+        shields.append(SafetyFilteredController(controller, 8, robots="all",
+                                                until_arrival=until == "arrival"))
         return shields[-1]
 
     expected_pos, expected = in_process_rollout(policy, config, 0, wrap=shielded)

@@ -388,7 +388,11 @@ def test_eval_runs_a_policy_behind_the_filter(tmp_path):
                  "parked", "--no-progress", "--json", str(out)]) == 0
     result = json.loads(out.read_text())
     assert result["safety_filter"] == 8 and len(result["records"]) == 2
-    assert result["filter_robots"] == "parked"
+    assert result["filter_robots"] == "parked" and result["filter_until"] == "horizon"
+    assert main(["eval", "--policy", "orca", "--scenario", "scalability", "--robots", "12",
+                 "--episodes", "2", "--seed", "777", "--safety-filter", "8", "--filter-until",
+                 "arrival", "--no-progress", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["filter_until"] == "arrival"
 
 
 def test_the_longest_look_ahead_is_the_simulators_obstacle_rows_ahead():
@@ -448,22 +452,25 @@ def test_bad_filter_robots_are_refused():
         filter_env_commands(env, np.zeros((1, 2)), np.zeros((1, 2)), 8, robots="moving")
 
 
-@pytest.mark.parametrize("robots", ["none", "parked", "all"])
-def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots):
+@pytest.mark.parametrize("robots,until_arrival", [("none", False), ("parked", False),
+                                                   ("all", False), ("all", True)])
+def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots, until_arrival):
     """The ROS robot node filters its own command from its Observation alone
-    (`filter_observed_command`): the same commands as `filter_env_commands` on the env."""
+    (`filter_observed_command`): the same commands as `filter_env_commands` on the env, with
+    the lines held over the whole horizon or until a free target."""
     from policies.safety_filter import filter_observed_command
 
     cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=10)
     env = BatchedNavEnv(cfg, 2, seed=7, auto_reset=False)
     env.reset(7)
-    kin = Kinematics(cfg.robot_radius, cfg.v_pref, cfg.max_turn, cfg.dt, np.inf)
+    kin = Kinematics(cfg.robot_radius, cfg.v_pref, cfg.max_turn, cfg.dt, np.inf, cfg.d_min)
     rng = np.random.default_rng(1)
     compared = replaced_any = 0
     for _ in range(40):
         speed = rng.uniform(0, cfg.v_pref, (2, 12))
         turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (2, 12))
-        want_speed, want_turn, want = filter_env_commands(env, speed, turn, 8, robots=robots)
+        want_speed, want_turn, want = filter_env_commands(env, speed, turn, 8, robots=robots,
+                                                          until_arrival=until_arrival)
         opos, ovel, orad = env.obstacle_state()
         for b, i in zip(*np.nonzero(env.active & env.running[:, None]), strict=True):
             near_o = np.linalg.norm(opos[b] - env.pos[b, i], axis=-1) < cfg.detection_range
@@ -474,7 +481,8 @@ def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots):
                 kin, np.column_stack([opos[b], ovel[b], orad[b]])[near_o],
                 np.column_stack([env.pos[b], env.vel[b], env.theta[b],
                                  np.full(12, cfg.robot_radius)])[others],
-                env.arrived[b][others], env.active[b][others], 8, robots)
+                env.arrived[b][others], env.active[b][others], 8, robots,
+                (env.targets[b], env.claimed_by[b] < 0) if until_arrival else None)
             assert got[2] == want[b, i]
             assert got[0] == pytest.approx(want_speed[b, i]) and got[1] == pytest.approx(
                 want_turn[b, i])
@@ -551,3 +559,16 @@ def test_the_filtered_controller_holds_its_lines_until_arrival_when_asked():
         if until_arrival:
             assert speed[0, 0] == env.config.v_pref and turn[0, 0] == 0.0
     assert replaced == {False: 1, True: 0}
+    # the robot node's path, from what robot 0 observes: the same two answers
+    from policies.safety_filter import filter_observed_command
+
+    cfg = env.config
+    kin = Kinematics(cfg.robot_radius, cfg.v_pref, cfg.max_turn, cfg.dt, np.inf, cfg.d_min)
+    observed = dict(ego={"position": np.zeros(2), "heading": 0.0}, kin=kin,
+                    obstacles=np.zeros((0, 5)), robots=np.array([[0.4, 0, 0, 0, np.pi, 0.05]]),
+                    parked=np.array([True]), moving=np.array([False]), horizon=8,
+                    robots_choice="parked")
+    free = (env.targets[0], np.array([True, False]))
+    assert filter_observed_command(cfg.v_pref, 0.0, **observed)[2]
+    assert filter_observed_command(cfg.v_pref, 0.0, **observed, targets=free) == (
+        cfg.v_pref, 0.0, False)

@@ -241,6 +241,7 @@ def test_threads_zero_is_every_core_in_every_subcommand(monkeypatch):
     (["eval", "--policy", "orca", "--safety-filter", "33"], "--safety-filter must be 0 (off)"),
     (["launch", "--safety-filter", "-1"], "--safety-filter must be 0 (off)"),
     (["eval", "--policy", "orca", "--filter-robots", "all"], "--filter-robots needs --safety"),
+    (["eval", "--policy", "orca", "--filter-until", "arrival"], "--filter-until needs --safety"),
     (["launch", "--train", "--safety-filter", "8"], "--safety-filter is not for --train"),
 ])
 def test_bad_flags_are_one_line_naming_the_flag(argv, message, capsys):

@@ -21,8 +21,8 @@ def policy_parser(doc: str, episodes: int | None,
                   safety_filter: bool = False) -> argparse.ArgumentParser:
     """POLICY --robots N [--episodes] [--seed 777], described by the tool's docstring;
     episodes=None: no --episodes (a tool that runs env steps, which argparse then refuses);
-    safety_filter: also --safety-filter and --filter-robots, for a tool that reads only what
-    the controller does (not its network)."""
+    safety_filter: also --safety-filter, --filter-robots and --filter-until, for a tool that
+    reads only what the controller does (not its network)."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("policy", help="checkpoint, or `orca` for the ORCA baseline")
     parser.add_argument("--robots", type=int, required=True)
@@ -42,6 +42,9 @@ def policy_parser(doc: str, episodes: int | None,
     parser.add_argument("--filter-robots", default="none",
                         help="robots the safety filter avoids too, as `hrmr eval "
                         "--filter-robots` (%(default)s)")
+    parser.add_argument("--filter-until", choices=("horizon", "arrival"), default="horizon",
+                        help="the safety filter's lines, as `hrmr eval --filter-until` "
+                        "(%(default)s)")
     return parser
 
 
@@ -62,8 +65,9 @@ def scenario_and_controller(args: argparse.Namespace):
         from policies.safety_filter import SafetyFilteredController
 
         try:
-            controller = SafetyFilteredController(controller, args.safety_filter,
-                                                  robots=args.filter_robots)
+            controller = SafetyFilteredController(
+                controller, args.safety_filter, robots=args.filter_robots,
+                until_arrival=args.filter_until == "arrival")
         except ValueError as err:
             raise SystemExit(f"--safety-filter: {err}") from err
     return cfg, controller

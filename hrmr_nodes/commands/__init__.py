@@ -41,8 +41,8 @@ def threads_flag(requested: int) -> int:
 
 
 def add_safety_filter_flags(parser: argparse.ArgumentParser, where: str) -> None:
-    """`--safety-filter STEPS` and `--filter-robots R`, the same for every command that runs a
-    policy (`where`: who applies the filter, for the help)."""
+    """`--safety-filter STEPS`, `--filter-robots R` and `--filter-until U`, the same for every
+    command that runs a policy (`where`: who applies the filter, for the help)."""
     from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES
 
     parser.add_argument(
@@ -57,10 +57,16 @@ def add_safety_filter_flags(parser: argparse.ArgumentParser, where: str) -> None
         help="with --safety-filter: other robots the filter avoids besides the obstacles: "
         "none, the robots parked on their targets, or all (moving ones at their current "
         "velocity) (default: none)")
+    parser.add_argument(
+        "--filter-until", choices=("horizon", "arrival"), default=None,
+        help="with --safety-filter: hold each command's straight line over all STEPS, or only "
+        "until it brings the robot onto a free target, where the simulator parks it and what "
+        "the line meets beyond is never met (as `hrmr train --teacher-until`) (default: "
+        "horizon)")
 
 
-def safety_filter_flags(args: argparse.Namespace) -> tuple[int, str]:
-    """The checked (steps, robots) of `add_safety_filter_flags`."""
+def safety_filter_flags(args: argparse.Namespace) -> tuple[int, str, str]:
+    """The checked (steps, robots, until) of `add_safety_filter_flags`."""
     from policies.safety_filter import MAX_HORIZON
 
     if not 0 <= args.safety_filter <= MAX_HORIZON:
@@ -68,7 +74,9 @@ def safety_filter_flags(args: argparse.Namespace) -> tuple[int, str]:
                            f"{args.safety_filter}")
     if args.filter_robots is not None and not args.safety_filter:
         raise CommandError("--filter-robots needs --safety-filter STEPS")
-    return args.safety_filter, args.filter_robots or "none"
+    if args.filter_until is not None and not args.safety_filter:
+        raise CommandError("--filter-until needs --safety-filter STEPS")
+    return args.safety_filter, args.filter_robots or "none", args.filter_until or "horizon"
 
 
 def renamed_flag(parser: argparse.ArgumentParser, old: str, new: str) -> None:

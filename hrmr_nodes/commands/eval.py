@@ -84,24 +84,27 @@ def load_controller(policy: str, deterministic: bool, orca_assignment: str = "op
         raise CommandError(f"--policy {policy}: cannot load the checkpoint ({err})") from err
 
 
-def filtered(controller, safety_filter: int, filter_robots: str = "none"):
+def filtered(controller, safety_filter: int, filter_robots: str = "none",
+             filter_until: str = "horizon"):
     """`controller` behind the safety filter of `--safety-filter` (0: as it is)."""
     if safety_filter == 0:
         return controller
     from policies.safety_filter import SafetyFilteredController
 
-    return SafetyFilteredController(controller, safety_filter, robots=filter_robots)
+    return SafetyFilteredController(controller, safety_filter, robots=filter_robots,
+                                    until_arrival=filter_until == "arrival")
 
 
 def worker_controller(policy: str, deterministic: bool, orca_assignment: str, threads: int,
-                      safety_filter: int = 0, filter_robots: str = "none"):
+                      safety_filter: int = 0, filter_robots: str = "none",
+                      filter_until: str = "horizon"):
     """The controller of one `--workers` process, with the parent's torch threads (a thread
     count changes the last bits of a policy's actions)."""
     import torch
 
     torch.set_num_threads(threads)
     return filtered(load_controller(policy, deterministic, orca_assignment), safety_filter,
-                    filter_robots)
+                    filter_robots, filter_until)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,13 +122,13 @@ def run(args: argparse.Namespace) -> int:
     args.threads = threads_flag(args.threads)
     if args.workers < 1:
         raise CommandError("--workers must be >= 1")
-    args.safety_filter, args.filter_robots = safety_filter_flags(args)
+    args.safety_filter, args.filter_robots, args.filter_until = safety_filter_flags(args)
     import torch
 
     torch.set_num_threads(args.threads)
     controller = filtered(load_controller(args.policy, deterministic=not args.stochastic,
                                           orca_assignment=args.orca_assignment),
-                          args.safety_filter, args.filter_robots)
+                          args.safety_filter, args.filter_robots, args.filter_until)
     n_plot = args.plot_episodes if args.plot is not None else 0
     start = time.perf_counter()
     try:
@@ -134,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
             record_trajectories=n_plot, progress=not args.no_progress, workers=args.workers,
             make_controller=functools.partial(
                 worker_controller, args.policy, not args.stochastic, args.orca_assignment,
-                args.threads, args.safety_filter, args.filter_robots),
+                args.threads, args.safety_filter, args.filter_robots, args.filter_until),
         )
     except ConfigError as err:
         raise CommandError(str(err)) from err
@@ -142,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
     metrics = dict(result.metrics, policy=args.policy, deterministic=not args.stochastic,
                    safety_filter=args.safety_filter,
                    filter_robots=args.filter_robots if args.safety_filter else None,
+                   filter_until=args.filter_until if args.safety_filter else None,
                    wall_s=round(wall, 3))
     print(format_table(metrics, title=f"policy {args.policy}"))
     print(f"({wall:.1f} s)")

@@ -160,7 +160,7 @@ def config_from_args(args: argparse.Namespace):
         raise CommandError("--episodes must be >= 1")
     if args.foxglove is not None and not 1 <= args.foxglove <= 65535:
         raise CommandError(f"--foxglove must be a port in 1..65535, got {args.foxglove}")
-    safety_filter, filter_robots = safety_filter_flags(args)
+    safety_filter, filter_robots, filter_until = safety_filter_flags(args)
     if args.safety_filter and getattr(args, "train", False):
         raise CommandError("--safety-filter is not for --train: a Transition must carry the "
                            "command the robot sampled")
@@ -179,7 +179,7 @@ def config_from_args(args: argparse.Namespace):
         scenario_overrides=_overrides(args.scn_set),
         params_file=args.ros_params, mode=args.mode, step_deadline=args.step_deadline,
         hop_deadline=args.hop_deadline, stochastic=args.stochastic, quiet=args.no_progress,
-        safety_filter=safety_filter, filter_robots=filter_robots,
+        safety_filter=safety_filter, filter_robots=filter_robots, filter_until=filter_until,
         foxglove_port=args.foxglove, foxglove_host=args.foxglove_host,
         **_train_options(args),
     )

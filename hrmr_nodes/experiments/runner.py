@@ -64,7 +64,10 @@ def _filter_key(method: Method) -> dict:
     """The safety filter in a cell's key, only where there is one (older keys stay valid)."""
     if not method.safety_filter:
         return {}
-    return {"safety_filter": method.safety_filter, "filter_robots": method.filter_robots}
+    key = {"safety_filter": method.safety_filter, "filter_robots": method.filter_robots}
+    if method.filter_until != "horizon":
+        key["filter_until"] = method.filter_until
+    return key
 
 
 def _cache_file(method_key: str, policy: str, resolved: dict, episodes: int,
@@ -182,7 +185,7 @@ def evaluate_cell(
     config = ScenarioConfig.from_dict(scenario)
     controller = filtered(load_controller(str(method.path or "orca"), deterministic=True,
                                           orca_assignment=method.orca_assignment),
-                          method.safety_filter, method.filter_robots)
+                          method.safety_filter, method.filter_robots, method.filter_until)
     start = time.perf_counter()
     result = evaluate(controller, config, episodes, seed, batch_size=100,
                       record_trajectories=trajectories)

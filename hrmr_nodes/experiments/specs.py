@@ -36,6 +36,8 @@ class Method:
     policy alone)"""
     filter_robots: str = "none"
     """the robots the filter avoids too (`policies.safety_filter.ROBOT_CHOICES`)"""
+    filter_until: str = "horizon"
+    """the filter's lines: over its whole look-ahead, or until a free target ("arrival")"""
 
     @property
     def path(self) -> Path | None:
