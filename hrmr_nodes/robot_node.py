@@ -31,7 +31,7 @@ from hrmr_msgs_py.auth import Authenticator
 from hrmr_msgs_py.convert import MessageError, from_msg, to_msg
 from hrmr_msgs_py.peek import comm_routing
 from hrmr_msgs_py.qos import COMM_QOS, CONTROL_QOS
-from policies.config import recipe_speed_entropy_weight
+from policies.config import UNTIL_CHOICES, recipe_speed_entropy_weight
 from policies.controller import load_model
 from policies.meppo import objective_entropy
 from policies.model import (
@@ -236,8 +236,8 @@ class RobotNode(Node):
         if self.safety_filter and not (self.step_dt > 0 and np.isfinite(self.step_dt)):
             raise ValueError(f"safety_filter needs step_dt, the simulator's step [s] > 0, got "
                              f"{self.step_dt}")
-        if self.filter_until not in ("horizon", "arrival"):
-            raise ValueError(f"filter_until must be horizon or arrival, got "
+        if self.filter_until not in UNTIL_CHOICES:
+            raise ValueError(f"filter_until must be one of {UNTIL_CHOICES}, got "
                              f"{self.filter_until!r}")
         if self.safety_filter and self.filter_until == "arrival" and not (
                 self.goal_distance > 0 and np.isfinite(self.goal_distance)):

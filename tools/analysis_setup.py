@@ -12,6 +12,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from policies.config import UNTIL_CHOICES  # noqa: E402
 from policies.controller import load_controller  # noqa: E402
 from sim_node.config import ConfigError, ScenarioConfig  # noqa: E402
 from sim_node.orca_baseline import OrcaController  # noqa: E402
@@ -42,7 +43,7 @@ def policy_parser(doc: str, episodes: int | None,
     parser.add_argument("--filter-robots", default="none",
                         help="robots the safety filter avoids too, as `hrmr eval "
                         "--filter-robots` (%(default)s)")
-    parser.add_argument("--filter-until", choices=("horizon", "arrival"), default="horizon",
+    parser.add_argument("--filter-until", choices=UNTIL_CHOICES, default="horizon",
                         help="the safety filter's lines, as `hrmr eval --filter-until` "
                         "(%(default)s)")
     return parser

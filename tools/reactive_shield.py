@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from analysis_setup import policy_parser, scenario_and_controller
 
+from policies.config import UNTIL_CHOICES
 from policies.safety_filter import (
     MAX_HORIZON,
     PREDICTIONS,
@@ -56,7 +57,7 @@ def main() -> int:
     parser.add_argument("--filter-robots", choices=ROBOT_CHOICES, default="none",
                         help="other robots the filter avoids too: none, those parked on their "
                         "targets, or all (moving ones at current velocity) (%(default)s)")
-    parser.add_argument("--until", choices=("horizon", "arrival", "both"), default="horizon",
+    parser.add_argument("--until", choices=(*UNTIL_CHOICES, "both"), default="horizon",
                         help="hold each line over the whole horizon, or only until it brings "
                         "the robot onto a free target, or a row for each (%(default)s)")
     args = parser.parse_args()
@@ -65,7 +66,7 @@ def main() -> int:
                      f"rows ahead), got {args.horizon}")
     cfg, controller = scenario_and_controller(args)
     plain = evaluate(controller, cfg, args.episodes, args.seed).metrics
-    untils = ("horizon", "arrival") if args.until == "both" else (args.until,)
+    untils = UNTIL_CHOICES if args.until == "both" else (args.until,)
     rows, shields = [("policy", plain)], {}
     for until in untils:
         shield = SafetyFilteredController(controller, args.horizon, args.margin,

@@ -43,6 +43,7 @@ def threads_flag(requested: int) -> int:
 def add_safety_filter_flags(parser: argparse.ArgumentParser, where: str) -> None:
     """`--safety-filter STEPS`, `--filter-robots R` and `--filter-until U`, the same for every
     command that runs a policy (`where`: who applies the filter, for the help)."""
+    from policies.config import UNTIL_CHOICES
     from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES
 
     parser.add_argument(
@@ -58,7 +59,7 @@ def add_safety_filter_flags(parser: argparse.ArgumentParser, where: str) -> None
         "none, the robots parked on their targets, or all (moving ones at their current "
         "velocity) (default: none)")
     parser.add_argument(
-        "--filter-until", choices=("horizon", "arrival"), default=None,
+        "--filter-until", choices=UNTIL_CHOICES, default=None,
         help="with --safety-filter: hold each command's straight line over all STEPS, or only "
         "until it brings the robot onto a free target, where the simulator parks it and what "
         "the line meets beyond is never met (as `hrmr train --teacher-until`) (default: "
