@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -99,16 +100,20 @@ def test_obstacle_hits_attention_needs_a_checkpoint():
 def test_reactive_shield_compares_the_policy_with_and_without_the_filter():
     done = subprocess.run(
         [sys.executable, "tools/reactive_shield.py", "policies/checkpoints/hrmr-navi-scal-v7.pt",
-         "--robots", "12", "--scenario", "scalability", "--episodes", "2"],
+         "--robots", "12", "--scenario", "scalability", "--episodes", "2", "--until", "both"],
         cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    rows = {line[:22].strip(): [float(x) for x in line[22:].split()]
-            for line in done.stdout.splitlines() if line.startswith("policy")}
-    assert set(rows) == {"policy", "policy + filter"}
+    rows = {line[:32].strip(): [float(x) for x in line[32:].split()]
+            for line in done.stdout.splitlines()
+            if line.startswith("policy") and "replaced" not in line}
+    assert set(rows) == {"policy", "policy + filter", "policy + filter (until arrival)"}
     for success, timeout, *_ in rows.values():
         assert 0.0 <= success <= 1.0 and 0.0 <= timeout <= 1.0
-    replaced, decisions = (int(w) for w in done.stdout.split("replaced ")[1].split()[::2][:2])
-    assert 0 < replaced < decisions
+    counts = {m[1]: (int(m[2]), int(m[3])) for m in re.finditer(
+        r"^(.+): replaced (\d+) of (\d+) robot decisions", done.stdout, re.MULTILINE)}
+    assert set(counts) == {"policy + filter", "policy + filter (until arrival)"}
+    for replaced, decisions in counts.values():
+        assert 0 < replaced < decisions
     bad = subprocess.run([sys.executable, "tools/reactive_shield.py", "orca", "--robots", "3",
                           "--horizon", "40"], cwd=REPO, capture_output=True, text=True,
                          timeout=60)
