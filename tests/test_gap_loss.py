@@ -66,7 +66,7 @@ def test_the_clip_at_v_pref_passes_the_gradient_straight_through():
         raw = torch.tensor([[2.5, 0.0]], requires_grad=True)
         speed, _ = to_env_action(raw, torch.tensor([V_PREF]), KIN.max_turn, KIN.speed_headroom,
                                  straight_through=straight)
-        assert float(speed) == pytest.approx(V_PREF)
+        assert float(speed.detach()) == pytest.approx(V_PREF)
         speed.sum().backward()
         grads[straight] = float(raw.grad[0, 0])
     assert grads[False] == 0.0 and grads[True] > 0.0
