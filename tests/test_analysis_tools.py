@@ -325,3 +325,29 @@ def test_timeouts_counts_the_steps_outside_the_arena_apart_for_the_last_robot(mo
     alone, crowd = outside_shares(trace)
     assert alone == pytest.approx(0.5)  # steps 2 and 3 alone, outside at step 2
     assert crowd == pytest.approx(0.25)  # steps 0 and 1, two robots each: robot 0 at step 1
+
+
+def test_averaged_commands_of_one_policy_twice_are_that_policy(monkeypatch):
+    """Two copies of one policy average to its own commands and vote its own targets, so the
+    episodes end as the policy's alone do; a second, different policy changes them."""
+    monkeypatch.syspath_prepend(str(REPO / "tools"))
+    from averaged_commands import AveragedCommands
+
+    from policies.controller import load_controller
+    from sim_node.config import ScenarioConfig
+    from sim_node.evaluate import evaluate
+
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12)
+    v9 = "policies/checkpoints/hrmr-navi-scal-v9.pt"
+
+    def records(controller):
+        return [(r["outcome"], r["steps"]) for r in
+                evaluate(controller, cfg, 4, 777).records]
+
+    alone = records(load_controller(v9))
+    assert records(AveragedCommands([load_controller(v9), load_controller(v9)])) == alone
+    other = AveragedCommands([load_controller(v9), load_controller(POLICY)])
+    assert records(other) != alone
+    done = subprocess.run([sys.executable, "tools/averaged_commands.py", v9, "--robots", "3"],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2 and "two or more policies" in done.stderr

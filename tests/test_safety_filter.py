@@ -465,12 +465,15 @@ def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots, u
     env.reset(7)
     kin = Kinematics(cfg.robot_radius, cfg.v_pref, cfg.max_turn, cfg.dt, np.inf, cfg.d_min)
     rng = np.random.default_rng(1)
-    compared = replaced_any = 0
+    compared = replaced_any = spared = 0
     for _ in range(40):
         speed = rng.uniform(0, cfg.v_pref, (2, 12))
         turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (2, 12))
         want_speed, want_turn, want = filter_env_commands(env, speed, turn, 8, robots=robots,
                                                           until_arrival=until_arrival)
+        if until_arrival:  # commands the whole horizon would replace and arrival spares
+            spared += int((filter_env_commands(env, speed, turn, 8, robots=robots)[2]
+                           & ~want).sum())
         opos, ovel, orad = env.obstacle_state()
         for b, i in zip(*np.nonzero(env.active & env.running[:, None]), strict=True):
             near_o = np.linalg.norm(opos[b] - env.pos[b, i], axis=-1) < cfg.detection_range
@@ -490,6 +493,7 @@ def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots, u
             replaced_any += int(got[2])
         env.step(speed, turn, np.zeros((2, 12), np.int64))
     assert compared > 100 and replaced_any > 0
+    assert spared > 0 or not until_arrival  # the case exercises the lines' end
 
 
 def test_the_grid_for_the_unsafe_robots_only_gives_what_the_grid_for_every_robot_gives():
