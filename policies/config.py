@@ -227,6 +227,13 @@ class MEPPOConfig:
     """how far the safety teacher holds each command's line: the whole horizon, or until it
     brings the robot onto a free target ("arrival", as `gap_until`), so that it does not
     turn a robot away from its target for what passes beyond it."""
+    teacher_grid: str = "5x9"
+    """the safety teacher's candidate grid, "SPEEDSxTURNS" (`policies.safety_filter.parse_grid`).
+    Why finer: a label is the safe candidate nearest the deterministic command, so on 5x9 it
+    overshoots the change that would do by up to half a grid step (7.5 degrees, an eighth of
+    v_pref); on 9x25 the labels of scal-v9 at 20 robots lie half as far from its mean, and a fit
+    to them carries over to held-out encounters somewhat better (`tools/teacher_error.py
+    --grid`)."""
     teacher_space: str = "raw"
     """where the teacher's squared distance is taken: "raw" (the Gaussian's pre-squash u) or
     "command" (tanh u, the command's share of its range).  Why "command": the filter's grid
@@ -280,7 +287,7 @@ class MEPPOConfig:
             raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
         if not (self.teacher_weight >= 0.0 and math.isfinite(self.teacher_weight)):
             raise ValueError(f"teacher_weight must be a number >= 0, got {self.teacher_weight}")
-        from policies.safety_filter import MAX_HORIZON, PREDICTIONS, ROBOT_CHOICES
+        from policies.safety_filter import MAX_HORIZON, PREDICTIONS, ROBOT_CHOICES, parse_grid
 
         if self.teacher_robots not in ROBOT_CHOICES:
             raise ValueError(f"teacher_robots must be one of {ROBOT_CHOICES}, got "
@@ -309,6 +316,10 @@ class MEPPOConfig:
                              f"{self.gap_horizon}")
         if not (self.gap_margin >= 0.0 and math.isfinite(self.gap_margin)):
             raise ValueError(f"gap_margin must be a number >= 0 [m], got {self.gap_margin}")
+        try:
+            parse_grid(self.teacher_grid)
+        except ValueError as error:
+            raise ValueError(f"teacher_grid: {error}") from None
         if self.teacher_until not in UNTIL_CHOICES:
             raise ValueError(f"teacher_until must be one of {UNTIL_CHOICES}, got "
                              f"{self.teacher_until!r}")

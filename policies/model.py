@@ -29,7 +29,7 @@ from torch import nn
 
 from policies.baseline_encoders import AgentRowsLSTM, AttentionPoolEncoder, agent_rows
 from policies.config import ModelConfig
-from policies.safety_filter import TURN_STEPS
+from policies.safety_filter import DEFAULT_GRID
 from sim_node.observation import (
     EGO_DIM,
     EGO_DIM_BASE,
@@ -481,9 +481,9 @@ def obstacle_closing_features(ego: torch.Tensor, obstacles: torch.Tensor,
     return feats * mask.unsqueeze(-1).to(feats.dtype)
 
 
-CLEARANCE_TURNS = TURN_STEPS
+CLEARANCE_TURNS = DEFAULT_GRID[1]
 """heading changes of the fan, evenly from -CLEARANCE_MAX_TURN to +CLEARANCE_MAX_TURN: the
-safety filter's grid, whose choice the fan's columns are meant to inform"""
+safety filter's default grid, whose choice the fan's columns are meant to inform"""
 CLEARANCE_MAX_TURN = math.radians(60.0)
 """the fan's widest heading change: the scenarios' max_turn"""
 CLEARANCE_HORIZON_S = 3.0

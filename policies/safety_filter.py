@@ -22,10 +22,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SPEED_FRACTIONS = np.linspace(0.0, 1.0, 5)
-"""the grid's speeds, as shares of v_pref"""
-TURN_STEPS = 9
-"""the grid's heading changes, evenly from -max_turn to +max_turn"""
+DEFAULT_GRID = (5, 9)
+"""(speeds, heading changes) of the candidate grid: speeds evenly from 0 to v_pref, heading
+changes evenly from -max_turn to +max_turn (15 degree steps at 60 degrees).  Every measurement
+before the grid became an option (`parse_grid`) used this one."""
+MAX_GRID = 65
+"""the most grid points along either axis: the candidates are checked over every step of the
+horizon against every obstacle, so their count multiplies the filter's work"""
 MAX_HORIZON = 32
 """the longest look-ahead [steps]: the obstacle rows the simulator computes ahead of the
 current step (`sim_node.env.OBSTACLE_ROWS_AHEAD`, which the true-path variant reads)"""
@@ -72,12 +75,38 @@ def constant_velocity_paths(opos: np.ndarray, ovel: np.ndarray, dt: float,
     return opos[:, None] + ovel[:, None] * steps[None, :, None, None]
 
 
-def candidate_grid(kin: Kinematics) -> tuple[np.ndarray, np.ndarray]:
+def parse_grid(text: str) -> tuple[int, int]:
+    """"SxT" -> (S, T): S speeds (0 and v_pref among them, so S >= 2) by T heading changes (odd,
+    so that straight on is one).  Why a finer grid: the filter's replacement is the candidate
+    nearest the robot's own command among the safe ones, so on the default grid it jumps by
+    15 degrees and a quarter of v_pref; a finer one gives nearly the smallest change that is
+    safe, a label that moves less from one encounter to the next (`tools/teacher_error.py`)."""
+    parts = str(text).lower().split("x")
+    try:
+        speeds, turns = (int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"a grid is SPEEDSxTURNS, e.g. 5x9, got {text!r}") from None
+    if not 2 <= speeds <= MAX_GRID:
+        raise ValueError(f"a grid needs 2 to {MAX_GRID} speeds (0 and v_pref included), got "
+                         f"{speeds} in {text!r}")
+    if not (1 <= turns <= MAX_GRID and turns % 2 == 1):
+        raise ValueError(f"a grid needs an odd number of heading changes from 1 to {MAX_GRID} "
+                         f"(straight on among them), got {turns} in {text!r}")
+    return speeds, turns
+
+
+def grid_name(grid: tuple[int, int]) -> str:
+    return f"{grid[0]}x{grid[1]}"
+
+
+def candidate_grid(kin: Kinematics, grid: tuple[int, int] = DEFAULT_GRID,
+                   ) -> tuple[np.ndarray, np.ndarray]:
     """(C,) speeds [m/s] and heading changes [rad]: standing still, and every grid speed
     above 0 with every grid heading change."""
-    turns = np.linspace(-kin.max_turn, kin.max_turn, TURN_STEPS)
-    moving = SPEED_FRACTIONS[1:] * kin.v_pref
-    speed = np.concatenate([[0.0], np.repeat(moving, TURN_STEPS)])
+    speeds, turn_steps = grid
+    turns = np.linspace(-kin.max_turn, kin.max_turn, turn_steps)
+    moving = np.linspace(0.0, 1.0, speeds)[1:] * kin.v_pref
+    speed = np.concatenate([[0.0], np.repeat(moving, turn_steps)])
     turn = np.concatenate([[0.0], np.tile(turns, len(moving))])
     return speed, turn
 
@@ -123,6 +152,7 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
                    turn: np.ndarray, opos: np.ndarray, paths: np.ndarray, orad: np.ndarray,
                    kin: Kinematics, margin: float = 0.0, considered: np.ndarray | None = None,
                    targets: tuple[np.ndarray, np.ndarray] | None = None,
+                   grid: tuple[int, int] = DEFAULT_GRID,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The commands (speed, turn: (B, N)) with each active robot's unsafe one replaced.
 
@@ -135,7 +165,8 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     within it of an obstacle is unsafe too, and among the commands that avoid contact equally
     long the one that keeps the margin longest is taken.  targets: (positions (B, T, 2), free
     (B, T)) to hold each line only until it brings the robot onto a free target
-    (`beyond_arrival`), None to hold it over the whole horizon.
+    (`beyond_arrival`), None to hold it over the whole horizon.  grid: the candidates'
+    (speeds, heading changes) (`parse_grid`).
     """
     speed = np.clip(np.asarray(speed, dtype=np.float64), 0.0, kin.v_pref)
     turn = np.clip(np.asarray(turn, dtype=np.float64), -kin.max_turn, kin.max_turn)
@@ -172,7 +203,7 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
         return speed, turn, replaced
     # the grid only for the unsafe robots (a few in a hundred): each one its own batch row
     b, n = np.nonzero(unsafe)
-    grid_speed, grid_turn = candidate_grid(kin)
+    grid_speed, grid_turn = candidate_grid(kin, grid)
     grid_vel = _velocities(theta[b, n, None], grid_speed, grid_turn)  # (K, C, 2)
     grid_first = clear_for(pos[b, n, None], grid_vel[:, None], paths[b], orad[b],
                            seen[b, n, None], b)[0][:, 0]
@@ -194,7 +225,7 @@ def _velocities(theta: np.ndarray, speed: np.ndarray, turn: np.ndarray) -> np.nd
 
 def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
                         margin: float = 0.0, true_paths: bool = False, robots: str = "none",
-                        until_arrival: bool = False,
+                        until_arrival: bool = False, grid: tuple[int, int] = DEFAULT_GRID,
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`safer_commands` on a `sim_node.env.BatchedNavEnv`'s current state.
 
@@ -204,7 +235,7 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
     avoided too (`ROBOT_CHOICES`), only those a robot could observe: the parked ones where
     the scenario keeps them as obstacles, the moving ones at their current velocity.
     until_arrival: each line ends where it brings the robot onto a free target
-    (`beyond_arrival`).
+    (`beyond_arrival`).  grid: the candidates (`parse_grid`).
     """
     check_robots(robots)
     kin = Kinematics.of(env.config)
@@ -225,7 +256,7 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
                                                      robots == "all")
     targets = (env.targets, env.claimed_by < 0) if until_arrival else None
     return safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin,
-                          margin, considered, targets)
+                          margin, considered, targets, grid)
 
 
 def _with_robots(env, active: np.ndarray, opos: np.ndarray, paths: np.ndarray,
@@ -292,11 +323,13 @@ class SafetyFilteredController:
     changes passed through `filter_env_commands`; its target choices are kept.
 
     until_arrival: each line ends where it brings the robot onto a free target, as the
-    trainer's teacher does with `--teacher-until arrival`.  Counts the active robot decisions
+    trainer's teacher does with `--teacher-until arrival`; grid: the candidates
+    (`parse_grid`).  Counts the active robot decisions
     it saw and replaced (`decisions`, `replaced`)."""
 
     def __init__(self, inner, horizon: int, margin: float = 0.0, true_paths: bool = False,
-                 robots: str = "none", until_arrival: bool = False):
+                 robots: str = "none", until_arrival: bool = False,
+                 grid: tuple[int, int] = DEFAULT_GRID):
         if not 1 <= horizon <= MAX_HORIZON:
             raise ValueError(f"safety filter horizon must be 1 to {MAX_HORIZON} steps, got "
                              f"{horizon}")
@@ -304,6 +337,7 @@ class SafetyFilteredController:
         self.inner, self.horizon, self.margin, self.true_paths, self.robots = (
             inner, horizon, margin, true_paths, robots)
         self.until_arrival = until_arrival
+        self.grid = parse_grid(grid_name(grid))
         self.decisions = self.replaced = 0
 
     def reset(self, env) -> None:
@@ -313,7 +347,7 @@ class SafetyFilteredController:
         speed, turn, target = self.inner.act(env, obs)
         new_speed, new_turn, replaced = filter_env_commands(
             env, speed, turn, self.horizon, self.margin, self.true_paths, self.robots,
-            self.until_arrival)
+            self.until_arrival, self.grid)
         self.decisions += int((env.active & env.running[:, None]).sum())
         self.replaced += int(replaced.sum())
         return (np.where(replaced, new_speed, speed).astype(np.asarray(speed).dtype),

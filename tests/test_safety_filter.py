@@ -266,20 +266,20 @@ def test_the_teachers_margin_and_true_paths_reach_its_labels(monkeypatch):
     seen_settings = []
 
     def recording(env, speed, turn, horizon, margin=0.0, true_paths=False, robots="none",
-                  until_arrival=False):
-        seen_settings.append((horizon, margin, true_paths, robots, until_arrival))
+                  until_arrival=False, grid=(5, 9)):
+        seen_settings.append((horizon, margin, true_paths, robots, until_arrival, grid))
         return filter_env_commands(env, speed, turn, horizon, margin, true_paths, robots,
-                                   until_arrival)
+                                   until_arrival, grid)
 
     monkeypatch.setattr(trainer_module, "filter_env_commands", recording)
     trainer = trainer_module.Trainer(
         cfg, ModelConfig(hidden=16),
         MEPPOConfig(teacher_weight=1.0, teacher_horizon=12, teacher_margin=0.05,
                     teacher_prediction="true", teacher_robots="parked",
-                    teacher_until="arrival"),
+                    teacher_until="arrival", teacher_grid="9x25"),
         RunConfig(num_envs=2, steps_per_update=8, total_steps=16, seed=0))
     trainer.train_update()
-    assert set(seen_settings) == {(12, 0.05, True, "parked", True)}
+    assert set(seen_settings) == {(12, 0.05, True, "parked", True, (9, 25))}
 
 
 def test_until_arrival_keeps_a_command_onto_a_free_target_before_an_obstacles_path():
@@ -373,7 +373,8 @@ def test_teacher_envs_need_the_teacher_and_a_sampled_env():
                                     {"teacher_robots": "some"}, {"teacher_envs": -1},
                                     {"teacher_margin": -0.01}, {"teacher_margin": math.inf},
                                     {"teacher_prediction": "linear"},
-                                    {"teacher_space": "tanh"}, {"teacher_until": "never"}])
+                                    {"teacher_space": "tanh"}, {"teacher_until": "never"},
+                                    {"teacher_grid": "4x8"}, {"teacher_grid": "9"}])
 def test_bad_teacher_settings_are_refused(kwargs):
     with pytest.raises(ValueError, match="teacher_"):
         MEPPOConfig(**kwargs)
@@ -576,3 +577,69 @@ def test_the_filtered_controller_holds_its_lines_until_arrival_when_asked():
     assert filter_observed_command(cfg.v_pref, 0.0, **observed)[2]
     assert filter_observed_command(cfg.v_pref, 0.0, **observed, targets=free) == (
         cfg.v_pref, 0.0, False)
+
+
+@pytest.mark.parametrize("text, message", [("9", "SPEEDSxTURNS"), ("ax9", "SPEEDSxTURNS"),
+                                           ("1x9", "2 to 65 speeds"), ("66x9", "2 to 65"),
+                                           ("5x8", "odd number"), ("5x0", "odd number"),
+                                           ("5x67", "odd number")])
+def test_a_bad_grid_is_refused_by_what_is_wrong(text, message):
+    from policies.safety_filter import parse_grid
+
+    with pytest.raises(ValueError, match=message):
+        parse_grid(text)
+
+
+def test_the_grid_has_standing_still_and_every_speed_by_every_heading_change():
+    from policies.safety_filter import DEFAULT_GRID, candidate_grid, grid_name, parse_grid
+
+    assert parse_grid("9X25") == (9, 25) and grid_name(DEFAULT_GRID) == "5x9"
+    speed, turn = candidate_grid(KIN, (9, 25))
+    assert len(speed) == len(turn) == 1 + 8 * 25
+    assert speed[0] == 0.0 and turn[0] == 0.0 and speed.max() == pytest.approx(KIN.v_pref)
+    assert np.unique(np.round(speed[1:] / KIN.v_pref, 9)).tolist() == pytest.approx(
+        [k / 8 for k in range(1, 9)])
+    assert abs(turn).max() == pytest.approx(KIN.max_turn) and 0.0 in turn[1:]
+
+
+def test_a_finer_grid_that_holds_the_default_replaces_no_worse_and_nearer():
+    """9x25 holds every point of 5x9, so wherever a robot's command is unsafe the finer grid's
+    choice stays clear at least as long, and where as long, lies no farther from the robot's
+    own command; on random commands it picks other commands, mostly nearer ones."""
+    from policies.safety_filter import first_touch
+
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=20, num_obstacles=10)
+    env = BatchedNavEnv(cfg, 8, seed=4, auto_reset=False)
+    env.reset(4)
+    kin = Kinematics.of(cfg)
+    rng = np.random.default_rng(1)
+    replaced = nearer = 0
+    for _ in range(20):
+        speed = rng.uniform(0, cfg.v_pref, (8, 20))
+        turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (8, 20))
+        opos, ovel, orad = env.obstacle_state()
+        paths = constant_velocity_paths(opos, ovel, kin.dt, 8)
+        active = env.active & env.running[:, None]
+        args = (env.pos, env.theta, active, speed, turn, opos, paths, orad, kin)
+        coarse = safer_commands(*args)
+        fine = safer_commands(*args, grid=(9, 25))
+        seen = np.linalg.norm(env.pos[:, :, None] - opos[:, None], axis=-1) < kin.detection_range
+
+        own = np.stack([speed * np.cos(env.theta + turn), speed * np.sin(env.theta + turn)], -1)
+        clear, deviation = [], []
+        for new_speed, new_turn, _ in (coarse, fine):
+            vel = np.stack([new_speed * np.cos(env.theta + new_turn),
+                            new_speed * np.sin(env.theta + new_turn)], -1)
+            clear.append(first_touch(env.pos, vel[:, :, None], paths, orad, seen,
+                                     kin.robot_radius, kin.dt, 0.0)[..., 0])
+            deviation.append(np.linalg.norm(vel - own, axis=-1))
+        (c_clear, f_clear), (c_dev, f_dev) = clear, deviation
+        both = coarse[2]
+        assert not (coarse[2] & ~fine[2]).any()  # unsafe is unsafe whatever the grid
+        assert (f_clear[both] >= c_clear[both]).all()
+        tie = both & (f_clear == c_clear)
+        assert (f_dev[tie] <= c_dev[tie] + 1e-12).all()
+        replaced += int(both.sum())
+        nearer += int((tie & (f_dev < c_dev - 1e-9)).sum())
+        env.step(speed, turn, np.zeros((8, 20), np.int64))
+    assert replaced > 20 and nearer > replaced // 2

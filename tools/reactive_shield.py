@@ -3,7 +3,7 @@ episodes? (issue 11: are the obstacle hits of scal-v7 avoidable at all?)
 
     .venv/bin/python tools/reactive_shield.py POLICY.pt --robots N --scenario scalability
         [--episodes 500] [--seed 777] [--horizon 8] [--margin 0.0] [--prediction constant]
-        [--until horizon|arrival|both]
+        [--until horizon|arrival|both] [--grid 5x9]
 
 A reactive filter sits after the policy.  At every step each active robot's action is checked:
 the robot is moved straight on at the action's new heading and speed for `--horizon` steps,
@@ -34,6 +34,8 @@ from policies.safety_filter import (
     PREDICTIONS,
     ROBOT_CHOICES,
     SafetyFilteredController,
+    grid_name,
+    parse_grid,
 )
 from sim_node.evaluate import evaluate
 
@@ -60,7 +62,14 @@ def main() -> int:
     parser.add_argument("--until", choices=(*UNTIL_CHOICES, "both"), default="horizon",
                         help="hold each line over the whole horizon, or only until it brings "
                         "the robot onto a free target, or a row for each (%(default)s)")
+    parser.add_argument("--grid", default="5x9", metavar="SxT",
+                        help="the filter's candidates: speeds from 0 to v_pref by (odd) heading "
+                        "changes, as `hrmr train --teacher-grid` (%(default)s)")
     args = parser.parse_args()
+    try:
+        args.grid = parse_grid(args.grid)
+    except ValueError as error:
+        parser.error(f"--grid: {error}")
     if not 1 <= args.horizon <= MAX_HORIZON:
         parser.error(f"--horizon must be 1 to {MAX_HORIZON} steps (the simulator's obstacle "
                      f"rows ahead), got {args.horizon}")
@@ -72,13 +81,14 @@ def main() -> int:
         shield = SafetyFilteredController(controller, args.horizon, args.margin,
                                           true_paths=args.prediction == "true",
                                           robots=args.filter_robots,
-                                          until_arrival=until == "arrival")
+                                          until_arrival=until == "arrival", grid=args.grid)
         name = "policy + filter" + (" (until arrival)" if until == "arrival" else "")
         rows.append((name, evaluate(shield, cfg, args.episodes, args.seed).metrics))
         shields[name] = shield
     print(f"{args.policy} on {args.scenario}, N = {cfg.num_robots}, M = {cfg.n_obstacles}, "
           f"seed {args.seed}, {args.episodes} episodes; filter: {args.prediction} velocity, "
-          f"{args.horizon} steps, margin {args.margin} m, other robots: {args.filter_robots}")
+          f"{args.horizon} steps, margin {args.margin} m, other robots: {args.filter_robots}, "
+          f"grid {grid_name(args.grid)}")
     print(f"{'':<32}" + "".join(f"{k:>15}" for k in _summary(plain)))
     for name, metrics in rows:
         print(f"{name:<32}" + "".join(f"{v:>15.3f}" for v in _summary(metrics).values()))

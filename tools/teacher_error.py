@@ -3,7 +3,7 @@ part of the command? (issue 11: what the teacher's term spends its pull on)
 
     .venv/bin/python tools/teacher_error.py POLICY.pt --robots N --scenario scalability
         [--steps 300] [--envs 8] [--seed 777] [--horizon 12] [--filter-robots all]
-        [--fit-steps 0 --space command --lr 1e-4]
+        [--grid 5x9] [--fit-steps 0 --space command --lr 1e-4]
 
 The policy drives `--envs` seeded envs deterministically (as `hrmr eval` does) for `--steps`
 steps; at each step the teacher (`policies.safety_filter`, what `hrmr train --teacher-weight`
@@ -25,7 +25,13 @@ from analysis_setup import policy_parser, scenario_and_controller
 from policies.config import TEACHER_SPACES, MEPPOConfig
 from policies.meppo import stack_obs, teacher_loss
 from policies.model import RAW_LIMIT, TorchObs, batched_forward, from_env_action, to_env_action
-from policies.safety_filter import MAX_HORIZON, ROBOT_CHOICES, filter_env_commands
+from policies.safety_filter import (
+    MAX_HORIZON,
+    ROBOT_CHOICES,
+    filter_env_commands,
+    grid_name,
+    parse_grid,
+)
 from policies.trainer import make_env
 
 COMPONENTS = ("speed", "heading change")
@@ -45,7 +51,8 @@ def label_states(model, cfg, args):
             v_pref = tobs.ego[..., 3]
             speed, turn = to_env_action(out.mean, v_pref, max_turn, headroom)
             safe_speed, safe_turn, replaced = filter_env_commands(
-                env, speed.numpy(), turn.numpy(), args.horizon, robots=args.filter_robots)
+                env, speed.numpy(), turn.numpy(), args.horizon, robots=args.filter_robots,
+                grid=args.grid)
             labels.append(from_env_action(torch.from_numpy(safe_speed).to(out.mean.dtype),
                                           torch.from_numpy(safe_turn).to(out.mean.dtype),
                                           v_pref, max_turn, headroom))
@@ -116,6 +123,9 @@ def main() -> int:
                         help="steps the teacher looks ahead (%(default)s)")
     parser.add_argument("--filter-robots", choices=ROBOT_CHOICES, default="all",
                         help="other robots the teacher avoids too (%(default)s)")
+    parser.add_argument("--grid", default="5x9", metavar="SxT",
+                        help="the teacher's candidate grid, as `hrmr train --teacher-grid` "
+                        "(%(default)s)")
     parser.add_argument("--fit-steps", type=int, default=0,
                         help="then fit the network to the labels for this many Adam steps, the "
                         "last env held out (default 0: no fit)")
@@ -125,6 +135,10 @@ def main() -> int:
     args = parser.parse_args()
     if not 1 <= args.horizon <= MAX_HORIZON:
         parser.error(f"--horizon must be 1 to {MAX_HORIZON} steps, got {args.horizon}")
+    try:
+        args.grid = parse_grid(args.grid)
+    except ValueError as error:
+        parser.error(f"--grid: {error}")
     if args.steps < 1 or args.envs < 1 or args.fit_steps < 0:
         parser.error("--steps and --envs must be >= 1, --fit-steps >= 0")
     if args.fit_steps and args.envs < 2:
@@ -140,7 +154,7 @@ def main() -> int:
     decisions = int(data[0].active.sum())
     print(f"{args.policy} on {args.scenario}, N = {cfg.num_robots}, M = {cfg.n_obstacles}, "
           f"seed {args.seed}, {args.envs} envs x {args.steps} steps; teacher: {args.horizon} "
-          f"steps, other robots: {args.filter_robots}")
+          f"steps, other robots: {args.filter_robots}, grid {grid_name(args.grid)}")
     print(f"the teacher labels {int(taught.sum())} of {decisions} robot decisions "
           f"({int(taught.sum()) / max(decisions, 1):.4f})")
     if not taught.any():

@@ -145,6 +145,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the safety teacher holds each command's line for the whole horizon, "
                    "or only until it brings the robot onto a free target (default: "
                    "%(default)s)")
+    g.add_argument("--teacher-grid", default="5x9", metavar="SxT",
+                   help="the safety teacher's candidates: S speeds from 0 to v_pref by T "
+                   "(odd) heading changes across the turn limit; a finer grid labels nearly "
+                   "the smallest safe change of the command (default: %(default)s)")
     g.add_argument("--teacher-space", choices=TEACHER_SPACES, default="raw",
                    help="where the teacher's squared distance is taken: raw (pre-squash u) "
                    "or command (tanh u: a label on the squash's edge, such as full speed, "
@@ -307,11 +311,15 @@ def _handler(args: argparse.Namespace) -> int:
         raise CommandError(f"--update-chunk must be >= 0, got {args.update_chunk}")
     if not (args.teacher_weight >= 0 and math.isfinite(args.teacher_weight)):
         raise CommandError(f"--teacher-weight must be a number >= 0, got {args.teacher_weight}")
-    from policies.safety_filter import MAX_HORIZON
+    from policies.safety_filter import MAX_HORIZON, parse_grid
 
     if not 1 <= args.teacher_horizon <= MAX_HORIZON:
         raise CommandError(f"--teacher-horizon must be 1 to {MAX_HORIZON} steps, got "
                            f"{args.teacher_horizon}")
+    try:
+        parse_grid(args.teacher_grid)
+    except ValueError as error:
+        raise CommandError(f"--teacher-grid: {error}") from None
     if args.workers < 1:
         raise CommandError(f"--workers must be >= 1, got {args.workers}")
     from policies.distributed import Workers
@@ -353,6 +361,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_prediction=args.teacher_prediction,
                     teacher_space=args.teacher_space,
                     teacher_until=args.teacher_until,
+                    teacher_grid=args.teacher_grid,
                     gap_weight=args.gap_weight,
                     gap_horizon=args.gap_horizon,
                     gap_margin=args.gap_margin,
