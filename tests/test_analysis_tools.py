@@ -124,9 +124,10 @@ def test_teacher_error_splits_the_teachers_distance_by_component():
     done = subprocess.run(
         [sys.executable, "tools/teacher_error.py", "policies/checkpoints/hrmr-navi-scal-v9.pt",
          "--robots", "12", "--scenario", "scalability", "--steps", "40", "--envs", "2",
-         "--fit-steps", "5"],
+         "--fit-steps", "5", "--grid", "9x25", "--held-out", "1"],
         cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
+    assert "grid 9x25" in done.stdout and "held out in the last 1" in done.stdout
     labelled, decisions = (int(w) for w in done.stdout.split("labels ")[1].split()[::2][:2])
     assert 0 < labelled < decisions
     rows = {line[:16].strip(): [float(x) for x in line[16:].split()]
@@ -143,7 +144,10 @@ def test_teacher_error_splits_the_teachers_distance_by_component():
     assert all(0.0 <= float(x) <= 4.0 for row in fit_rows for x in row[1:])
     for args, message in [(["orca", "--robots", "3"], "give a checkpoint"),
                           ([POLICY, "--robots", "3", "--envs", "1", "--fit-steps", "3"],
-                           "give --envs 2 or more"),
+                           "--envs above it"),
+                          ([POLICY, "--robots", "3", "--envs", "3", "--held-out", "3",
+                            "--fit-steps", "3"], "--envs above it"),
+                          ([POLICY, "--robots", "3", "--grid", "5x8"], "--grid: a grid needs"),
                           ([POLICY, "--robots", "3", "--lr", "nan"], "--lr must be a number > 0"),
                           ([POLICY, "--robots", "3", "--episodes", "5"],
                            "unrecognized arguments: --episodes")]:

@@ -81,18 +81,20 @@ def distances(model, data) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def fit(model, data, args) -> None:
-    """Adam on the teacher term alone over the labels of all envs but the last, with the last
-    held out: whether the network can take in the teacher's rule (the held-out distance falls)
-    or only the examples it was shown (the training distance alone falls)."""
-    train = labelled_steps(*data, slice(0, args.envs - 1))
-    held_out = labelled_steps(*data, slice(args.envs - 1, args.envs))
+    """Adam on the teacher term alone over the labels of all envs but the last `--held-out`,
+    those held out: whether the network can take in the teacher's rule (the held-out distance
+    falls) or only the examples it was shown (the training distance alone falls)."""
+    first_held = args.envs - args.held_out
+    train = labelled_steps(*data, slice(0, first_held))
+    held_out = labelled_steps(*data, slice(first_held, args.envs))
     if not (train[2].any() and held_out[2].any()):
         print("fit: skipped, the teacher labelled nothing in the training envs or in the "
-              "held-out one (give more --steps or --envs)")
+              "held-out ones (give more --steps or --envs)")
         return
     print(f"fit: Adam (lr {args.lr}) on the teacher term alone in {args.space} space, "
           f"{args.fit_steps} steps of 64 env-steps; {int(train[2].sum())} labelled robot-steps "
-          f"in {args.envs - 1} envs, {int(held_out[2].sum())} held out in the last env")
+          f"in {first_held} envs, {int(held_out[2].sum())} held out in the last "
+          f"{args.held_out}")
     print(f"{'step':>6}" + "".join(f"{f'{part} {c}':>24}" for part in ("train", "held-out")
                                    for c in ("speed", "heading")))
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
@@ -128,7 +130,10 @@ def main() -> int:
                         "(%(default)s)")
     parser.add_argument("--fit-steps", type=int, default=0,
                         help="then fit the network to the labels for this many Adam steps, the "
-                        "last env held out (default 0: no fit)")
+                        "last --held-out envs held out (default 0: no fit)")
+    parser.add_argument("--held-out", type=int, default=1, metavar="K",
+                        help="envs the fit never trains on, whose distance it prints "
+                        "(%(default)s)")
     parser.add_argument("--space", choices=TEACHER_SPACES, default="command",
                         help="the fit's teacher space (%(default)s)")
     parser.add_argument("--lr", type=float, default=1e-4, help="the fit's step size (%(default)s)")
@@ -141,8 +146,9 @@ def main() -> int:
         parser.error(f"--grid: {error}")
     if args.steps < 1 or args.envs < 1 or args.fit_steps < 0:
         parser.error("--steps and --envs must be >= 1, --fit-steps >= 0")
-    if args.fit_steps and args.envs < 2:
-        parser.error("--fit-steps holds the last env out: give --envs 2 or more")
+    if args.fit_steps and not 1 <= args.held_out < args.envs:
+        parser.error(f"--fit-steps holds the last --held-out envs out: give --held-out from 1 "
+                     f"and --envs above it (got --held-out {args.held_out}, --envs {args.envs})")
     if not (args.lr > 0.0 and math.isfinite(args.lr)):
         parser.error(f"--lr must be a number > 0, got {args.lr}")
     if args.policy == "orca":
