@@ -234,6 +234,13 @@ class MEPPOConfig:
     v_pref); on 9x25 the labels of scal-v9 at 20 robots lie half as far from its mean, and a fit
     to them carries over to held-out encounters somewhat better (`tools/teacher_error.py
     --grid`)."""
+    teacher_mirror: bool = False
+    """the safety teacher's term also takes each labelled env-step in the mirrored world (y ->
+    -y in every robot's frame, the label's heading change negated; `policies.symmetry`), the
+    two terms averaged.  Why: fitted to the labels, the network learns the encounters it is
+    shown rather than the rule (`tools/teacher_error.py --fit-steps`); the mirror is an exact
+    second set of encounters, tied to the first, at the cost of a second forward pass over the
+    labelled env-steps."""
     teacher_space: str = "raw"
     """where the teacher's squared distance is taken: "raw" (the Gaussian's pre-squash u) or
     "command" (tanh u, the command's share of its range).  Why "command": the filter's grid
@@ -306,6 +313,9 @@ class MEPPOConfig:
                              f"{self.teacher_space!r}")
         if not self.teacher_envs >= 0:
             raise ValueError(f"teacher_envs must be >= 0, got {self.teacher_envs}")
+        if self.teacher_mirror and self.teacher_weight == 0.0:
+            raise ValueError("teacher_mirror needs teacher_weight > 0 (it mirrors the "
+                             "teacher's term)")
         if self.teacher_envs and self.teacher_weight == 0.0:
             raise ValueError("teacher_envs needs teacher_weight > 0 (their only use is the "
                              "teacher's labels)")

@@ -18,6 +18,7 @@ from policies.config import MEPPOConfig
 from policies.distributed import Workers
 from policies.gap_loss import GapKinematics, gap_loss
 from policies.model import HRMRNavi, TorchObs, batched_forward
+from policies.symmetry import mirror_observation, mirror_raw
 from sim_node.observation import nearest_obstacle_gap
 
 SINGLE = Workers()
@@ -131,6 +132,23 @@ def teacher_loss(mean: torch.Tensor, teacher_raw: torch.Tensor, taught: torch.Te
         mean, teacher_raw = torch.tanh(mean), torch.tanh(teacher_raw)
     err = ((mean - teacher_raw) ** 2).sum(-1) * (taught & valid.bool()).to(mean.dtype)
     return err.sum() / valid.to(mean.dtype).sum().clamp(min=1.0)
+
+
+def mirrored_teacher_loss(model, obs: TorchObs, idx: torch.Tensor, teacher_raw: torch.Tensor,
+                          taught: torch.Tensor, valid: torch.Tensor, space: str) -> torch.Tensor:
+    """`teacher_loss` of the env-steps `idx` in the mirrored world (`policies.symmetry`):
+    the mirrored observations against the mirrored labels, on the same scale as the plain term
+    (over all of idx's valid robot-steps).  Only the env-steps with a label are run forward
+    again: the rest add nothing to the sum."""
+    labelled = idx[taught[idx].any(-1)]
+    if len(labelled) == 0:
+        return torch.zeros(())
+    out = batched_forward(model, mirror_observation(obs.map(lambda x: x[labelled])),
+                          deterministic=True, packed=True)
+    share = valid[labelled].to(out.mean.dtype).sum() / valid[idx].to(out.mean.dtype).sum().clamp(
+        min=1.0)
+    return share * teacher_loss(out.mean, mirror_raw(teacher_raw[labelled]), taught[labelled],
+                                valid[labelled], space)
 
 
 def objective_entropy(out, speed_weight: float) -> torch.Tensor:
@@ -298,6 +316,10 @@ def update(
                 if teach:
                     parts["teacher"] = teacher_loss(out.mean, b_teacher[cidx], b_taught[cidx],
                                                     b_teacher_valid[cidx], cfg.teacher_space)
+                    if cfg.teacher_mirror:
+                        parts["teacher"] = 0.5 * (parts["teacher"] + mirrored_teacher_loss(
+                            model, b_obs, cidx, b_teacher, b_taught, b_teacher_valid,
+                            cfg.teacher_space))
                     parts["loss"] = parts["loss"] + cfg.teacher_weight * parts["teacher"]
                 if gap:
                     parts["gap"] = gap_loss(out.mean, c_obs, b_valid[cidx], kinematics,

@@ -3,7 +3,7 @@ part of the command? (issue 11: what the teacher's term spends its pull on)
 
     .venv/bin/python tools/teacher_error.py POLICY.pt --robots N --scenario scalability
         [--steps 300] [--envs 8] [--seed 777] [--horizon 12] [--filter-robots all]
-        [--grid 5x9] [--fit-steps 0 --space command --lr 1e-4]
+        [--grid 5x9] [--fit-steps 0 --held-out 1 --mirror --space command --lr 1e-4]
 
 The policy drives `--envs` seeded envs deterministically (as `hrmr eval` does) for `--steps`
 steps; at each step the teacher (`policies.safety_filter`, what `hrmr train --teacher-weight`
@@ -32,6 +32,7 @@ from policies.safety_filter import (
     grid_name,
     parse_grid,
 )
+from policies.symmetry import mirror_observation, mirror_raw
 from policies.trainer import make_env
 
 COMPONENTS = ("speed", "heading change")
@@ -91,7 +92,8 @@ def fit(model, data, args) -> None:
         print("fit: skipped, the teacher labelled nothing in the training envs or in the "
               "held-out ones (give more --steps or --envs)")
         return
-    print(f"fit: Adam (lr {args.lr}) on the teacher term alone in {args.space} space, "
+    print(f"fit: Adam (lr {args.lr}) on the teacher term alone in {args.space} space"
+          f"{' with the mirrored labels (policies.symmetry)' if args.mirror else ''}, "
           f"{args.fit_steps} steps of 64 env-steps; {int(train[2].sum())} labelled robot-steps "
           f"in {first_held} envs, {int(held_out[2].sum())} held out in the last "
           f"{args.held_out}")
@@ -110,6 +112,11 @@ def fit(model, data, args) -> None:
         out = batched_forward(model, train[0].map(lambda x, i=idx: x[i]), packed=True)
         taught = train[2][idx]
         loss = teacher_loss(out.mean, train[1][idx], taught, torch.ones(taught.shape), args.space)
+        if args.mirror:  # the same labels in the mirrored world, the two terms averaged
+            mirrored = batched_forward(model, mirror_observation(
+                train[0].map(lambda x, i=idx: x[i])), packed=True)
+            loss = 0.5 * (loss + teacher_loss(mirrored.mean, mirror_raw(train[1][idx]), taught,
+                                              torch.ones(taught.shape), args.space))
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), MEPPOConfig.max_grad_norm)
@@ -134,6 +141,9 @@ def main() -> int:
     parser.add_argument("--held-out", type=int, default=1, metavar="K",
                         help="envs the fit never trains on, whose distance it prints "
                         "(%(default)s)")
+    parser.add_argument("--mirror", action="store_true",
+                        help="the fit also takes every label in the mirrored world (y -> -y in "
+                        "each robot's frame, the heading change negated; policies.symmetry)")
     parser.add_argument("--space", choices=TEACHER_SPACES, default="command",
                         help="the fit's teacher space (%(default)s)")
     parser.add_argument("--lr", type=float, default=1e-4, help="the fit's step size (%(default)s)")

@@ -149,6 +149,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the safety teacher's candidates: S speeds from 0 to v_pref by T "
                    "(odd) heading changes across the turn limit; a finer grid labels nearly "
                    "the smallest safe change of the command (default: %(default)s)")
+    g.add_argument("--teacher-mirror", action="store_true",
+                   help="with --teacher-weight: the teacher's term also takes every labelled "
+                   "step in the mirrored world (left and right swapped in each robot's frame, "
+                   "the label's heading change negated), the two averaged; one more forward "
+                   "pass over those steps")
     g.add_argument("--teacher-space", choices=TEACHER_SPACES, default="raw",
                    help="where the teacher's squared distance is taken: raw (pre-squash u) "
                    "or command (tanh u: a label on the squash's edge, such as full speed, "
@@ -362,6 +367,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_space=args.teacher_space,
                     teacher_until=args.teacher_until,
                     teacher_grid=args.teacher_grid,
+                    teacher_mirror=args.teacher_mirror,
                     gap_weight=args.gap_weight,
                     gap_horizon=args.gap_horizon,
                     gap_margin=args.gap_margin,
