@@ -497,23 +497,31 @@ def test_one_robots_observation_gives_the_commands_the_whole_env_gives(robots, u
     assert spared > 0 or not until_arrival  # the case exercises the lines' end
 
 
+def _random_steps(env_seed: int, command_seed: int, steps: int = 20):
+    """20 steps of 8 scalability envs (20 robots, 10 obstacles) under random commands: at each,
+    the env, its kinematics, the commands, the obstacles (positions, radii, 8-step straight
+    paths) and the active robots; the env steps on once the caller is done with them."""
+    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=20, num_obstacles=10)
+    env = BatchedNavEnv(cfg, 8, seed=env_seed, auto_reset=False)
+    env.reset(env_seed)
+    kin = Kinematics.of(cfg)
+    rng = np.random.default_rng(command_seed)
+    for _ in range(steps):
+        speed = rng.uniform(0, cfg.v_pref, (8, 20))
+        turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (8, 20))
+        opos, ovel, orad = env.obstacle_state()
+        paths = constant_velocity_paths(opos, ovel, kin.dt, 8)
+        yield env, kin, speed, turn, opos, orad, paths, env.active & env.running[:, None]
+        env.step(speed, turn, np.zeros((8, 20), np.int64))
+
+
 def test_the_grid_for_the_unsafe_robots_only_gives_what_the_grid_for_every_robot_gives():
     """`safer_commands` searches the grid only where a robot's own command is unsafe; the
     reference here searches it for every robot at once and applies the same rule."""
     from policies.safety_filter import candidate_grid, first_touch
 
-    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=20, num_obstacles=10)
-    env = BatchedNavEnv(cfg, 8, seed=3, auto_reset=False)
-    env.reset(3)
-    kin = Kinematics.of(cfg)
-    rng = np.random.default_rng(0)
     replaced_total = 0
-    for _ in range(20):
-        speed = rng.uniform(0, cfg.v_pref, (8, 20))
-        turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (8, 20))
-        opos, ovel, orad = env.obstacle_state()
-        paths = constant_velocity_paths(opos, ovel, kin.dt, 8)
-        active = env.active & env.running[:, None]
+    for env, kin, speed, turn, opos, orad, paths, active in _random_steps(3, 0):
         got = safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin)
         grid_speed, grid_turn = candidate_grid(kin)
         all_speed = np.concatenate([speed[..., None], np.broadcast_to(
@@ -532,7 +540,6 @@ def test_the_grid_for_the_unsafe_robots_only_gives_what_the_grid_for_every_robot
         np.testing.assert_allclose(got[0], np.where(want, grid_speed[choice], speed))
         np.testing.assert_allclose(got[1], np.where(want, grid_turn[choice], turn))
         replaced_total += int(want.sum())
-        env.step(speed, turn, np.zeros((8, 20), np.int64))
     assert replaced_total > 0
 
 
@@ -608,18 +615,8 @@ def test_a_finer_grid_that_holds_the_default_replaces_no_worse_and_nearer():
     own command; on random commands it picks other commands, mostly nearer ones."""
     from policies.safety_filter import first_touch
 
-    cfg = ScenarioConfig.builtin("scalability").replace(num_robots=20, num_obstacles=10)
-    env = BatchedNavEnv(cfg, 8, seed=4, auto_reset=False)
-    env.reset(4)
-    kin = Kinematics.of(cfg)
-    rng = np.random.default_rng(1)
     replaced = nearer = 0
-    for _ in range(20):
-        speed = rng.uniform(0, cfg.v_pref, (8, 20))
-        turn = rng.uniform(-cfg.max_turn, cfg.max_turn, (8, 20))
-        opos, ovel, orad = env.obstacle_state()
-        paths = constant_velocity_paths(opos, ovel, kin.dt, 8)
-        active = env.active & env.running[:, None]
+    for env, kin, speed, turn, opos, orad, paths, active in _random_steps(4, 1):
         args = (env.pos, env.theta, active, speed, turn, opos, paths, orad, kin)
         coarse = safer_commands(*args)
         fine = safer_commands(*args, grid=(9, 25))
@@ -641,5 +638,4 @@ def test_a_finer_grid_that_holds_the_default_replaces_no_worse_and_nearer():
         assert (f_dev[tie] <= c_dev[tie] + 1e-12).all()
         replaced += int(both.sum())
         nearer += int((tie & (f_dev < c_dev - 1e-9)).sum())
-        env.step(speed, turn, np.zeros((8, 20), np.int64))
     assert replaced > 20 and nearer > replaced // 2
