@@ -233,14 +233,18 @@ class MEPPOConfig:
     overshoots the change that would do by up to half a grid step (7.5 degrees, an eighth of
     v_pref); on 9x25 the labels of scal-v9 at 20 robots lie half as far from its mean, and a fit
     to them carries over to held-out encounters somewhat better (`tools/teacher_error.py
-    --grid`)."""
+    --grid`).  Trained with it (run G72) scal-v9's recipe reached the same success as with 5x9
+    (0.948 against 0.946 on seed 777), so the default stays."""
     teacher_mirror: bool = False
     """the safety teacher's term also takes each labelled env-step in the mirrored world (y ->
     -y in every robot's frame, the label's heading change negated; `policies.symmetry`), the
     two terms averaged.  Why: fitted to the labels, the network learns the encounters it is
     shown rather than the rule (`tools/teacher_error.py --fit-steps`); the mirror is an exact
     second set of encounters, tied to the first, at the cost of a second forward pass over the
-    labelled env-steps."""
+    labelled env-steps.  Measured, it does not help: the labels carry the policy's side of
+    passing, so a label and its mirror pull nearly the same input two ways, and the offline
+    fit's held-out heading error rises further with it (`tools/teacher_error.py --mirror`;
+    policies/training/README.md, "Runs L1-L4, G72-G73")."""
     teacher_space: str = "raw"
     """where the teacher's squared distance is taken: "raw" (the Gaussian's pre-squash u) or
     "command" (tanh u, the command's share of its range).  Why "command": the filter's grid
