@@ -137,6 +137,8 @@ class ModelConfig:
 
 TEACHER_SPACES = ("raw", "command")
 """where the safety teacher's squared distance is taken (`MEPPOConfig.teacher_space`)"""
+TEACHER_COMPONENTS = ("both", "speed", "heading")
+"""which parts of the command the safety teacher's term pulls (`MEPPOConfig.teacher_components`)"""
 UNTIL_CHOICES = ("horizon", "arrival")
 """how far the predicted-gap term and the safety teacher hold a command's line
 (MEPPOConfig.gap_until, teacher_until)"""
@@ -252,6 +254,13 @@ class MEPPOConfig:
     squash's edge (u = 2.65, `policies.model.RAW_LIMIT`), so in raw space about 80% of the
     term pulls speeds the robot already nearly has further into saturation instead of the
     heading change that avoids the obstacle (scal-v9 at 20 robots, `tools/teacher_error.py`)."""
+    teacher_components: str = "both"
+    """which of the command's two parts the teacher's term pulls towards the label: "both",
+    "speed" or "heading" (the heading change).  Why: fitted offline to scal-v9's labels, the
+    network takes in the teacher's speeds (the held-out speed error falls) but not its heading
+    changes (the held-out heading error rises, with 8 times the labels too:
+    `tools/teacher_error.py --fit-steps`), so the heading part may pull the policy towards
+    what it cannot generalise."""
     teacher_envs: int = 0
     """this many of each rollout's envs run the deterministic policy (the Gaussian's mean,
     the most likely target) and give the safety teacher's labels only, not PPO's samples.
@@ -315,8 +324,14 @@ class MEPPOConfig:
         if self.teacher_space not in TEACHER_SPACES:
             raise ValueError(f"teacher_space must be one of {TEACHER_SPACES}, got "
                              f"{self.teacher_space!r}")
+        if self.teacher_components not in TEACHER_COMPONENTS:
+            raise ValueError(f"teacher_components must be one of {TEACHER_COMPONENTS}, got "
+                             f"{self.teacher_components!r}")
         if not self.teacher_envs >= 0:
             raise ValueError(f"teacher_envs must be >= 0, got {self.teacher_envs}")
+        if self.teacher_components != "both" and self.teacher_weight == 0.0:
+            raise ValueError("teacher_components needs teacher_weight > 0 (it chooses what the "
+                             "teacher's term pulls)")
         if self.teacher_mirror and self.teacher_weight == 0.0:
             raise ValueError("teacher_mirror needs teacher_weight > 0 (it mirrors the "
                              "teacher's term)")

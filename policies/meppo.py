@@ -121,21 +121,31 @@ def ppo_loss(
     }
 
 
+COMPONENT_COLUMNS = {"speed": slice(0, 1), "heading": slice(1, 2)}
+"""the columns of u (and of a teacher label) that `teacher_loss` keeps for each part"""
+
+
 def teacher_loss(mean: torch.Tensor, teacher_raw: torch.Tensor, taught: torch.Tensor,
-                 valid: torch.Tensor, space: str = "raw") -> torch.Tensor:
+                 valid: torch.Tensor, space: str = "raw", components: str = "both",
+                 ) -> torch.Tensor:
     """Sum over the taught robot-steps of |mean - teacher|^2, over the valid ones: its size
     is the taught share times the distance, so rare dangerous states do not outweigh the
     surrogate however few they are.  space "raw": pre-squash u; "command": tanh u, where a
     label on the squash's edge costs what the command differs, not what u does
-    (`MEPPOConfig.teacher_space`)."""
+    (`MEPPOConfig.teacher_space`).  components: the parts of the command pulled, "both",
+    "speed" (column 0) or "heading" (column 1) (`MEPPOConfig.teacher_components`)."""
     if space == "command":
         mean, teacher_raw = torch.tanh(mean), torch.tanh(teacher_raw)
-    err = ((mean - teacher_raw) ** 2).sum(-1) * (taught & valid.bool()).to(mean.dtype)
+    sq = (mean - teacher_raw) ** 2
+    if components != "both":
+        sq = sq[..., COMPONENT_COLUMNS[components]]
+    err = sq.sum(-1) * (taught & valid.bool()).to(mean.dtype)
     return err.sum() / valid.to(mean.dtype).sum().clamp(min=1.0)
 
 
 def mirrored_teacher_loss(model, obs: TorchObs, idx: torch.Tensor, teacher_raw: torch.Tensor,
-                          taught: torch.Tensor, valid: torch.Tensor, space: str) -> torch.Tensor:
+                          taught: torch.Tensor, valid: torch.Tensor, space: str,
+                          components: str = "both") -> torch.Tensor:
     """`teacher_loss` of the env-steps `idx` in the mirrored world (`policies.symmetry`):
     the mirrored observations against the mirrored labels, on the same scale as the plain term
     (over all of idx's valid robot-steps).  Only the env-steps with a label are run forward
@@ -148,7 +158,7 @@ def mirrored_teacher_loss(model, obs: TorchObs, idx: torch.Tensor, teacher_raw: 
     share = valid[labelled].to(out.mean.dtype).sum() / valid[idx].to(out.mean.dtype).sum().clamp(
         min=1.0)
     return share * teacher_loss(out.mean, mirror_raw(teacher_raw[labelled]), taught[labelled],
-                                valid[labelled], space)
+                                valid[labelled], space, components)
 
 
 def objective_entropy(out, speed_weight: float) -> torch.Tensor:
@@ -315,11 +325,12 @@ def update(
                 )
                 if teach:
                     parts["teacher"] = teacher_loss(out.mean, b_teacher[cidx], b_taught[cidx],
-                                                    b_teacher_valid[cidx], cfg.teacher_space)
+                                                    b_teacher_valid[cidx], cfg.teacher_space,
+                                                    cfg.teacher_components)
                     if cfg.teacher_mirror:
                         parts["teacher"] = 0.5 * (parts["teacher"] + mirrored_teacher_loss(
                             model, b_obs, cidx, b_teacher, b_taught, b_teacher_valid,
-                            cfg.teacher_space))
+                            cfg.teacher_space, cfg.teacher_components))
                     parts["loss"] = parts["loss"] + cfg.teacher_weight * parts["teacher"]
                 if gap:
                     parts["gap"] = gap_loss(out.mean, c_obs, b_valid[cidx], kinematics,

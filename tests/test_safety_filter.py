@@ -217,6 +217,47 @@ def test_the_update_takes_the_teacher_term_in_the_configs_space(space):
     assert stats["teacher"] == pytest.approx(expected[space], rel=1e-4)
 
 
+def test_the_teacher_term_pulls_only_the_parts_of_the_command_it_is_given():
+    """A label off in both parts: each part's term is that part's squared distance, the two
+    add up to the whole, and a part's term gives the other part no gradient."""
+    from policies.meppo import teacher_loss
+    mean = torch.tensor([[0.5, -0.2], [1.0, 0.3]], requires_grad=True)
+    label = torch.tensor([[1.5, 0.4], [0.0, 0.3]])
+    taught, valid = torch.tensor([True, True]), torch.ones(2)
+    parts = {c: teacher_loss(mean, label, taught, valid, "raw", c)
+             for c in ("both", "speed", "heading")}
+    assert float(parts["speed"]) == pytest.approx((1.0 + 1.0) / 2)
+    assert float(parts["heading"]) == pytest.approx((0.36 + 0.0) / 2)
+    assert float(parts["both"]) == pytest.approx(float(parts["speed"] + parts["heading"]))
+    (grad,) = torch.autograd.grad(parts["speed"], mean)
+    assert torch.all(grad[:, 1] == 0.0) and torch.all(grad[:, 0] != 0.0)
+    (grad,) = torch.autograd.grad(parts["heading"], mean)
+    assert torch.all(grad[:, 0] == 0.0) and grad[0, 1] != 0.0
+
+
+@pytest.mark.parametrize("components", ["speed", "heading"])
+def test_the_update_takes_the_teacher_term_on_the_configs_parts(components):
+    from policies.meppo import teacher_loss
+    from policies.model import batched_forward
+    model, rollout = _taught_rollout(2.5)
+    shape = rollout.valid.shape
+    flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
+    with torch.no_grad():
+        mean = batched_forward(model, flat).mean.reshape(*shape, 2)
+    expected = {c: float(teacher_loss(mean, rollout.teacher_raw, rollout.teacher_mask,
+                                      rollout.valid, "raw", c)) for c in ("speed", "heading")}
+    assert min(expected.values()) > 0.0
+    cfg = MEPPOConfig(epochs=1, minibatches=1, teacher_weight=1.0, learning_rate=0.0,
+                      teacher_components=components)
+    opt = torch.optim.Adam(model.parameters(), lr=0.0)
+    stats = update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
+    assert stats["teacher"] == pytest.approx(expected[components], rel=1e-4)
+    with pytest.raises(ValueError, match="teacher_components must be one of"):
+        MEPPOConfig(teacher_weight=1.0, teacher_components="turn")
+    with pytest.raises(ValueError, match="teacher_components needs teacher_weight"):
+        MEPPOConfig(teacher_components=components)
+
+
 def test_collect_rollout_labels_a_subset_of_the_valid_steps():
     cfg = ScenarioConfig.builtin("scalability").replace(num_robots=12, num_obstacles=20)
     env = BatchedNavEnv(cfg, 2, seed=5)

@@ -235,6 +235,8 @@ def test_threads_zero_is_every_core_in_every_subcommand(monkeypatch):
     (["train", "--total-steps", "10", "--teacher-grid", "5x8"], "--teacher-grid: a grid needs"),
     (["train", "--total-steps", "10", "--teacher-mirror"], "teacher_mirror needs teacher_weig"),
     (["train", "--total-steps", "10", "--teacher-envs", "1"], "teacher_envs needs teacher_w"),
+    (["train", "--total-steps", "10", "--teacher-components", "speed"],
+     "teacher_components needs teacher_w"),
     (["train", "--total-steps", "10", "--teacher-envs", "-1"], "teacher_envs must be >= 0"),
     (["train", "--total-steps", "10", "--teacher-weight", "1", "--teacher-margin", "-0.1"],
      "teacher_margin must be a number >= 0"),

@@ -20,7 +20,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
-    from policies.config import TEACHER_SPACES, UNTIL_CHOICES
+    from policies.config import TEACHER_COMPONENTS, TEACHER_SPACES, UNTIL_CHOICES
     from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES
     from sim_node.config import add_scenario_arguments
 
@@ -158,6 +158,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="where the teacher's squared distance is taken: raw (pre-squash u) "
                    "or command (tanh u: a label on the squash's edge, such as full speed, "
                    "costs what the command differs) (default: %(default)s)")
+    g.add_argument("--teacher-components", choices=TEACHER_COMPONENTS, default="both",
+                   help="with --teacher-weight: which parts of the command the teacher's term "
+                   "pulls towards its label: both, speed only, or the heading change only "
+                   "(offline, the network takes in the teacher's speeds but not its heading "
+                   "changes: tools/teacher_error.py) (default: %(default)s)")
     g.add_argument("--teacher-envs", type=int, default=0, metavar="K",
                    help="with --teacher-weight: K of each worker's envs run the deterministic "
                    "policy, the one that is executed, and give only the teacher's labels of "
@@ -365,6 +370,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_margin=args.teacher_margin,
                     teacher_prediction=args.teacher_prediction,
                     teacher_space=args.teacher_space,
+                    teacher_components=args.teacher_components,
                     teacher_until=args.teacher_until,
                     teacher_grid=args.teacher_grid,
                     teacher_mirror=args.teacher_mirror,
