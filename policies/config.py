@@ -237,6 +237,13 @@ class MEPPOConfig:
     to them carries over to held-out encounters somewhat better (`tools/teacher_error.py
     --grid`).  Trained with it (run G72) scal-v9's recipe reached the same success as with 5x9
     (0.948 against 0.946 on seed 777), so the default stays."""
+    teacher_side: str = "nearest"
+    """which of the candidates that stay clear the longest the safety teacher labels with:
+    "nearest" the robot's own command, or "behind" the first obstacle it would touch (the
+    nearest of those turning towards where it comes from; `policies.safety_filter.SIDES`).
+    Why: the nearest safe command takes the side the policy's command leans to, so similar
+    encounters get labels on either side, and fitted offline the held-out heading error
+    rises; with "behind" it falls (`tools/teacher_error.py --side`)."""
     teacher_mirror: bool = False
     """the safety teacher's term also takes each labelled env-step in the mirrored world (y ->
     -y in every robot's frame, the label's heading change negated; `policies.symmetry`), the
@@ -307,7 +314,13 @@ class MEPPOConfig:
             raise ValueError(f"near_obstacle_gap must be > 0, got {self.near_obstacle_gap}")
         if not (self.teacher_weight >= 0.0 and math.isfinite(self.teacher_weight)):
             raise ValueError(f"teacher_weight must be a number >= 0, got {self.teacher_weight}")
-        from policies.safety_filter import MAX_HORIZON, PREDICTIONS, ROBOT_CHOICES, parse_grid
+        from policies.safety_filter import (
+            MAX_HORIZON,
+            PREDICTIONS,
+            ROBOT_CHOICES,
+            SIDES,
+            parse_grid,
+        )
 
         if self.teacher_robots not in ROBOT_CHOICES:
             raise ValueError(f"teacher_robots must be one of {ROBOT_CHOICES}, got "
@@ -324,6 +337,8 @@ class MEPPOConfig:
         if self.teacher_space not in TEACHER_SPACES:
             raise ValueError(f"teacher_space must be one of {TEACHER_SPACES}, got "
                              f"{self.teacher_space!r}")
+        if self.teacher_side not in SIDES:
+            raise ValueError(f"teacher_side must be one of {SIDES}, got {self.teacher_side!r}")
         if self.teacher_components not in TEACHER_COMPONENTS:
             raise ValueError(f"teacher_components must be one of {TEACHER_COMPONENTS}, got "
                              f"{self.teacher_components!r}")

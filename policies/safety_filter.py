@@ -40,6 +40,16 @@ parked on its target (run G20).  On seed 777 "all" did best in front of scal-v8 
 robots against 0.950 with "parked" and 0.930 for the policy alone; `tools/reactive_shield.py`)."""
 
 
+SIDES = ("nearest", "behind")
+"""how the filter picks among the commands that stay clear the longest: the one nearest the
+robot's own command, or the nearest of those that turn towards where the first obstacle the
+own command would touch comes from (behind it; to the right where it comes head-on).  Why
+"behind": the nearest safe command passes an obstacle on whichever side the policy's command
+already leans to, so from nearly the same observation it turns left or right, a label the
+network does not take in (`tools/teacher_error.py --fit-steps`); a side read off the
+obstacle's motion is the same for the same encounter."""
+
+
 PREDICTIONS = ("constant", "true")
 """how the obstacles ahead are predicted: straight on at their current velocity (what a robot
 observes), or along their true future (`filter_env_commands(true_paths=True)`)"""
@@ -152,7 +162,7 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
                    turn: np.ndarray, opos: np.ndarray, paths: np.ndarray, orad: np.ndarray,
                    kin: Kinematics, margin: float = 0.0, considered: np.ndarray | None = None,
                    targets: tuple[np.ndarray, np.ndarray] | None = None,
-                   grid: tuple[int, int] = DEFAULT_GRID,
+                   grid: tuple[int, int] = DEFAULT_GRID, side: str = "nearest",
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The commands (speed, turn: (B, N)) with each active robot's unsafe one replaced.
 
@@ -166,8 +176,11 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
     long the one that keeps the margin longest is taken.  targets: (positions (B, T, 2), free
     (B, T)) to hold each line only until it brings the robot onto a free target
     (`beyond_arrival`), None to hold it over the whole horizon.  grid: the candidates'
-    (speeds, heading changes) (`parse_grid`).
+    (speeds, heading changes) (`parse_grid`).  side: which of the longest-clear candidates
+    replaces a command (`SIDES`).
     """
+    if side not in SIDES:
+        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
     speed = np.clip(np.asarray(speed, dtype=np.float64), 0.0, kin.v_pref)
     turn = np.clip(np.asarray(turn, dtype=np.float64), -kin.max_turn, kin.max_turn)
     horizon = paths.shape[1]
@@ -209,12 +222,38 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
                            seen[b, n, None], b)[0][:, 0]
     longest = grid_first.max(axis=-1)
     deviation = np.linalg.norm(grid_vel - own_vel[b, n], axis=-1)
-    choice = np.argmin(np.where(grid_first == longest[:, None], deviation, np.inf), axis=-1)
+    best = grid_first == longest[:, None]
+    if side == "behind":
+        toward = _behind_side(pos[b, n], theta[b, n], own_vel[b, n, 0], opos[b], paths[b],
+                              orad[b], seen[b, n], kin)
+        step = 2.0 * kin.max_turn / max(grid[1] - 1, 1)
+        on_side = (grid_turn[None] - turn[b, n][:, None]) * toward[:, None] >= -0.5 * step
+        on_side[:, 0] = True  # standing still takes no side
+        keep_side = (best & on_side).any(axis=-1)
+        best = np.where(keep_side[:, None], best & on_side, best)
+    choice = np.argmin(np.where(best, deviation, np.inf), axis=-1)
     better = longest > own_clear[b, n]
     b, n, choice = b[better], n[better], choice[better]
     speed, turn = speed.copy(), turn.copy()
     speed[b, n], turn[b, n], replaced[b, n] = grid_speed[choice], grid_turn[choice], True
     return speed, turn, replaced
+
+
+def _behind_side(pos: np.ndarray, theta: np.ndarray, vel: np.ndarray, opos: np.ndarray,
+                 paths: np.ndarray, orad: np.ndarray, seen: np.ndarray,
+                 kin: Kinematics) -> np.ndarray:
+    """(K,) +1 (turn left) or -1 (turn right) for K robots at pos (K, 2) moving at vel (K, 2):
+    towards where the first obstacle their line touches comes from, i.e. behind it; to the
+    right where it moves along the robot's line (less than a third of its speed across)."""
+    gap = _gaps(pos[:, None], vel[:, None, None], paths, orad, kin.robot_radius, kin.dt)
+    touch = (gap[:, 0, 0] < 0.0) & seen[:, None, :]  # (K, H, M)
+    first = np.where(touch.any(axis=1), touch.argmax(axis=1), touch.shape[1])  # (K, M)
+    threat = first.argmin(axis=-1)
+    rows = np.arange(len(pos))
+    ovel = (paths[rows, 0, threat] - opos[rows, threat]) / kin.dt
+    across = -np.sin(theta) * ovel[:, 0] + np.cos(theta) * ovel[:, 1]  # > 0: to the left
+    crossing = np.abs(across) > np.linalg.norm(ovel, axis=-1) / 3.0
+    return np.where(crossing, -np.sign(across), -1.0)
 
 
 def _velocities(theta: np.ndarray, speed: np.ndarray, turn: np.ndarray) -> np.ndarray:
@@ -226,6 +265,7 @@ def _velocities(theta: np.ndarray, speed: np.ndarray, turn: np.ndarray) -> np.nd
 def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
                         margin: float = 0.0, true_paths: bool = False, robots: str = "none",
                         until_arrival: bool = False, grid: tuple[int, int] = DEFAULT_GRID,
+                        side: str = "nearest",
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`safer_commands` on a `sim_node.env.BatchedNavEnv`'s current state.
 
@@ -235,7 +275,7 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
     avoided too (`ROBOT_CHOICES`), only those a robot could observe: the parked ones where
     the scenario keeps them as obstacles, the moving ones at their current velocity.
     until_arrival: each line ends where it brings the robot onto a free target
-    (`beyond_arrival`).  grid: the candidates (`parse_grid`).
+    (`beyond_arrival`).  grid: the candidates (`parse_grid`).  side: `SIDES`.
     """
     check_robots(robots)
     kin = Kinematics.of(env.config)
@@ -256,7 +296,7 @@ def filter_env_commands(env, speed: np.ndarray, turn: np.ndarray, horizon: int,
                                                      robots == "all")
     targets = (env.targets, env.claimed_by < 0) if until_arrival else None
     return safer_commands(env.pos, env.theta, active, speed, turn, opos, paths, orad, kin,
-                          margin, considered, targets, grid)
+                          margin, considered, targets, grid, side)
 
 
 def _with_robots(env, active: np.ndarray, opos: np.ndarray, paths: np.ndarray,

@@ -141,6 +141,7 @@ def collect_rollout(
     speed_entropy_weight: float = 1.0, teacher_horizon: int = 0, teacher_robots: str = "none",
     teacher_envs: int = 0, teacher_margin: float = 0.0, teacher_true_paths: bool = False,
     teacher_until_arrival: bool = False, teacher_grid: tuple[int, int] = DEFAULT_GRID,
+    teacher_side: str = "nearest",
 ):
     """`steps` batched env steps with sampled actions -> (Rollout, EpisodeStats, next obs).
 
@@ -156,7 +157,8 @@ def collect_rollout(
     filter's margin [m] and whether it takes the obstacles' true future
     (`MEPPOConfig.teacher_margin`, `MEPPOConfig.teacher_prediction`);
     teacher_until_arrival: its lines end on a free target (`MEPPOConfig.teacher_until`);
-    teacher_grid: its candidates (`MEPPOConfig.teacher_grid`).
+    teacher_grid: its candidates (`MEPPOConfig.teacher_grid`); teacher_side: which of the
+    safest it labels with (`MEPPOConfig.teacher_side`).
     """
     if teacher_envs and not teacher_horizon:
         raise ValueError("teacher_envs needs teacher_horizon > 0: their labels are all they give")
@@ -178,7 +180,8 @@ def collect_rollout(
             if teacher_horizon:
                 _label_with_teacher(env, out, tobs, max_turn, model.config.speed_headroom,
                                     teacher_horizon, teacher_robots, buf, teacher_margin,
-                                    teacher_true_paths, teacher_until_arrival, teacher_grid)
+                                    teacher_true_paths, teacher_until_arrival, teacher_grid,
+                                    teacher_side)
             result = env.step(speed.numpy(), turn.numpy(), out.target.numpy())
             reward = np.asarray(result.reward, dtype=np.float32)
             active = np.asarray(obs.active, dtype=bool)
@@ -228,14 +231,14 @@ def _deterministic_in_front(model, tobs: TorchObs, out, count: int):
 def _label_with_teacher(env, out, tobs, max_turn: float, speed_headroom: float, horizon: int,
                         robots: str, buf: dict[str, list], margin: float = 0.0,
                         true_paths: bool = False, until_arrival: bool = False,
-                        grid: tuple[int, int] = DEFAULT_GRID) -> None:
+                        grid: tuple[int, int] = DEFAULT_GRID, side: str = "nearest") -> None:
     """The safety teacher's label of this step (before the env moves): the filter's command
     where it replaced the deterministic one."""
     v_pref = tobs.ego[..., 3]
     mean_speed, mean_turn = to_env_action(out.mean, v_pref, max_turn, speed_headroom)
     speed, turn, replaced = filter_env_commands(env, mean_speed.numpy(), mean_turn.numpy(),
                                                 horizon, margin, true_paths, robots,
-                                                until_arrival, grid)
+                                                until_arrival, grid, side)
     raw = from_env_action(torch.from_numpy(speed).to(out.mean.dtype),
                           torch.from_numpy(turn).to(out.mean.dtype), v_pref, max_turn,
                           speed_headroom)
@@ -416,7 +419,7 @@ class Trainer:
             cfg.speed_entropy_weight, cfg.teacher_horizon if cfg.teacher_weight > 0 else 0,
             cfg.teacher_robots, cfg.teacher_envs, cfg.teacher_margin,
             cfg.teacher_prediction == "true", cfg.teacher_until == "arrival",
-            parse_grid(cfg.teacher_grid),
+            parse_grid(cfg.teacher_grid), cfg.teacher_side,
         )
         stats = stats.across(self.workers)
         parts, alpha = self.apply_update(rollout, run.batch_steps)

@@ -307,20 +307,20 @@ def test_the_teachers_margin_and_true_paths_reach_its_labels(monkeypatch):
     seen_settings = []
 
     def recording(env, speed, turn, horizon, margin=0.0, true_paths=False, robots="none",
-                  until_arrival=False, grid=(5, 9)):
-        seen_settings.append((horizon, margin, true_paths, robots, until_arrival, grid))
+                  until_arrival=False, grid=(5, 9), side="nearest"):
+        seen_settings.append((horizon, margin, true_paths, robots, until_arrival, grid, side))
         return filter_env_commands(env, speed, turn, horizon, margin, true_paths, robots,
-                                   until_arrival, grid)
+                                   until_arrival, grid, side)
 
     monkeypatch.setattr(trainer_module, "filter_env_commands", recording)
     trainer = trainer_module.Trainer(
         cfg, ModelConfig(hidden=16),
         MEPPOConfig(teacher_weight=1.0, teacher_horizon=12, teacher_margin=0.05,
                     teacher_prediction="true", teacher_robots="parked",
-                    teacher_until="arrival", teacher_grid="9x25"),
+                    teacher_until="arrival", teacher_grid="9x25", teacher_side="behind"),
         RunConfig(num_envs=2, steps_per_update=8, total_steps=16, seed=0))
     trainer.train_update()
-    assert set(seen_settings) == {(12, 0.05, True, "parked", True, (9, 25))}
+    assert set(seen_settings) == {(12, 0.05, True, "parked", True, (9, 25), "behind")}
 
 
 def test_until_arrival_keeps_a_command_onto_a_free_target_before_an_obstacles_path():
@@ -582,6 +582,49 @@ def test_the_grid_for_the_unsafe_robots_only_gives_what_the_grid_for_every_robot
         np.testing.assert_allclose(got[1], np.where(want, grid_turn[choice], turn))
         replaced_total += int(want.sum())
     assert replaced_total > 0
+
+
+def _filter_side(obstacle_xy, obstacle_vel, side, turn=0.0):
+    pos, opos = np.zeros((1, 1, 2)), np.asarray(obstacle_xy, float)[None]
+    paths = constant_velocity_paths(opos, np.asarray(obstacle_vel, float)[None], KIN.dt, 12)
+    return safer_commands(pos, np.zeros((1, 1)), np.ones((1, 1), bool), np.full((1, 1), 0.2),
+                          np.full((1, 1), turn), opos, paths, np.full((1, 1), 0.05), KIN,
+                          side=side)
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_behind_turns_towards_where_a_crossing_obstacle_comes_from(direction):
+    """An obstacle crossing ahead from the right (direction 1: moving to the robot's left), or
+    from the left, and a command that leans the way it goes: the nearest safe command passes
+    in front of it, "behind" turns the way it came from, and stays clear as long."""
+    xy, vel = [[0.35, -0.25 * direction]], [[0.0, 0.15 * direction]]
+    own = 0.2 * direction
+    near_speed, near_turn, near_replaced = _filter_side(xy, vel, "nearest", own)
+    speed, turn, replaced = _filter_side(xy, vel, "behind", own)
+    assert near_replaced[0, 0] and replaced[0, 0]
+    assert near_turn[0, 0] * direction > own * direction
+    assert turn[0, 0] * direction < 0.0
+
+    def clear(s, t):
+        v = s * np.array([np.cos(t), np.sin(t)])
+        k = np.arange(1, 13)[:, None] * KIN.dt
+        gap = np.linalg.norm(v * k - (np.array(xy[0]) + np.array(vel[0]) * k), axis=-1) - 0.1
+        return int(np.argmax(gap < 0)) if (gap < 0).any() else 13
+
+    assert clear(speed[0, 0], turn[0, 0]) == clear(near_speed[0, 0], near_turn[0, 0])
+
+
+def test_behind_passes_an_obstacle_coming_head_on_to_its_right_and_a_bad_side_is_refused():
+    """Head-on, with a command leaning left: the nearest safe command goes left, "behind"
+    keeps to the right."""
+    near = _filter_side([[0.5, 0.0]], [[-0.2, 0.0]], "nearest", 0.1)
+    speed, turn, replaced = _filter_side([[0.5, 0.0]], [[-0.2, 0.0]], "behind", 0.1)
+    assert near[2][0, 0] and near[1][0, 0] > 0.1
+    assert replaced[0, 0] and turn[0, 0] < 0.0 and speed[0, 0] > 0.0
+    with pytest.raises(ValueError, match="side must be one of"):
+        _filter_side([[0.5, 0.02]], [[-0.2, 0.0]], "left")
+    with pytest.raises(ValueError, match="teacher_side must be one of"):
+        MEPPOConfig(teacher_weight=1.0, teacher_side="left")
 
 
 def test_the_filtered_controller_holds_its_lines_until_arrival_when_asked():

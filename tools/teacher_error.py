@@ -3,7 +3,8 @@ part of the command? (issue 11: what the teacher's term spends its pull on)
 
     .venv/bin/python tools/teacher_error.py POLICY.pt --robots N --scenario scalability
         [--steps 300] [--envs 8] [--seed 777] [--horizon 12] [--filter-robots all]
-        [--grid 5x9] [--fit-steps 0 --held-out 1 --mirror --space command --lr 1e-4]
+        [--grid 5x9] [--side nearest]
+        [--fit-steps 0 --held-out 1 --mirror --space command --lr 1e-4]
 
 The policy drives `--envs` seeded envs deterministically (as `hrmr eval` does) for `--steps`
 steps; at each step the teacher (`policies.safety_filter`, what `hrmr train --teacher-weight`
@@ -28,6 +29,7 @@ from policies.model import RAW_LIMIT, TorchObs, batched_forward, from_env_action
 from policies.safety_filter import (
     MAX_HORIZON,
     ROBOT_CHOICES,
+    SIDES,
     filter_env_commands,
     grid_name,
     parse_grid,
@@ -53,7 +55,7 @@ def label_states(model, cfg, args):
             speed, turn = to_env_action(out.mean, v_pref, max_turn, headroom)
             safe_speed, safe_turn, replaced = filter_env_commands(
                 env, speed.numpy(), turn.numpy(), args.horizon, robots=args.filter_robots,
-                grid=args.grid)
+                grid=args.grid, side=args.side)
             labels.append(from_env_action(torch.from_numpy(safe_speed).to(out.mean.dtype),
                                           torch.from_numpy(safe_turn).to(out.mean.dtype),
                                           v_pref, max_turn, headroom))
@@ -135,6 +137,9 @@ def main() -> int:
     parser.add_argument("--grid", default="5x9", metavar="SxT",
                         help="the teacher's candidate grid, as `hrmr train --teacher-grid` "
                         "(%(default)s)")
+    parser.add_argument("--side", choices=SIDES, default="nearest",
+                        help="which of the safest candidates the teacher labels with, as `hrmr "
+                        "train --teacher-side` (%(default)s)")
     parser.add_argument("--fit-steps", type=int, default=0,
                         help="then fit the network to the labels for this many Adam steps, the "
                         "last --held-out envs held out (default 0: no fit)")

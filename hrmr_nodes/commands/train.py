@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "a CSV row per update to --log (default: OUT with .csv).",
     )
     from policies.config import TEACHER_COMPONENTS, TEACHER_SPACES, UNTIL_CHOICES
-    from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES
+    from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES, SIDES
     from sim_node.config import add_scenario_arguments
 
     add_scenario_arguments(parser)
@@ -149,6 +149,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the safety teacher's candidates: S speeds from 0 to v_pref by T "
                    "(odd) heading changes across the turn limit; a finer grid labels nearly "
                    "the smallest safe change of the command (default: %(default)s)")
+    g.add_argument("--teacher-side", choices=SIDES, default="nearest",
+                   help="which of the teacher's safest candidates it labels with: the nearest "
+                   "to the robot's own command, or the nearest of those passing behind the "
+                   "first obstacle it would touch (right of one coming head-on) "
+                   "(default: %(default)s)")
     g.add_argument("--teacher-mirror", action="store_true",
                    help="with --teacher-weight: the teacher's term also takes every labelled "
                    "step in the mirrored world (left and right swapped in each robot's frame, "
@@ -373,6 +378,7 @@ def _handler(args: argparse.Namespace) -> int:
                     teacher_components=args.teacher_components,
                     teacher_until=args.teacher_until,
                     teacher_grid=args.teacher_grid,
+                    teacher_side=args.teacher_side,
                     teacher_mirror=args.teacher_mirror,
                     gap_weight=args.gap_weight,
                     gap_horizon=args.gap_horizon,
