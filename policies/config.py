@@ -294,6 +294,13 @@ class MEPPOConfig:
     the line first brings the robot onto a free target ("arrival"), where it claims it and
     stands.  Why: G55 and G58 (`horizon`) timed out at 18-20 robots; a robot heading for a
     target with an obstacle's path beyond it was charged for a stretch it never drives."""
+    gap_max_robots: int = 0
+    """the predicted-gap term only in the updates whose rollout has at most this many robots
+    (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the
+    term wins encounters at 12-15 robots, but at 18-20 the last robots shy away from their
+    targets and time out (0.02-0.04 of the episodes whatever its margin: runs G55-G77), where
+    scal-v9 without it already reaches the paper.  The model can tell the crowd: every robot
+    observes every target."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
@@ -372,6 +379,11 @@ class MEPPOConfig:
         if self.gap_robots not in ROBOT_CHOICES:
             raise ValueError(f"gap_robots must be one of {ROBOT_CHOICES}, got "
                              f"{self.gap_robots!r}")
+        if not self.gap_max_robots >= 0:
+            raise ValueError(f"gap_max_robots must be >= 0, got {self.gap_max_robots}")
+        if self.gap_max_robots and self.gap_weight == 0.0:
+            raise ValueError("gap_max_robots needs gap_weight > 0 (it limits the predicted-gap "
+                             "term)")
 
 
 @dataclass

@@ -11,6 +11,7 @@ checkpoint holds: `--resume` continues exactly where the run stopped.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import os
 import time
@@ -382,6 +383,8 @@ class Trainer:
         """The learning step shared by `hrmr train` and the ROS trainer node: MEPPO/PPO2
         update on `rollout`, the temperature step, counters.  Returns (loss parts, alpha)."""
         cfg = self.meppo_config
+        if cfg.gap_max_robots and rollout.valid.shape[-1] > cfg.gap_max_robots:
+            cfg = dataclasses.replace(cfg, gap_weight=0.0, gap_max_robots=0)
         alpha = math.exp(self.log_alpha)
         for group in self.optimizer.param_groups:  # not the step size a loaded Adam state holds
             group["lr"] = self.learning_rate_at(self.global_step)

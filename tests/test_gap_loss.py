@@ -129,6 +129,8 @@ def test_robots_it_avoids_are_the_ones_asked_for():
     ("gap_margin", math.inf, "gap_margin must be a number >= 0"),
     ("gap_robots", "some", "gap_robots must be one of"),
     ("gap_until", "never", "gap_until must be one of"),
+    ("gap_max_robots", -1, "gap_max_robots must be >= 0"),
+    ("gap_max_robots", 12, "gap_max_robots needs gap_weight > 0"),
 ])
 def test_its_settings_are_checked(field, value, message):
     with pytest.raises(ValueError, match=message):
@@ -179,6 +181,26 @@ def test_the_update_with_the_term_opens_the_predicted_gaps():
     with pytest.raises(ValueError, match="needs the scenario's kinematics"):
         update(trainer.model, trainer.optimizer, rollout, trainer.meppo_config, 0.01,
                torch.Generator().manual_seed(0))
+
+
+def test_the_term_is_left_out_of_the_updates_of_larger_crowds_when_asked():
+    """A curriculum of 5 robots, then 8: with gap_max_robots 5 the term is taken in the first
+    update and left out of the second; without the limit it is taken in both."""
+    from policies.config import ModelConfig, RunConfig
+    from policies.trainer import Trainer
+    from sim_node import ScenarioConfig
+
+    scenario = ScenarioConfig.builtin("scalability").replace(num_robots=8, num_obstacles=5)
+    gaps = {}
+    for limit in (0, 5):
+        trainer = Trainer(scenario, ModelConfig(hidden=16),
+                          MEPPOConfig(epochs=1, minibatches=1, gap_weight=1.0,
+                                      gap_max_robots=limit),
+                          RunConfig(num_envs=2, steps_per_update=30, total_steps=120, seed=4,
+                                    threads=1, curriculum=[(0, 5, 5), (60, 8, 5)]))
+        gaps[limit] = [float(trainer.train_update()["gap"]) for _ in range(2)]
+    assert all(g > 0.0 for g in gaps[0]), gaps
+    assert gaps[5][0] > 0.0 and gaps[5][1] == 0.0, gaps
 
 
 KIN_ARRIVAL = GapKinematics(dt=KIN.dt, max_turn=KIN.max_turn, speed_headroom=KIN.speed_headroom,

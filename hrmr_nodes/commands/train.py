@@ -190,6 +190,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the predicted-gap term holds the command's line for the whole "
                    "horizon, or only until it brings the robot onto a free target, where it "
                    "parks out of the obstacles' reach (default: %(default)s)")
+    g.add_argument("--gap-max-robots", type=int, default=0, metavar="N",
+                   help="with --gap-weight: the term only in updates whose rollout has at most "
+                   "N robots (a curriculum's smaller stages); 0: in every update. At 18-20 "
+                   "robots the term's robots time out (default: %(default)s)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
@@ -385,6 +389,7 @@ def _handler(args: argparse.Namespace) -> int:
                     gap_margin=args.gap_margin,
                     gap_robots=args.gap_robots,
                     gap_until=args.gap_until,
+                    gap_max_robots=args.gap_max_robots,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
                     target_entropy=args.target_entropy,
