@@ -196,10 +196,10 @@ def test_in_command_space_a_label_on_the_squashs_edge_costs_what_the_command_dif
     assert loss(turned, "command") == pytest.approx(float(expected))
 
 
-@pytest.mark.parametrize("space", ["raw", "command"])
-def test_the_update_takes_the_teacher_term_in_the_configs_space(space):
-    """With a zero step size the update's teacher term is the loss of the model as it is, so
-    it shows which space the config's setting reached."""
+def _zero_step_teacher(loss_args, **config):
+    """The teacher term of `_taught_rollout`'s model as it is, for each of `loss_args` (the
+    space and part arguments of `teacher_loss`), and the term one update with a zero step
+    size and `config` reports: which setting the config's value reached."""
     from policies.meppo import teacher_loss
     from policies.model import batched_forward
     model, rollout = _taught_rollout(2.5)
@@ -207,14 +207,19 @@ def test_the_update_takes_the_teacher_term_in_the_configs_space(space):
     flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
     with torch.no_grad():
         mean = batched_forward(model, flat).mean.reshape(*shape, 2)
-    expected = {s: float(teacher_loss(mean, rollout.teacher_raw, rollout.teacher_mask,
-                                      rollout.valid, s)) for s in ("raw", "command")}
-    assert expected["raw"] > 2 * expected["command"]
-    cfg = MEPPOConfig(epochs=1, minibatches=1, teacher_weight=1.0, learning_rate=0.0,
-                      teacher_space=space)
+    expected = {args: float(teacher_loss(mean, rollout.teacher_raw, rollout.teacher_mask,
+                                         rollout.valid, *args)) for args in loss_args}
+    cfg = MEPPOConfig(epochs=1, minibatches=1, teacher_weight=1.0, learning_rate=0.0, **config)
     opt = torch.optim.Adam(model.parameters(), lr=0.0)
     stats = update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
-    assert stats["teacher"] == pytest.approx(expected[space], rel=1e-4)
+    return expected, stats["teacher"]
+
+
+@pytest.mark.parametrize("space", ["raw", "command"])
+def test_the_update_takes_the_teacher_term_in_the_configs_space(space):
+    expected, got = _zero_step_teacher([("raw",), ("command",)], teacher_space=space)
+    assert expected[("raw",)] > 2 * expected[("command",)]
+    assert got == pytest.approx(expected[(space,)], rel=1e-4)
 
 
 def test_the_teacher_term_pulls_only_the_parts_of_the_command_it_is_given():
@@ -237,21 +242,10 @@ def test_the_teacher_term_pulls_only_the_parts_of_the_command_it_is_given():
 
 @pytest.mark.parametrize("components", ["speed", "heading"])
 def test_the_update_takes_the_teacher_term_on_the_configs_parts(components):
-    from policies.meppo import teacher_loss
-    from policies.model import batched_forward
-    model, rollout = _taught_rollout(2.5)
-    shape = rollout.valid.shape
-    flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
-    with torch.no_grad():
-        mean = batched_forward(model, flat).mean.reshape(*shape, 2)
-    expected = {c: float(teacher_loss(mean, rollout.teacher_raw, rollout.teacher_mask,
-                                      rollout.valid, "raw", c)) for c in ("speed", "heading")}
+    expected, got = _zero_step_teacher([("raw", "speed"), ("raw", "heading")],
+                                       teacher_components=components)
     assert min(expected.values()) > 0.0
-    cfg = MEPPOConfig(epochs=1, minibatches=1, teacher_weight=1.0, learning_rate=0.0,
-                      teacher_components=components)
-    opt = torch.optim.Adam(model.parameters(), lr=0.0)
-    stats = update(model, opt, rollout, cfg, alpha=0.01, generator=torch.Generator().manual_seed(0))
-    assert stats["teacher"] == pytest.approx(expected[components], rel=1e-4)
+    assert got == pytest.approx(expected[("raw", components)], rel=1e-4)
     with pytest.raises(ValueError, match="teacher_components must be one of"):
         MEPPOConfig(teacher_weight=1.0, teacher_components="turn")
     with pytest.raises(ValueError, match="teacher_components needs teacher_weight"):
