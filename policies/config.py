@@ -243,7 +243,10 @@ class MEPPOConfig:
     nearest of those turning towards where it comes from; `policies.safety_filter.SIDES`).
     Why: the nearest safe command takes the side the policy's command leans to, so similar
     encounters get labels on either side, and fitted offline the held-out heading error
-    rises; with "behind" it falls (`tools/teacher_error.py --side`)."""
+    rises; with "behind" it falls (`tools/teacher_error.py --side`).  Trained with it (run
+    G75) the policy broke: 0.826 / 0.752 at 12 / 15 robots on seed 777, three times scal-v9's
+    obstacle hits, as a label on the other side from the policy's command pulls its mean to
+    the middle.  So the default stays "nearest"."""
     teacher_mirror: bool = False
     """the safety teacher's term also takes each labelled env-step in the mirrored world (y ->
     -y in every robot's frame, the label's heading change negated; `policies.symmetry`), the
@@ -267,7 +270,8 @@ class MEPPOConfig:
     network takes in the teacher's speeds (the held-out speed error falls) but not its heading
     changes (the held-out heading error rises, with 8 times the labels too:
     `tools/teacher_error.py --fit-steps`), so the heading part may pull the policy towards
-    what it cannot generalise."""
+    what it cannot generalise.  Measured, it does not: on the speed only (run G74) scal-v9's
+    recipe fell to 0.933 on seed 777 (scal-v9 0.946), so the default stays "both"."""
     teacher_envs: int = 0
     """this many of each rollout's envs run the deterministic policy (the Gaussian's mean,
     the most likely target) and give the safety teacher's labels only, not PPO's samples.
@@ -285,7 +289,10 @@ class MEPPOConfig:
     gap_horizon: int = 12
     """steps ahead the predicted-gap term looks (the teacher's 12 in scal-v9's recipe)"""
     gap_margin: float = 0.05
-    """surface gap [m] below which the predicted-gap term charges a command"""
+    """surface gap [m] below which the predicted-gap term charges a command.  Measured at
+    weight 20 (runs G76, G77, G55): 0 / 0.025 / 0.05 m reach 0.958 / 0.966 / 0.972 at 12 robots
+    with 2.3 / 2.7 / 3.0-3.2 s of extra time, and time out at 18-20 robots whatever the
+    margin (0.018-0.042)."""
     gap_robots: str = "parked"
     """which other robots the predicted-gap term avoids besides the obstacles: none, parked
     (standing still), or all (each straight on at its observed velocity)"""
@@ -300,7 +307,8 @@ class MEPPOConfig:
     term wins encounters at 12-15 robots, but at 18-20 the last robots shy away from their
     targets and time out (0.02-0.04 of the episodes whatever its margin: runs G55-G77), where
     scal-v9 without it already reaches the paper.  The model can tell the crowd: every robot
-    observes every target."""
+    observes every target.  Measured, it does not keep them out (run G78, up to 16 robots:
+    timeouts 0.020 at 20 robots and more obstacle hits there), so the default stays 0."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):
