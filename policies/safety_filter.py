@@ -47,7 +47,8 @@ own command would touch comes from (behind it; to the right where it comes head-
 "behind": the nearest safe command passes an obstacle on whichever side the policy's command
 already leans to, so from nearly the same observation it turns left or right, a label the
 network does not take in (`tools/teacher_error.py --fit-steps`); a side read off the
-obstacle's motion is the same for the same encounter."""
+obstacle's motion is the same for the same encounter.  As the teacher's labels it carried over
+offline and broke the policy in training (run G75, `MEPPOConfig.teacher_side`)."""
 
 
 PREDICTIONS = ("constant", "true")
