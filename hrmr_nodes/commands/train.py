@@ -152,8 +152,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--teacher-side", choices=SIDES, default="nearest",
                    help="which of the teacher's safest candidates it labels with: the nearest "
                    "to the robot's own command, or the nearest of those passing behind the "
-                   "first obstacle it would touch (right of one coming head-on) "
-                   "(default: %(default)s)")
+                   "first obstacle it would touch (right of one coming head-on); trained "
+                   "with behind, run G75 broke (0.826 at 12 robots) (default: %(default)s)")
     g.add_argument("--teacher-mirror", action="store_true",
                    help="with --teacher-weight: the teacher's term also takes every labelled "
                    "step in the mirrored world (left and right swapped in each robot's frame, "
@@ -167,7 +167,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="with --teacher-weight: which parts of the command the teacher's term "
                    "pulls towards its label: both, speed only, or the heading change only "
                    "(offline, the network takes in the teacher's speeds but not its heading "
-                   "changes: tools/teacher_error.py) (default: %(default)s)")
+                   "changes: tools/teacher_error.py; yet on the speed only run G74 did worse, "
+                   "0.933 against 0.946) (default: %(default)s)")
     g.add_argument("--teacher-envs", type=int, default=0, metavar="K",
                    help="with --teacher-weight: K of each worker's envs run the deterministic "
                    "policy, the one that is executed, and give only the teacher's labels of "
@@ -193,7 +194,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--gap-max-robots", type=int, default=0, metavar="N",
                    help="with --gap-weight: the term only in updates whose rollout has at most "
                    "N robots (a curriculum's smaller stages); 0: in every update. At 18-20 "
-                   "robots the term's robots time out (default: %(default)s)")
+                   "robots the term's robots time out, and with 16 (run G78) they still did "
+                   "(default: %(default)s)")
     g.add_argument("--epochs", type=int, default=4)
     g.add_argument("--minibatches", type=int, default=4)
     g.add_argument(
