@@ -305,7 +305,8 @@ class MEPPOConfig:
     """the predicted-gap term only in the updates whose rollout has at most this many robots
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the
     term wins encounters at 12-15 robots, but at 18-20 the last robots shy away from their
-    targets and time out (0.02-0.04 of the episodes whatever its margin: runs G55-G77), where
+    targets and time out (0.022-0.042 of the episodes at 20 robots at margins 0-0.05 m: runs
+    G76, G77, G55), where
     scal-v9 without it already reaches the paper.  The model can tell the crowd: every robot
     observes every target.  Measured, it does not keep them out (run G78, up to 16 robots:
     timeouts 0.020 at 20 robots and more obstacle hits there), so the default stays 0."""

@@ -229,7 +229,7 @@ def safer_commands(pos: np.ndarray, theta: np.ndarray, active: np.ndarray, speed
                               orad[b], seen[b, n], kin)
         step = 2.0 * kin.max_turn / max(grid[1] - 1, 1)
         on_side = (grid_turn[None] - turn[b, n][:, None]) * toward[:, None] >= -0.5 * step
-        on_side[:, 0] = True  # standing still takes no side
+        on_side |= (grid_speed == 0.0)[None]  # standing still takes no side
         keep_side = (best & on_side).any(axis=-1)
         best = np.where(keep_side[:, None], best & on_side, best)
     choice = np.argmin(np.where(best, deviation, np.inf), axis=-1)
