@@ -142,6 +142,8 @@ TEACHER_COMPONENTS = ("both", "speed", "heading")
 UNTIL_CHOICES = ("horizon", "arrival")
 """how far the predicted-gap term and the safety teacher hold a command's line
 (MEPPOConfig.gap_until, teacher_until)"""
+GAP_REDUCE_CHOICES = ("sum", "max")
+"""how the predicted-gap term adds up a command's rows (MEPPOConfig.gap_reduce)"""
 
 
 @dataclass
@@ -301,6 +303,15 @@ class MEPPOConfig:
     the line first brings the robot onto a free target ("arrival"), where it claims it and
     stands.  Why: G55 and G58 (`horizon`) timed out at 18-20 robots; a robot heading for a
     target with an obstacle's path beyond it was charged for a stretch it never drives."""
+    gap_reduce: str = "sum"
+    """how a command's shortfalls below the margin make its charge: `sum` over every row it
+    comes too near, or `max`, only the largest.  Why: the last robots of G77 that time out at
+    20 robots hardly head for their targets even where no obstacle is within 0.3 m (the cosine
+    of their motion with the target's direction 0.03, against 0.68 for G77's last robots as a
+    whole and 0.85 for scal-v9's), and leave obstacles when 4-6 are in view: a sum grows with
+    every row in view, so in a crowd the term outweighs the pull to the target however little
+    each contact is.  `max` charges a crowded command as much as one with its worst contact
+    alone, which is what the safety filter tests."""
     gap_max_robots: int = 0
     """the predicted-gap term only in the updates whose rollout has at most this many robots
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the
@@ -388,6 +399,12 @@ class MEPPOConfig:
         if self.gap_robots not in ROBOT_CHOICES:
             raise ValueError(f"gap_robots must be one of {ROBOT_CHOICES}, got "
                              f"{self.gap_robots!r}")
+        if self.gap_reduce not in GAP_REDUCE_CHOICES:
+            raise ValueError(f"gap_reduce must be one of {GAP_REDUCE_CHOICES}, got "
+                             f"{self.gap_reduce!r}")
+        if self.gap_reduce != "sum" and self.gap_weight == 0.0:
+            raise ValueError("gap_reduce needs gap_weight > 0 (it shapes the predicted-gap "
+                             "term)")
         if not self.gap_max_robots >= 0:
             raise ValueError(f"gap_max_robots must be >= 0, got {self.gap_max_robots}")
         if self.gap_max_robots and self.gap_weight == 0.0:

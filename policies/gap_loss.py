@@ -134,13 +134,21 @@ def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizo
 
 def gap_loss(mean: torch.Tensor, obs: TorchObs, valid: torch.Tensor, kin: GapKinematics,
              horizon: int, margin: float, robots: str = "parked",
-             until_arrival: bool = False) -> torch.Tensor:
+             until_arrival: bool = False, reduce: str = "sum") -> torch.Tensor:
     """Sum over the valid robot-steps of how far each predicted gap falls below `margin`
-    (summed over the rows), over the valid robot-steps: like the teacher's term, its size is
-    the share of dangerous robot-steps times the shortfall, so it never outweighs the
-    surrogate on the many safe steps.  A hinge, not a square: a predicted contact 1 cm deep
-    is pushed as hard as one 10 cm deep, the direction being what the term is for."""
+    (summed over the rows, or with reduce="max" only the largest), over the valid
+    robot-steps: like the teacher's term, its size is the share of dangerous robot-steps
+    times the shortfall, so it never outweighs the surrogate on the many safe steps.  A hinge,
+    not a square: a predicted contact 1 cm deep is pushed as hard as one 10 cm deep, the
+    direction being what the term is for."""
     gap, mask = predicted_gaps(mean, obs, kin, horizon, robots, until_arrival)
     short = torch.relu(margin - gap) * mask.to(gap.dtype)
+    if reduce == "sum":
+        per_step = short.sum(-1)
+    elif reduce == "max":
+        per_step = (short.max(-1).values if short.shape[-1]
+                    else short.new_zeros(short.shape[:-1]))
+    else:
+        raise ValueError(f"reduce must be 'sum' or 'max', got {reduce!r}")
     w = valid.to(gap.dtype)
-    return (short.sum(-1) * w).sum() / w.sum().clamp(min=1.0)
+    return (per_step * w).sum() / w.sum().clamp(min=1.0)

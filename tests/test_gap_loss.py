@@ -3,6 +3,7 @@ approach, its command the one the robot executes, and its gradient opens the gap
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -122,6 +123,53 @@ def test_robots_it_avoids_are_the_ones_asked_for():
     assert gaps == {"none": [], "parked": [True], "all": [True, True]}
 
 
+def test_max_charges_a_command_for_its_worst_contact_only():
+    """Two obstacles coming head-on, one nearer the line than the other: the sum charges both,
+    max only the worse, and its gradient is the one that obstacle alone would give."""
+    worse, milder = [0.5, 0.02, -0.1, 0.0, 0.05], [0.45, -0.12, -0.1, 0.0, 0.05]
+    both = _obs([worse, milder])
+    parts = {}
+    for rows in ([worse], [milder]):
+        alone = _obs(rows)
+        parts[len(parts)] = float(gap_loss(torch.tensor([[[1.0, 0.0]]]), alone, alone.active,
+                                           KIN, 12, 0.05))
+    assert parts[0] > parts[1] > 0.0
+    grads = {}
+    for reduce, obs in (("sum", both), ("max", both), ("alone", _obs([worse]))):
+        mean = torch.tensor([[[1.0, 0.0]]], requires_grad=True)
+        loss = gap_loss(mean, obs, obs.active, KIN, 12, 0.05,
+                        reduce="sum" if reduce == "alone" else reduce)
+        loss.backward()
+        grads[reduce] = (float(loss.detach()), mean.grad.clone())
+    assert grads["sum"][0] == pytest.approx(parts[0] + parts[1])
+    assert grads["max"][0] == pytest.approx(parts[0])
+    torch.testing.assert_close(grads["max"][1], grads["alone"][1])
+    assert not torch.allclose(grads["sum"][1], grads["max"][1])
+    with pytest.raises(ValueError, match="reduce must be 'sum' or 'max'"):
+        gap_loss(torch.zeros(1, 1, 2), both, both.active, KIN, 12, 0.05, reduce="mean")
+
+
+def test_the_update_charges_as_the_config_reduces():
+    """The update logs the term as gap_loss over the rollout with the config's reduce."""
+    from policies.meppo import update
+    from policies.model import batched_forward
+
+    logged, direct = {}, {}
+    for reduce in ("sum", "max"):
+        trainer, rollout, kin = _rollout(1.0)
+        cfg = dataclasses.replace(trainer.meppo_config, epochs=1, gap_reduce=reduce)
+        flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
+        valid = rollout.valid.reshape(-1, *rollout.valid.shape[2:])
+        with torch.no_grad():
+            direct[reduce] = float(gap_loss(batched_forward(trainer.model, flat).mean, flat,
+                                            valid, kin, 12, 0.05, reduce=reduce))
+        logged[reduce] = float(update(trainer.model, trainer.optimizer, rollout, cfg, 0.01,
+                                      torch.Generator().manual_seed(0), kinematics=kin)["gap"])
+    assert direct["sum"] > direct["max"] > 0.0, direct
+    for reduce in logged:
+        assert logged[reduce] == pytest.approx(direct[reduce], rel=1e-4), (logged, direct)
+
+
 @pytest.mark.parametrize("field, value, message", [
     ("gap_weight", -1.0, "gap_weight must be a number >= 0"),
     ("gap_weight", math.nan, "gap_weight must be a number >= 0"),
@@ -129,6 +177,8 @@ def test_robots_it_avoids_are_the_ones_asked_for():
     ("gap_margin", math.inf, "gap_margin must be a number >= 0"),
     ("gap_robots", "some", "gap_robots must be one of"),
     ("gap_until", "never", "gap_until must be one of"),
+    ("gap_reduce", "mean", "gap_reduce must be one of"),
+    ("gap_reduce", "max", "gap_reduce needs gap_weight > 0"),
     ("gap_max_robots", -1, "gap_max_robots must be >= 0"),
     ("gap_max_robots", 12, "gap_max_robots needs gap_weight > 0"),
 ])

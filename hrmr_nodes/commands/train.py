@@ -20,7 +20,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "checkpoint to --out (atomically, every --checkpoint-every seconds and at the end) and "
         "a CSV row per update to --log (default: OUT with .csv).",
     )
-    from policies.config import TEACHER_COMPONENTS, TEACHER_SPACES, UNTIL_CHOICES
+    from policies.config import (
+        GAP_REDUCE_CHOICES,
+        TEACHER_COMPONENTS,
+        TEACHER_SPACES,
+        UNTIL_CHOICES,
+    )
     from policies.safety_filter import PREDICTIONS, ROBOT_CHOICES, SIDES
     from sim_node.config import add_scenario_arguments
 
@@ -191,6 +196,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the predicted-gap term holds the command's line for the whole "
                    "horizon, or only until it brings the robot onto a free target, where it "
                    "parks out of the obstacles' reach (default: %(default)s)")
+    g.add_argument("--gap-reduce", choices=GAP_REDUCE_CHOICES, default="sum",
+                   help="with --gap-weight: a command's charge is the sum of its shortfalls "
+                   "below the margin over every row it comes too near, or only the largest "
+                   "(max), so that a crowd in view does not outweigh the pull to the target "
+                   "(default: %(default)s)")
     g.add_argument("--gap-max-robots", type=int, default=0, metavar="N",
                    help="with --gap-weight: the term only in updates whose rollout has at most "
                    "N robots (a curriculum's smaller stages); 0: in every update. At 18-20 "
@@ -391,6 +401,7 @@ def _handler(args: argparse.Namespace) -> int:
                     gap_margin=args.gap_margin,
                     gap_robots=args.gap_robots,
                     gap_until=args.gap_until,
+                    gap_reduce=args.gap_reduce,
                     gap_max_robots=args.gap_max_robots,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
