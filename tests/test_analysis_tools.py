@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 import subprocess
 import sys
@@ -294,6 +295,7 @@ def test_timeouts_prints_the_kinds_of_a_policys_timed_out_robots():
                           timeout=300)
     assert done.returncode == 0, done.stderr
     assert "of 4 episodes timed out" in done.stdout
+    assert "last robots driving alone, every episode" in done.stdout, done.stdout
 
 
 def test_line_until_counts_the_labels_and_charges_both_ways():
@@ -329,6 +331,34 @@ def test_timeouts_counts_the_steps_outside_the_arena_apart_for_the_last_robot(mo
     alone, crowd = outside_shares(trace)
     assert alone == pytest.approx(0.5)  # steps 2 and 3 alone, outside at step 2
     assert crowd == pytest.approx(0.25)  # steps 0 and 1, two robots each: robot 0 at step 1
+
+
+def test_timeouts_measures_how_straight_the_last_robot_heads_for_its_target(monkeypatch):
+    """Robot 0 drives alone towards its target (at x = 1) for two steps with an obstacle far
+    off, then sideways for two with one near (cosines 0, then slightly negative, the target
+    now a little behind the side), and the episode is counted as timed out; an episode whose
+    robots never drive alone is left out."""
+    monkeypatch.syspath_prepend(str(REPO / "tools"))
+    from timeouts import Trace, last_robot_heading
+
+    xs = [[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.2, 0.1], [0.2, 0.2]]
+    pos = np.zeros((5, 2, 2, 2))
+    pos[:, 0, 0] = xs
+    active = np.ones((5, 2, 2), bool)
+    active[:, 0, 1] = False  # episode 0: robot 0 alone from the start; episode 1: never
+    gap = np.ones((5, 2, 2))
+    gap[2:, 0, 0] = 0.1
+    trace = Trace(pos=pos, active=active, selected=np.zeros((5, 2, 2), int),
+                  free=np.ones((5, 2, 1), bool), obstacle_gap=gap, robot_gap=np.ones((5, 2, 2)),
+                  obstacles_seen=np.zeros((5, 2, 2), int),
+                  targets=np.array([[[1.0, 0.0]], [[1.0, 0.0]]]), outcome=np.array([3, 1]),
+                  dt=0.25, v_pref=0.4, half_arena=1.75)
+    rows = last_robot_heading(trace)
+    assert rows["steps"].tolist() == [5.0] and rows["timed_out"].tolist() == [1.0]
+    assert rows["cos_clear"][0] == pytest.approx(1.0)
+    away = -0.1 / math.hypot(0.8, 0.1)
+    assert rows["cos_near"][0] == pytest.approx((0.0 + away) / 2)
+    assert rows["cos"][0] == pytest.approx((2.0 + away) / 4)
 
 
 def test_averaged_commands_of_one_policy_twice_are_that_policy(monkeypatch):

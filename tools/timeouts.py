@@ -14,7 +14,11 @@ still driving when its episode hits the step limit, over its last `--last` steps
 - how many of those steps it spent outside the arena (more than 0.25 m beyond its edge, where
   no target, start or obstacle goal lies).
 And for the whole batch: the share of the robot-steps with no other robot still driving (the
-last robot of its episode) that were outside the arena, and the same for all the others.
+last robot of its episode) that were outside the arena, and the same for all the others; and
+how straight those last robots head for their selected targets while they drive alone (the
+cosine of each step's motion with the direction to the target, averaged over their moving
+steps, apart where the nearest obstacle is more than 0.3 m off and nearer), over every
+episode and over the timed-out ones, with how long they drove alone.
 `--trace EPISODE` also prints, every `--every` steps, where that episode's last robot was, how
 far its selected target, its speed and heading change, and the obstacles in its view.
 Each such robot is put in one of three kinds: `circling` (drove >= 1 m, net < 30% of it),
@@ -160,6 +164,46 @@ def trace_lines(trace: Trace, episode: int, every: int) -> list[str]:
     return lines
 
 
+CLEAR = 0.3
+"""m: a robot whose nearest obstacle is further than this has nothing in its way to avoid"""
+
+
+def last_robot_heading(trace: Trace) -> dict[str, np.ndarray]:
+    """Per episode whose last robot drove alone for two steps or more: how many steps it did,
+    whether the episode timed out, and the mean cosine of its motion with the direction to its
+    selected target over its moving steps: all of them, and apart those with the nearest
+    obstacle beyond CLEAR and within it (NaN where it had none).  Why: a robot that avoids
+    what it sees heads away from its target only near obstacles; one that heads away in the
+    clear has lost its pull to the target."""
+    rows: dict[str, list[float]] = {k: [] for k in ("steps", "timed_out", "cos", "cos_clear",
+                                                    "cos_near")}
+    n_driving = trace.active.sum(axis=-1)
+    for b in range(trace.active.shape[1]):
+        alone = np.nonzero(n_driving[:, b] == 1)[0]
+        if len(alone) < 2:
+            continue
+        t0, t1 = int(alone[0]), int(alone[-1])
+        i = int(np.nonzero(trace.active[t0, b])[0][0])
+        pos = trace.pos[t0:t1 + 1, b, i]
+        to_target = trace.targets[b, trace.selected[t0:t1, b, i]] - pos[:-1]
+        motion = np.diff(pos, axis=0)
+        moved = np.linalg.norm(motion, axis=-1)
+        cos = (to_target * motion).sum(-1) / np.maximum(
+            np.linalg.norm(to_target, axis=-1) * moved, 1e-12)
+        moving = moved > 1e-3 * trace.v_pref * trace.dt
+        clear = trace.obstacle_gap[t0:t1, b, i] > CLEAR
+
+        def mean(where: np.ndarray, cos: np.ndarray = cos) -> float:
+            return float(cos[where].mean()) if where.any() else float("nan")
+
+        rows["steps"].append(float(t1 - t0 + 1))
+        rows["timed_out"].append(float(trace.outcome[b] == 3))
+        rows["cos"].append(mean(moving))
+        rows["cos_clear"].append(mean(moving & clear))
+        rows["cos_near"].append(mean(moving & ~clear))
+    return {k: np.asarray(v) for k, v in rows.items()}
+
+
 def kinds(rows: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     circling = (rows["path"] >= 1.0) & (rows["net"] < 0.3 * rows["path"])
     stalled = rows["path"] < 0.5
@@ -193,6 +237,16 @@ def main() -> int:
     alone, crowd = outside_shares(trace)
     print(f"  robot-steps outside the arena (> {OUTSIDE} m beyond its edge): {alone:.1%} of the "
           f"last robots' (no other robot driving), {crowd:.1%} of the others'")
+    heading = last_robot_heading(trace)
+    for label, where in (("every episode", np.ones(len(heading["steps"]), bool)),
+                         ("timed out", heading["timed_out"] > 0)):
+        if where.any():
+            h = {k: v[where] for k, v in heading.items()}
+            print(f"  last robots driving alone, {label} ({int(where.sum())}): "
+                  f"{h['steps'].mean():.1f} steps alone; cosine of their motion with their "
+                  f"target's direction {np.nanmean(h['cos']):.2f}, with the nearest obstacle "
+                  f"> {CLEAR} m off {np.nanmean(h['cos_clear']):.2f}, nearer "
+                  f"{np.nanmean(h['cos_near']):.2f}")
     rows = timed_out_robots(trace, args.last)
     if not len(rows["path"]):
         return 0
