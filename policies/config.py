@@ -305,13 +305,13 @@ class MEPPOConfig:
     target with an obstacle's path beyond it was charged for a stretch it never drives."""
     gap_reduce: str = "sum"
     """how a command's shortfalls below the margin make its charge: `sum` over every row it
-    comes too near, or `max`, only the largest.  Why: the last robots of G77 that time out at
-    20 robots hardly head for their targets even where no obstacle is within 0.3 m (the cosine
-    of their motion with the target's direction 0.03, against 0.68 for G77's last robots as a
-    whole and 0.85 for scal-v9's), and leave obstacles when 4-6 are in view: a sum grows with
-    every row in view, so in a crowd the term outweighs the pull to the target however little
-    each contact is.  `max` charges a crowded command as much as one with its worst contact
-    alone, which is what the safety filter tests."""
+    comes too near, or `max`, only the largest.  Why: G77's last robots that time out at 20
+    robots hardly head for their targets, and leave obstacles when 4-6 are in view; a sum grows
+    with every row in view, so in a crowd it could outweigh the pull to the target however
+    little each contact is.  `max` charges a crowded command as much as its worst contact
+    alone, which is what the safety filter tests.  Measured, it is not the cause: with `max`
+    the timeouts at 20 robots stay (runs G84, G85: 0.048 and 0.038), so the default stays
+    `sum`."""
     gap_max_robots: int = 0
     """the predicted-gap term only in the updates whose rollout has at most this many robots
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the

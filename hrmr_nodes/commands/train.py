@@ -199,7 +199,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--gap-reduce", choices=GAP_REDUCE_CHOICES, default="sum",
                    help="with --gap-weight: a command's charge is the sum of its shortfalls "
                    "below the margin over every row it comes too near, or only the largest "
-                   "(max), so that a crowd in view does not outweigh the pull to the target "
+                   "(max), so that a crowd in view cannot outweigh the pull to the target. "
+                   "Measured: the timeouts at 20 robots stay (runs G84, G85) "
                    "(default: %(default)s)")
     g.add_argument("--gap-max-robots", type=int, default=0, metavar="N",
                    help="with --gap-weight: the term only in updates whose rollout has at most "
