@@ -385,3 +385,48 @@ def test_averaged_commands_of_one_policy_twice_are_that_policy(monkeypatch):
     done = subprocess.run([sys.executable, "tools/averaged_commands.py", v9, "--robots", "3"],
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert done.returncode == 2 and "two or more policies" in done.stderr
+
+
+def test_gap_charges_straight_command_drives_at_v_pref_towards_the_target(monkeypatch):
+    """Targets ahead, beside and behind: the straight command is v_pref with the heading change
+    towards the target, clipped at the step's limit (as near it as `from_env_action` aims)."""
+    import torch
+
+    monkeypatch.syspath_prepend(str(REPO / "tools"))
+    from gap_charges import straight_command
+
+    from policies.model import RAW_LIMIT, TorchObs, to_env_action
+    from sim_node.observation import EGO_DIM, TARGET_DIM
+
+    targets = torch.zeros(1, 3, 1, TARGET_DIM)
+    targets[0, :, 0, :2] = torch.tensor([[1.0, 0.0], [0.5, 0.3], [-1.0, 0.01]])
+    ego = torch.zeros(1, 3, EGO_DIM)
+    ego[..., 3] = 0.2
+    obs = TorchObs(ego=ego, robots=torch.zeros(1, 3, 0, 1),
+                   robots_mask=torch.zeros(1, 3, 0, dtype=torch.bool),
+                   obstacles=torch.zeros(1, 3, 0, 1),
+                   obstacles_mask=torch.zeros(1, 3, 0, dtype=torch.bool), targets=targets,
+                   targets_mask=torch.ones(1, 3, 1, dtype=torch.bool),
+                   comm_mask=torch.zeros(1, 3, 3, dtype=torch.bool),
+                   active=torch.ones(1, 3, dtype=torch.bool))
+    max_turn = math.pi / 4
+    raw = straight_command(obs, torch.zeros(1, 3, dtype=torch.long), max_turn, 1.2)
+    speed, turn = to_env_action(raw, ego[..., 3], max_turn, 1.2)
+    assert speed[0].tolist() == pytest.approx([0.2, 0.2, 0.2])
+    assert turn[0].tolist() == pytest.approx([0.0, math.atan2(0.3, 0.5), RAW_LIMIT * max_turn])
+
+
+def test_gap_charges_prints_the_three_groups_and_refuses_orca():
+    done = subprocess.run([sys.executable, "tools/gap_charges.py",
+                           "policies/checkpoints/hrmr-navi-scal-v9.pt", "--robots", "4",
+                           "--episodes", "2"], cwd=REPO, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    crowd = next(x for x in lines if x.strip().startswith("crowd"))
+    share = float(crowd.split("own command charged ")[1].split(",")[0])
+    assert 0.0 <= share <= 1.0 and int(crowd.split()[1]) > 0, done.stdout
+    assert any(x.strip().startswith("alone, timed out") for x in lines)
+    refused = subprocess.run([sys.executable, "tools/gap_charges.py", "orca", "--robots", "3"],
+                             cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert refused.returncode == 2 and "give a checkpoint, not orca" in refused.stderr
