@@ -7,9 +7,10 @@ the command straight at its target, in the crowd and for the last robot driving 
 
 Over the seeded evaluation episodes (deterministic actions, as `hrmr eval`), at every step of
 every driving robot, on its own observation: whether the term (`policies.gap_loss`, parked
-robots avoided, lines held until arrival, as runs G65-G85) charges the policy's deterministic
-command, and whether it would charge the command straight at its selected target (v_pref,
-the heading change towards it clipped at the step's limit); for the charged commands, how
+robots avoided, lines held until arrival, so that nothing beyond a target counts) charges
+the policy's deterministic command, and whether it would charge the command straight at its
+selected target (v_pref, the heading change towards it clipped at the step's limit); for the
+charged commands, how
 many rows are charged (what `--gap-reduce max` changes); and how many obstacles are in view.
 Apart: the robot-steps with other robots driving ("crowd"), those of the last robot driving
 alone in its episode, and those of the last robots of the timed-out episodes.  Why: if the
