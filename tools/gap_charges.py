@@ -10,8 +10,8 @@ every driving robot, on its own observation: whether the term (`policies.gap_los
 robots avoided, lines held until arrival, so that nothing beyond a target counts) charges
 the policy's deterministic command, and whether it would charge the command straight at its
 selected target (v_pref, the heading change towards it clipped at the step's limit); for the
-charged commands, how
-many rows are charged (what `--gap-reduce max` changes); and how many obstacles are in view.
+charged commands, how many rows are charged (what `--gap-reduce max` changes); and how many
+obstacles are in view.
 Apart: the robot-steps with other robots driving ("crowd"), those of the last robot driving
 alone in its episode, and those of the last robots of the timed-out episodes.  Why: if the
 straight command is charged where the policy's is not, the policy goes round because the
