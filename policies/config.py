@@ -310,8 +310,8 @@ class MEPPOConfig:
     with every row in view, so in a crowd it could outweigh the pull to the target however
     little each contact is.  `max` charges a crowded command as much as its worst contact
     alone, which is what the safety filter tests.  Measured, it is not the cause: with `max`
-    the timeouts at 20 robots stay (runs G84, G85: 0.048 and 0.038), so the default stays
-    `sum`."""
+    the timeouts at 20 robots stay (runs G84, G85: 0.048 and 0.038), and a charged command
+    has 1.07-1.12 rows charged (`tools/gap_charges.py`), so the default stays `sum`."""
     gap_max_robots: int = 0
     """the predicted-gap term only in the updates whose rollout has at most this many robots
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the
