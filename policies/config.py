@@ -144,6 +144,8 @@ UNTIL_CHOICES = ("horizon", "arrival")
 (MEPPOConfig.gap_until, teacher_until)"""
 GAP_REDUCE_CHOICES = ("sum", "max")
 """how the predicted-gap term adds up a command's rows (MEPPOConfig.gap_reduce)"""
+GAP_DECAY_CHOICES = ("none", "linear")
+"""how the predicted-gap term weighs a contact by how far ahead it is (MEPPOConfig.gap_decay)"""
 
 
 @dataclass
@@ -312,6 +314,14 @@ class MEPPOConfig:
     alone, which is what the safety filter tests.  Measured, it is not the cause: with `max`
     the timeouts at 20 robots stay (runs G84, G85: 0.048 and 0.038), and a charged command
     has 1.07-1.12 rows charged (`tools/gap_charges.py`), so the default stays `sum`."""
+    gap_decay: str = "none"
+    """how the predicted-gap term weighs a predicted contact by when it comes: `none`, alike
+    over the whole horizon, or `linear`, from 1 one step ahead down to 1/horizon at its end.
+    Why: the last robot of an episode, its target far off, finds the command straight at it
+    charged in 0.34-0.39 of its steps (twice as often as in the crowd; `tools/gap_charges.py`),
+    and the term's policies go round every such crossing, however far ahead, where a robot
+    that re-decides every step could still avoid a distant one later; the 8-step look-ahead
+    that did not time out (G64) also lost the term's gain at 12 robots."""
     gap_max_robots: int = 0
     """the predicted-gap term only in the updates whose rollout has at most this many robots
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the
@@ -404,6 +414,12 @@ class MEPPOConfig:
                              f"{self.gap_reduce!r}")
         if self.gap_reduce != "sum" and self.gap_weight == 0.0:
             raise ValueError("gap_reduce needs gap_weight > 0 (it shapes the predicted-gap "
+                             "term)")
+        if self.gap_decay not in GAP_DECAY_CHOICES:
+            raise ValueError(f"gap_decay must be one of {GAP_DECAY_CHOICES}, got "
+                             f"{self.gap_decay!r}")
+        if self.gap_decay != "none" and self.gap_weight == 0.0:
+            raise ValueError("gap_decay needs gap_weight > 0 (it shapes the predicted-gap "
                              "term)")
         if not self.gap_max_robots >= 0:
             raise ValueError(f"gap_max_robots must be >= 0, got {self.gap_max_robots}")

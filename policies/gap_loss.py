@@ -101,7 +101,7 @@ def arrival_time(own: torch.Tensor, obs: TorchObs, kin: GapKinematics,
 
 def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizon: int,
                    robots: str = "parked", until_arrival: bool = False,
-                   ) -> tuple[torch.Tensor, torch.Tensor]:
+                   with_time: bool = False) -> tuple[torch.Tensor, ...]:
     """(..., R) the smallest surface gap to each avoided row over steps 1..horizon if the
     robot holds its command and the row its velocity, and the (..., R) mask of real rows.
     until_arrival: only up to the step at which the command brings the robot onto a free
@@ -112,7 +112,7 @@ def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizo
     The closest approach of p + w t (p the row's position, w its velocity less the robot's) is
     at t* = -p.w / |w|^2, clipped to [dt, horizon dt].  t* is held fixed in the gradient: at an
     inner minimum the gap's derivative in t is 0, so the gradient is the same; so is the
-    arrival time."""
+    arrival time.  with_time: also the (..., R) time t* of each closest approach [s]."""
     pos, vel, rad, mask = _rows(obs, robots)
     own = command_velocity(mean, obs.ego[..., _EGO_V_PREF], kin).unsqueeze(-2)
     rel = vel - own
@@ -129,20 +129,29 @@ def predicted_gaps(mean: torch.Tensor, obs: TorchObs, kin: GapKinematics, horizo
     closest = pos + rel * t_star.unsqueeze(-1)
     distance = torch.sqrt((closest * closest).sum(-1) + 1e-12)
     gap = distance - obs.ego[..., _EGO_RADIUS].unsqueeze(-1) - rad
-    return gap, mask
+    return (gap, mask, t_star) if with_time else (gap, mask)
 
 
 def gap_loss(mean: torch.Tensor, obs: TorchObs, valid: torch.Tensor, kin: GapKinematics,
              horizon: int, margin: float, robots: str = "parked",
-             until_arrival: bool = False, reduce: str = "sum") -> torch.Tensor:
+             until_arrival: bool = False, reduce: str = "sum",
+             decay: str = "none") -> torch.Tensor:
     """Sum over the valid robot-steps of how far each predicted gap falls below `margin`
     (summed over the rows, or with reduce="max" only the largest), over the valid
     robot-steps: like the teacher's term, its size is the share of dangerous robot-steps
     times the shortfall, so it never outweighs the surrogate on the many safe steps.  A hinge,
     not a square: a predicted contact 1 cm deep is pushed as hard as one 10 cm deep, the
-    direction being what the term is for."""
-    gap, mask = predicted_gaps(mean, obs, kin, horizon, robots, until_arrival)
+    direction being what the term is for.  decay="linear": each row's shortfall is weighted
+    by 1 - (t* - dt) / (horizon dt), from 1 for a contact one step ahead down to 1/horizon at
+    the horizon's end, so that a crossing that could still be avoided later weighs less than
+    one that cannot."""
+    gap, mask, t_star = predicted_gaps(mean, obs, kin, horizon, robots, until_arrival,
+                                       with_time=True)
     short = torch.relu(margin - gap) * mask.to(gap.dtype)
+    if decay == "linear":
+        short = short * (1.0 - (t_star - kin.dt) / (horizon * kin.dt))
+    elif decay != "none":
+        raise ValueError(f"decay must be 'none' or 'linear', got {decay!r}")
     if reduce == "sum":
         per_step = short.sum(-1)
     elif reduce == "max":

@@ -335,7 +335,8 @@ def update(
                 if gap:
                     parts["gap"] = gap_loss(out.mean, c_obs, b_valid[cidx], kinematics,
                                             cfg.gap_horizon, cfg.gap_margin, cfg.gap_robots,
-                                            cfg.gap_until == "arrival", cfg.gap_reduce)
+                                            cfg.gap_until == "arrival", cfg.gap_reduce,
+                                            cfg.gap_decay)
                     parts["loss"] = parts["loss"] + cfg.gap_weight * parts["gap"]
                 (parts["loss"] * weight).backward()
                 for k, v in parts.items():

@@ -149,23 +149,50 @@ def test_max_charges_a_command_for_its_worst_contact_only():
         gap_loss(torch.zeros(1, 1, 2), both, both.active, KIN, 12, 0.05, reduce="mean")
 
 
+def test_linear_decay_weighs_a_contact_by_how_soon_it_comes():
+    """The same head-on contact met after 1 and after 10 steps (the obstacle nearer or
+    further): alike without decay; with it each is its shortfall times 1 - (t* - dt) / (12 dt),
+    so the near one weighs about 1 and the far one about a quarter."""
+    mean = torch.tensor([[[1.0, 0.0]]])
+    own = float(command_velocity(mean, torch.tensor([[V_PREF]]), KIN)[0, 0, 0])
+    charged = {}
+    for steps in (1, 10):
+        x = (own + 0.1) * steps * KIN.dt  # the obstacle closes at own + 0.1 m/s
+        obs = _obs([[x, 0.0, -0.1, 0.0, 0.05]])
+        gap, _, t_star = predicted_gaps(mean, obs, KIN, 12, with_time=True)
+        assert float(t_star) == pytest.approx(steps * KIN.dt)
+        flat = float(gap_loss(mean, obs, obs.active, KIN, 12, 0.05))
+        linear = float(gap_loss(mean, obs, obs.active, KIN, 12, 0.05, decay="linear"))
+        assert flat == pytest.approx(0.05 - float(gap)) and flat > 0.1
+        charged[steps] = linear / flat
+    assert charged[1] == pytest.approx(1.0)
+    assert charged[10] == pytest.approx(1.0 - 9 / 12)
+    with pytest.raises(ValueError, match="decay must be 'none' or 'linear'"):
+        gap_loss(mean, obs, obs.active, KIN, 12, 0.05, decay="cubic")
+
+
 def test_the_update_charges_as_the_config_reduces():
-    """The update logs the term as gap_loss over the rollout with the config's reduce."""
+    """The update logs the term as gap_loss over the rollout with the config's reduce and
+    decay."""
     from policies.meppo import update
     from policies.model import batched_forward
 
     logged, direct = {}, {}
-    for reduce in ("sum", "max"):
+    for reduce, decay in (("sum", "none"), ("max", "none"), ("sum", "linear")):
         trainer, rollout, kin = _rollout(1.0)
-        cfg = dataclasses.replace(trainer.meppo_config, epochs=1, gap_reduce=reduce)
+        cfg = dataclasses.replace(trainer.meppo_config, epochs=1, gap_reduce=reduce,
+                                  gap_decay=decay)
         flat = rollout.obs.map(lambda x: x.reshape(-1, *x.shape[2:]))
         valid = rollout.valid.reshape(-1, *rollout.valid.shape[2:])
         with torch.no_grad():
-            direct[reduce] = float(gap_loss(batched_forward(trainer.model, flat).mean, flat,
-                                            valid, kin, 12, 0.05, reduce=reduce))
-        logged[reduce] = float(update(trainer.model, trainer.optimizer, rollout, cfg, 0.01,
-                                      torch.Generator().manual_seed(0), kinematics=kin)["gap"])
-    assert direct["sum"] > direct["max"] > 0.0, direct
+            direct[reduce, decay] = float(gap_loss(
+                batched_forward(trainer.model, flat).mean, flat, valid, kin, 12, 0.05,
+                reduce=reduce, decay=decay))
+        logged[reduce, decay] = float(update(
+            trainer.model, trainer.optimizer, rollout, cfg, 0.01,
+            torch.Generator().manual_seed(0), kinematics=kin)["gap"])
+    assert direct["sum", "none"] > direct["max", "none"] > 0.0, direct
+    assert direct["sum", "none"] > direct["sum", "linear"] > 0.0, direct
     for reduce in logged:
         assert logged[reduce] == pytest.approx(direct[reduce], rel=1e-4), (logged, direct)
 
@@ -178,6 +205,8 @@ def test_the_update_charges_as_the_config_reduces():
     ("gap_robots", "some", "gap_robots must be one of"),
     ("gap_until", "never", "gap_until must be one of"),
     ("gap_reduce", "mean", "gap_reduce must be one of"),
+    ("gap_decay", "cubic", "gap_decay must be one of"),
+    ("gap_decay", "linear", "gap_decay needs gap_weight > 0"),
     ("gap_reduce", "max", "gap_reduce needs gap_weight > 0"),
     ("gap_max_robots", -1, "gap_max_robots must be >= 0"),
     ("gap_max_robots", 12, "gap_max_robots needs gap_weight > 0"),

@@ -239,6 +239,7 @@ def test_threads_zero_is_every_core_in_every_subcommand(monkeypatch):
      "teacher_components needs teacher_w"),
     (["train", "--total-steps", "10", "--gap-max-robots", "12"], "gap_max_robots needs gap_w"),
     (["train", "--total-steps", "10", "--gap-reduce", "max"], "gap_reduce needs gap_weight"),
+    (["train", "--total-steps", "10", "--gap-decay", "linear"], "gap_decay needs gap_weight"),
     (["train", "--total-steps", "10", "--teacher-envs", "-1"], "teacher_envs must be >= 0"),
     (["train", "--total-steps", "10", "--teacher-weight", "1", "--teacher-margin", "-0.1"],
      "teacher_margin must be a number >= 0"),

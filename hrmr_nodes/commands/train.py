@@ -21,6 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "a CSV row per update to --log (default: OUT with .csv).",
     )
     from policies.config import (
+        GAP_DECAY_CHOICES,
         GAP_REDUCE_CHOICES,
         TEACHER_COMPONENTS,
         TEACHER_SPACES,
@@ -202,6 +203,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "(max), so that a crowd in view cannot outweigh the pull to the target. "
                    "Measured: the timeouts at 20 robots stay (runs G84, G85) "
                    "(default: %(default)s)")
+    g.add_argument("--gap-decay", choices=GAP_DECAY_CHOICES, default="none",
+                   help="with --gap-weight: weigh a predicted contact alike over the whole "
+                   "horizon (none), or from 1 one step ahead down to 1/horizon at its end "
+                   "(linear), so that a crossing the robot could still avoid later weighs "
+                   "less (default: %(default)s)")
     g.add_argument("--gap-max-robots", type=int, default=0, metavar="N",
                    help="with --gap-weight: the term only in updates whose rollout has at most "
                    "N robots (a curriculum's smaller stages); 0: in every update. At 18-20 "
@@ -403,6 +409,7 @@ def _handler(args: argparse.Namespace) -> int:
                     gap_robots=args.gap_robots,
                     gap_until=args.gap_until,
                     gap_reduce=args.gap_reduce,
+                    gap_decay=args.gap_decay,
                     gap_max_robots=args.gap_max_robots,
                     auto_alpha=args.auto_alpha,
                     center_entropy_bonus=not args.uncentered_entropy_bonus,
