@@ -143,9 +143,11 @@ UNTIL_CHOICES = ("horizon", "arrival")
 """how far the predicted-gap term and the safety teacher hold a command's line
 (MEPPOConfig.gap_until, teacher_until)"""
 GAP_REDUCE_CHOICES = ("sum", "max")
-"""how the predicted-gap term adds up a command's rows (MEPPOConfig.gap_reduce)"""
+"""how the predicted-gap term adds up a command's rows (MEPPOConfig.gap_reduce); the first is
+the default, the one that needs no term"""
 GAP_DECAY_CHOICES = ("none", "linear")
-"""how the predicted-gap term weighs a contact by how far ahead it is (MEPPOConfig.gap_decay)"""
+"""how the predicted-gap term weighs a contact by how far ahead it is (MEPPOConfig.gap_decay);
+the first is the default"""
 
 
 @dataclass
@@ -409,18 +411,14 @@ class MEPPOConfig:
         if self.gap_robots not in ROBOT_CHOICES:
             raise ValueError(f"gap_robots must be one of {ROBOT_CHOICES}, got "
                              f"{self.gap_robots!r}")
-        if self.gap_reduce not in GAP_REDUCE_CHOICES:
-            raise ValueError(f"gap_reduce must be one of {GAP_REDUCE_CHOICES}, got "
-                             f"{self.gap_reduce!r}")
-        if self.gap_reduce != "sum" and self.gap_weight == 0.0:
-            raise ValueError("gap_reduce needs gap_weight > 0 (it shapes the predicted-gap "
-                             "term)")
-        if self.gap_decay not in GAP_DECAY_CHOICES:
-            raise ValueError(f"gap_decay must be one of {GAP_DECAY_CHOICES}, got "
-                             f"{self.gap_decay!r}")
-        if self.gap_decay != "none" and self.gap_weight == 0.0:
-            raise ValueError("gap_decay needs gap_weight > 0 (it shapes the predicted-gap "
-                             "term)")
+        for name, choices in (("gap_reduce", GAP_REDUCE_CHOICES),
+                              ("gap_decay", GAP_DECAY_CHOICES)):
+            value = getattr(self, name)
+            if value not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+            if value != choices[0] and self.gap_weight == 0.0:
+                raise ValueError(f"{name} needs gap_weight > 0 (it shapes the predicted-gap "
+                                 "term)")
         if not self.gap_max_robots >= 0:
             raise ValueError(f"gap_max_robots must be >= 0, got {self.gap_max_robots}")
         if self.gap_max_robots and self.gap_weight == 0.0:
