@@ -67,8 +67,9 @@ TABLE6_EXTRA = {
 }
 
 # The paper has one HRMR-Navi row in Table VI; our scalability policies are compared with it too.
-for _key in ("hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7", "hrmr-scal-v6",
-             "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal"):
+for _key in ("hrmr-scal-v10", "hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter",
+             "hrmr-scal-v7", "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3",
+             "hrmr-scal-v2", "hrmr-scal"):
     TABLE6_SUCCESS[_key] = TABLE6_SUCCESS["hrmr-r5"]
     TABLE6_EXTRA[_key] = TABLE6_EXTRA["hrmr-r5"]
 

@@ -72,6 +72,9 @@ METHODS = {m.key: m for m in [
            "v2's run A to 2.01M steps + N cycled 1-5 (M = N), one update each (issue 10)"),
     Method("hrmr-v2", "HRMR-Navi v2 (5-robot)", "hrmr-navi-r5-v2.pt",
            "hrmr-navi-r5 + 2.67M steps of issue 10's recipe on 5 robots (collision -1.0 last)"),
+    Method("hrmr-scal-v10", "HRMR-Navi scal-v10 (8-20 robots)", "hrmr-navi-scal-v10.pt",
+           "scal-v9 + 102k steps with the predicted-gap term, contacts weighed by how soon "
+           "(issue 11)"),
     Method("hrmr-scal-v9", "HRMR-Navi scal-v9 (8-20 robots)", "hrmr-navi-scal-v9.pt",
            "scal-v7 + 102k steps with the safety teacher, 12-step horizon, all robots (issue 11)"),
     Method("hrmr-scal-v8", "HRMR-Navi scal-v8 (8-20 robots)", "hrmr-navi-scal-v8.pt",
@@ -140,9 +143,9 @@ def _square(n: int, scenario: str = "square_crossing", **extra) -> dict:
 
 
 OURS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
-        "hrmr-r5", "hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7",
-        "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2",
-        "hrmr-scal"]
+        "hrmr-r5", "hrmr-scal-v10", "hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter",
+        "hrmr-scal-v7", "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3",
+        "hrmr-scal-v2", "hrmr-scal"]
 """our HRMR-Navi rows: the text under each table compares each with ORCA and with the paper."""
 ALL_METHODS = ["hrmr-v8", "hrmr-v7", "hrmr-v6", "hrmr-v5", "hrmr-v4", "hrmr-v3", "hrmr-v2", "hrmr",
                "hrmr-1m", "hrmr-r5", "ppo2", "non-hierar", "l0", "ta", "lstm", "orca",
@@ -178,9 +181,10 @@ TABLES = {t.name: t for t in [
         "table6",
         "Table VI: scalability, 10 obstacles, 3.5 m arena, radii halved, d_min 0.1 m, 400 steps",
         [Column(str(n), {"scenario": "scalability", "num_robots": n}) for n in (12, 15, 18, 20)],
-        ["hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7", "hrmr-scal-v6",
-         "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2", "hrmr-scal", "hrmr-r5",
-         "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca", "orca-nearest"],
+        ["hrmr-scal-v10", "hrmr-scal-v9", "hrmr-scal-v8", "hrmr-scal-v8-filter", "hrmr-scal-v7",
+         "hrmr-scal-v6", "hrmr-scal-v5", "hrmr-scal-v4", "hrmr-scal-v3", "hrmr-scal-v2",
+         "hrmr-scal", "hrmr-r5", "hrmr", "ppo2", "non-hierar", "ta", "lstm", "orca",
+         "orca-nearest"],
         episodes=100, paper_success=paper.TABLE6_SUCCESS, paper_extra=paper.TABLE6_EXTRA,
     ),
 ]}
