@@ -323,7 +323,10 @@ class MEPPOConfig:
     charged in 0.34-0.39 of its steps (twice as often as in the crowd; `tools/gap_charges.py`),
     and the term's policies go round every such crossing, however far ahead, where a robot
     that re-decides every step could still avoid a distant one later; the 8-step look-ahead
-    that did not time out (G64) also lost the term's gain at 12 robots."""
+    that did not time out (G64) also lost the term's gain at 12 robots.  Measured at weight
+    20: run G86 kept the gain with no timeouts (0.970 / 0.958 / 0.952 / 0.954 on seed 777,
+    shipped as hrmr-navi-scal-v10), its repeat G87 timed out at 15-20 robots (0.918): one
+    good draw, not yet a reliable recipe."""
     gap_max_robots: int = 0
     """the predicted-gap term only in the updates whose rollout has at most this many robots
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the

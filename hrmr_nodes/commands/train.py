@@ -207,7 +207,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="with --gap-weight: weigh a predicted contact alike over the whole "
                    "horizon (none), or from 1 one step ahead down to 1/horizon at its end "
                    "(linear), so that a crossing the robot could still avoid later weighs "
-                   "less (default: %(default)s)")
+                   "less. Measured: run G86 (shipped as hrmr-navi-scal-v10) kept the gain at "
+                   "12 robots with no timeouts; its repeat G87 timed out "
+                   "(default: %(default)s)")
     g.add_argument("--gap-max-robots", type=int, default=0, metavar="N",
                    help="with --gap-weight: the term only in updates whose rollout has at most "
                    "N robots (a curriculum's smaller stages); 0: in every update. At 18-20 "
