@@ -231,9 +231,10 @@ def test_the_teacher_term_pulls_only_the_parts_of_the_command_it_is_given():
     taught, valid = torch.tensor([True, True]), torch.ones(2)
     parts = {c: teacher_loss(mean, label, taught, valid, "raw", c)
              for c in ("both", "speed", "heading")}
-    assert float(parts["speed"]) == pytest.approx((1.0 + 1.0) / 2)
-    assert float(parts["heading"]) == pytest.approx((0.36 + 0.0) / 2)
-    assert float(parts["both"]) == pytest.approx(float(parts["speed"] + parts["heading"]))
+    value = {c: float(p.detach()) for c, p in parts.items()}
+    assert value["speed"] == pytest.approx((1.0 + 1.0) / 2)
+    assert value["heading"] == pytest.approx((0.36 + 0.0) / 2)
+    assert value["both"] == pytest.approx(value["speed"] + value["heading"])
     (grad,) = torch.autograd.grad(parts["speed"], mean)
     assert torch.all(grad[:, 1] == 0.0) and torch.all(grad[:, 0] != 0.0)
     (grad,) = torch.autograd.grad(parts["heading"], mean)
