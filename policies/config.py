@@ -310,8 +310,8 @@ class MEPPOConfig:
     gap_reduce: str = "sum"
     """how a command's shortfalls below the margin make its charge: `sum` over every row it
     comes too near, or `max`, only the largest.  Why: G77's last robots that time out at 20
-    robots hardly head for their targets, and leave obstacles when 4-6 are in view; a sum grows
-    with every row in view, so in a crowd it could outweigh the pull to the target however
+    robots hardly head for their targets (`tools/timeouts.py`); a sum grows with every row in
+    view, so in a crowd it could outweigh the pull to the target however
     little each contact is.  `max` charges a crowded command as much as its worst contact
     alone, which is what the safety filter tests.  Measured, it is not the cause: with `max`
     the timeouts at 20 robots stay (runs G84, G85: 0.048 and 0.038), and a charged command
@@ -332,10 +332,10 @@ class MEPPOConfig:
     (a curriculum's smaller stages); 0 = in every update.  Why: with a 12-step look-ahead the
     term wins encounters at 12-15 robots, but at 18-20 the last robots shy away from their
     targets and time out (0.022-0.042 of the episodes at 20 robots at margins 0-0.05 m: runs
-    G76, G77, G55), where
-    scal-v9 without it already reaches the paper.  The model can tell the crowd: every robot
-    observes every target.  Measured, it does not keep them out (run G78, up to 16 robots:
-    timeouts 0.020 at 20 robots and more obstacle hits there), so the default stays 0."""
+    G76, G77, G55), where scal-v9 without it already reaches the paper.  The model can tell
+    the crowd: every robot observes every target.  Measured, it does not keep them out (run
+    G78, up to 16 robots: timeouts 0.020 at 20 robots and more obstacle hits there), so the
+    default stays 0."""
 
     def __post_init__(self) -> None:
         if self.algo not in ("meppo", "ppo2"):

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import torch
 
+from policies.config import GAP_DECAY_CHOICES, GAP_REDUCE_CHOICES
 from policies.model import TorchObs, to_env_action
 
 _EGO_RADIUS, _EGO_V_PREF = 2, 3
@@ -150,14 +151,14 @@ def gap_loss(mean: torch.Tensor, obs: TorchObs, valid: torch.Tensor, kin: GapKin
     short = torch.relu(margin - gap) * mask.to(gap.dtype)
     if decay == "linear":
         short = short * (1.0 - (t_star - kin.dt) / (horizon * kin.dt))
-    elif decay != "none":
-        raise ValueError(f"decay must be 'none' or 'linear', got {decay!r}")
+    elif decay not in GAP_DECAY_CHOICES:
+        raise ValueError(f"decay must be one of {GAP_DECAY_CHOICES}, got {decay!r}")
     if reduce == "sum":
         per_step = short.sum(-1)
     elif reduce == "max":
         per_step = (short.max(-1).values if short.shape[-1]
                     else short.new_zeros(short.shape[:-1]))
     else:
-        raise ValueError(f"reduce must be 'sum' or 'max', got {reduce!r}")
+        raise ValueError(f"reduce must be one of {GAP_REDUCE_CHOICES}, got {reduce!r}")
     w = valid.to(gap.dtype)
     return (per_step * w).sum() / w.sum().clamp(min=1.0)

@@ -145,7 +145,7 @@ def test_max_charges_a_command_for_its_worst_contact_only():
     assert grads["max"][0] == pytest.approx(parts[0])
     torch.testing.assert_close(grads["max"][1], grads["alone"][1])
     assert not torch.allclose(grads["sum"][1], grads["max"][1])
-    with pytest.raises(ValueError, match="reduce must be 'sum' or 'max'"):
+    with pytest.raises(ValueError, match="reduce must be one of"):
         gap_loss(torch.zeros(1, 1, 2), both, both.active, KIN, 12, 0.05, reduce="mean")
 
 
@@ -167,7 +167,7 @@ def test_linear_decay_weighs_a_contact_by_how_soon_it_comes():
         charged[steps] = linear / flat
     assert charged[1] == pytest.approx(1.0)
     assert charged[10] == pytest.approx(1.0 - 9 / 12)
-    with pytest.raises(ValueError, match="decay must be 'none' or 'linear'"):
+    with pytest.raises(ValueError, match="decay must be one of"):
         gap_loss(mean, obs, obs.active, KIN, 12, 0.05, decay="cubic")
 
 

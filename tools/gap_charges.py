@@ -26,6 +26,7 @@ from analysis_setup import policy_parser, scenario_and_controller
 
 from policies.gap_loss import GapKinematics, predicted_gaps
 from policies.model import TorchObs, batched_forward, from_env_action
+from policies.safety_filter import MAX_HORIZON
 from sim_node.env import BatchedNavEnv
 
 GROUPS = ("crowd", "alone", "alone, timed out")
@@ -105,8 +106,8 @@ def main() -> int:
         parser.error("the term charges a network's commands: give a checkpoint, not orca")
     if not args.margin >= 0.0:
         parser.error(f"--margin must be >= 0 [m], got {args.margin}")
-    if not 1 <= args.horizon <= 32:
-        parser.error(f"--horizon must be 1 to 32 steps, got {args.horizon}")
+    if not 1 <= args.horizon <= MAX_HORIZON:
+        parser.error(f"--horizon must be 1 to {MAX_HORIZON} steps, got {args.horizon}")
     cfg, controller = scenario_and_controller(args)
     result = charges(controller, cfg, args.episodes, args.seed, args.margin, args.horizon)
     ep = result["episodes"]
